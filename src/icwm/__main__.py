@@ -1,0 +1,3 @@
+from icwm.cli import main
+
+main()
