@@ -56,3 +56,20 @@ class ClipPool:
         """``n`` clips drawn without replacement (with replacement if the pool is smaller)."""
         idx = rng.choice(len(self), size=n, replace=len(self) < n)
         return ClipPool(self.start_obs[idx], self.actions[idx], self.end_obs[idx], self.psi)
+
+
+# Keys of one training sample (icwm.data datasets yield dicts with these; a collate stacks
+# them into a batch with a leading B). Actions are raw (un-normalised, in [-1, 1]); the
+# model's tokenizer turns "actions" into target tokens.
+SAMPLE_KEYS: dict[str, str] = {
+    "query_obs": "[3, H, W] uint8 image or [K, 2] float32 keypoints: the current observation",
+    "context_start": "[N, ...obs] observations at the start of each context clip",
+    "context_actions": "[N, Kc, 7] float32 executed actions of each clip",
+    "context_end": "[N, ...obs] observations at the end of each clip",
+    "context_mask": "[N] bool, False for padding clips",
+    "instruction": "str, the task's language instruction",
+    "camera": "[2] float32 (azimuth_deg, elevation_deg): the EXP oracle's extra input",
+    "proprio": "[P] float32 end-effector pose and gripper (unused unless enabled)",
+    "actions": "[T, 7] float32 target action chunk",
+    "psi_key": "str, SystemConfig.key of the sample's configuration",
+}

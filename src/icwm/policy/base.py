@@ -19,7 +19,8 @@ class Policy(Protocol):
         """Install the probe pool of the current configuration (None: no context)."""
 
     def predict_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
-        """obs: {"obs": image or keypoints, optional "proprio": [P]} -> actions [T, 7]."""
+        """obs: the env's observation dict ("image" [H, W, 3] uint8 or "keypoints" [K, 2],
+        "proprio" [P]) -> actions [T, 7] in [-1, 1]."""
 
     def metadata(self) -> dict[str, Any]:
         """What a server announces: variant, context size, obs mode and shape, chunk size."""
