@@ -1,7 +1,9 @@
 """The ``icwm`` command line.
 
 Every command is a function ``fn(cfg)`` whose single argument is a frozen dataclass; tyro
-turns that dataclass into flags (one config mechanism for the whole project). Commands are
+turns that dataclass into flags (one config mechanism for the whole project). A command's
+module may define ``PRESETS: dict[str, Config]``; ``icwm <command> --preset NAME [flags]``
+then starts from that preset and the flags override it. Commands are
 imported lazily so that ``icwm --help`` is instant and a command only pays for the modules
 it uses.
 """
@@ -55,15 +57,28 @@ def _lookup(argv: list[str]) -> tuple[str, list[str]]:
     )
 
 
+def _pop_preset(args: list[str]) -> tuple[str | None, list[str]]:
+    for i, arg in enumerate(args):
+        if arg == "--preset":
+            if i + 1 >= len(args):
+                raise SystemExit("icwm: --preset needs a name")
+            return args[i + 1], args[:i] + args[i + 2 :]
+        if arg.startswith("--preset="):
+            return arg.split("=", 1)[1], args[:i] + args[i + 1 :]
+    return None, args
+
+
 def load_command(name: str):
+    """The command's function, its config type and its module's PRESETS (maybe empty)."""
     target, _ = COMMANDS[name]
     module_name, fn_name = target.split(":")
-    fn = getattr(importlib.import_module(module_name), fn_name)
+    module = importlib.import_module(module_name)
+    fn = getattr(module, fn_name)
     params = list(inspect.signature(fn).parameters.values())
     hints = typing.get_type_hints(fn)
     if len(params) != 1 or params[0].name not in hints:
         raise TypeError(f"command {name!r}: {target} must take one annotated config argument")
-    return fn, hints[params[0].name]
+    return fn, hints[params[0].name], getattr(module, "PRESETS", {})
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -74,8 +89,17 @@ def main(argv: list[str] | None = None) -> None:
         print(_usage())
         return
     name, rest = _lookup(argv)
-    fn, config_type = load_command(name)
-    cfg = tyro.cli(config_type, args=rest, prog=f"icwm {name}", description=fn.__doc__)
+    fn, config_type, presets = load_command(name)
+    preset, rest = _pop_preset(rest)
+    default = None
+    if preset is not None:
+        if preset not in presets:
+            valid = ", ".join(sorted(presets)) or "none (this command has no presets)"
+            raise SystemExit(f"icwm {name}: unknown preset {preset!r}. Valid presets: {valid}")
+        default = presets[preset]
+    cfg = tyro.cli(
+        config_type, args=rest, default=default, prog=f"icwm {name}", description=fn.__doc__
+    )
     fn(cfg)
 
 
