@@ -1,0 +1,187 @@
+"""ModelConfig: one frozen value that fixes the architecture of an action model.
+
+The trainer, evaluator and server rebuild a model from this config alone (it is saved with
+every run), so everything that shapes parameters lives here, including the instruction
+vocabulary of the small backbone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+VARIANTS = ("mv", "exp", "icwm")
+BACKBONES = ("small", "qwen")
+OBS_MODES = ("rgb", "keypoints")
+CLIP_LAYOUTS = ("fused", "separate")
+CONTEXT_ATTENTIONS = ("per_clip", "causal")
+
+# Words of the tabletop instructions (colors, objects, verbs) and of the EXP camera text.
+# Deterministic, so a model rebuilt from its config has the same embedding rows; words
+# outside it map to <unk>, numbers to <num> (see icwm.models.text).
+DEFAULT_INSTRUCTION_VOCAB: tuple[str, ...] = tuple(
+    sorted(
+        set(
+            [
+                "a",
+                "above",
+                "and",
+                "at",
+                "azimuth",
+                "basket",
+                "bin",
+                "black",
+                "block",
+                "blue",
+                "bowl",
+                "box",
+                "camera",
+                "cube",
+                "cylinder",
+                "elevation",
+                "gray",
+                "green",
+                "gripper",
+                "in",
+                "into",
+                "it",
+                "move",
+                "of",
+                "on",
+                "onto",
+                "orange",
+                "pick",
+                "place",
+                "plate",
+                "purple",
+                "push",
+                "put",
+                "red",
+                "reach",
+                "the",
+                "to",
+                "toward",
+                "white",
+                "yellow",
+                "zone",
+            ]
+        )
+    )
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    variant: Literal["mv", "exp", "icwm"] = "icwm"
+    backbone: Literal["small", "qwen"] = "small"
+    obs_mode: Literal["rgb", "keypoints"] = "keypoints"
+    image_size: int = 64  # rgb: square H = W of the input images
+    n_keypoints: int = 4  # keypoints: K points [K, 2] per observation
+
+    # Context. fused = one clip encoder over [enc(o_s), a, enc(o_e), enc(o_e)-enc(o_s)]
+    # (what learns on a CPU); separate = the paper's tokens for o_s, a and o_e.
+    clip_layout: Literal["fused", "separate"] = "fused"
+    n_context: int = 5  # N clips per sample (ignored by mv, which always has 0)
+    max_context: int = 16  # most clips the model accepts (evaluation may vary N up to this)
+    clip_steps: int = 5  # Kc actions per clip
+    clip_tokens: int = 1  # tokens a fused clip emits
+    clip_delta: bool = True  # fused: also feed enc(o_e) - enc(o_s)
+    # per_clip: a context token sees only its own clip, so each clip's key/values can be
+    # cached once per pool clip and any resampled subset reused; causal: the plain prefix.
+    context_attention: Literal["per_clip", "causal"] = "per_clip"
+
+    chunk: int = 5  # T actions predicted per step
+    max_action_tokens: int = 48  # longest action-token sequence (end token excluded)
+    use_proprio: bool = False  # off by default: proprio + one image reveals the azimuth
+    proprio_dim: int = 8
+
+    # Transformer decoder.
+    d_model: int = 128
+    n_layer: int = 4
+    n_head: int = 4
+    dropout: float = 0.0
+
+    # Observation encoders.
+    conv_channels: tuple[int, ...] = (16, 32, 32)
+    spatial_keypoints: int = 16  # learned spatial-softmax keypoints per image (rgb)
+    tokens_per_image: int = 1
+    keypoint_hidden: int = 128  # MLP width of the keypoints-mode encoder
+
+    # Instruction.
+    instruction_vocab: tuple[str, ...] = DEFAULT_INSTRUCTION_VOCAB
+    max_instruction_words: int = 16
+    number_frequencies: int = 8  # Fourier features of a <num> value
+
+    # Qwen2.5-VL backbone (owned by icwm.models.qwen).
+    qwen_path: str | None = None
+
+    def __post_init__(self) -> None:
+        for name, valid in (
+            ("variant", VARIANTS),
+            ("backbone", BACKBONES),
+            ("obs_mode", OBS_MODES),
+            ("clip_layout", CLIP_LAYOUTS),
+            ("context_attention", CONTEXT_ATTENTIONS),
+        ):
+            value = getattr(self, name)
+            if value not in valid:
+                raise ValueError(f"ModelConfig.{name}={value!r} is not one of {valid}")
+        positive = [
+            "image_size",
+            "n_keypoints",
+            "max_context",
+            "clip_steps",
+            "clip_tokens",
+            "chunk",
+            "max_action_tokens",
+            "proprio_dim",
+            "d_model",
+            "n_layer",
+            "n_head",
+            "spatial_keypoints",
+            "tokens_per_image",
+            "keypoint_hidden",
+            "max_instruction_words",
+            "number_frequencies",
+        ]
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.n_context <= self.max_context:
+            raise ValueError(
+                f"ModelConfig.n_context={self.n_context} must be in [0, max_context="
+                f"{self.max_context}]"
+            )
+        if self.d_model % self.n_head:
+            raise ValueError(f"d_model={self.d_model} must be divisible by n_head={self.n_head}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not self.conv_channels or min(self.conv_channels) < 1:
+            raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
+        if self.obs_mode == "rgb" and self.image_size < 2 ** len(self.conv_channels):
+            raise ValueError(
+                f"image_size={self.image_size} too small for {len(self.conv_channels)} conv layers"
+            )
+
+    @property
+    def context_size(self) -> int:
+        """Clips per sample for this variant: mv and exp see none."""
+        return self.n_context if self.variant == "icwm" else 0
+
+
+def with_instruction_vocab(cfg: ModelConfig, instructions: list[str]) -> ModelConfig:
+    """``cfg`` with its vocabulary extended by the words of ``instructions`` (sorted)."""
+    from icwm.models.text import words_of
+
+    words = set(cfg.instruction_vocab)
+    for text in instructions:
+        words.update(w for w in words_of(text) if not _is_number(w))
+    return dataclasses.replace(cfg, instruction_vocab=tuple(sorted(words)))
+
+
+def _is_number(word: str) -> bool:
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
