@@ -1,1 +1,33 @@
-"""icwm.envs"""
+"""icwm.envs: simulators with a configurable system configuration psi.
+
+``make_env("tabletop", task=..., ...)`` builds the MuJoCo tabletop (``tabletop.py``);
+other simulators (LIBERO) register a lazily imported factory in ``ENV_FACTORIES``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from typing import Any
+
+# Headless rendering by default; must be set before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# name -> "module:factory"; a factory takes keyword arguments and returns an env.
+ENV_FACTORIES: dict[str, str] = {
+    "tabletop": "icwm.envs.tabletop:make_tabletop",
+}
+
+
+def register_env(name: str, target: str) -> None:
+    """Register ``"module:factory"`` under ``name`` (imported on first use)."""
+    ENV_FACTORIES[name] = target
+
+
+def make_env(name: str = "tabletop", **kwargs: Any):
+    """Build an env by registry name; kwargs go to its factory (tabletop: the fields of
+    ``TabletopConfig``)."""
+    if name not in ENV_FACTORIES:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(sorted(ENV_FACTORIES))}")
+    module, fn = ENV_FACTORIES[name].split(":")
+    return getattr(importlib.import_module(module), fn)(**kwargs)

@@ -1,0 +1,206 @@
+"""Tabletop tasks: three families of graded difficulty over one shared scene.
+
+- ``reach``:      move the gripper above the {color} {object}
+- ``push``:       push the {color} block onto the {color} zone
+- ``pick_place``: put the {object} in/on the {receptacle}
+
+Every task uses the same scene objects (``scene.OBJECTS``), so keypoints have one layout
+for all suites. A layout (where everything stands, the robot's start pose) is drawn from
+a seed; ``init_states(task)`` is the task's fixed list of 50 evaluation seeds (the
+analogue of LIBERO's fixed initial states).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from icwm.envs.scene import BASE_POS, FREE_OBJECTS, OBJECTS, ObjectSpec
+
+FAMILIES = ("reach", "push", "pick_place")
+MAX_STEPS = {"reach": 80, "push": 220, "pick_place": 200}
+N_INIT_STATES = 50
+# Where layouts put object centres (world xy, metres): a box around the workspace centre,
+# cut to 0.2-0.46 m from the robot base so that even the 70 % arm reaches everything.
+LAYOUT_LO, LAYOUT_HI = np.array([-0.14, -0.26]), np.array([0.14, 0.26])
+LAYOUT_RADIUS = (0.2, 0.46)
+HOME_TCP = np.array([-0.02, 0.0, 0.18])  # start TCP (world), jittered per layout
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    family: str  # one of FAMILIES
+    instruction: str
+    obj: str  # the object the task is about
+    target: str | None = None  # zone (push) or receptacle (pick_place)
+
+    @property
+    def max_steps(self) -> int:
+        return MAX_STEPS[self.family]
+
+
+def _spec(name: str) -> ObjectSpec:
+    return next(o for o in OBJECTS if o.name == name)
+
+
+def _noun(name: str) -> str:
+    o = _spec(name)
+    return f"{o.color} {o.kind}"
+
+
+def _build() -> dict[str, TaskSpec]:
+    tasks: list[TaskSpec] = []
+    for o in FREE_OBJECTS:
+        instruction = f"move the gripper above the {_noun(o.name)}"
+        tasks.append(TaskSpec(f"reach_{o.name}", "reach", instruction, o.name))
+    for obj, zone in (
+        ("red_block", "purple_zone"),
+        ("green_block", "orange_zone"),
+        ("red_block", "orange_zone"),
+    ):
+        tasks.append(
+            TaskSpec(
+                f"push_{obj}_to_{zone}",
+                "push",
+                f"push the {_noun(obj)} onto the {_noun(zone)}",
+                obj,
+                zone,
+            )
+        )
+    for obj, rec in (
+        ("red_block", "plate"),
+        ("green_block", "bin"),
+        ("blue_cylinder", "plate"),
+        ("yellow_cylinder", "bin"),
+    ):
+        prep = "on" if rec == "plate" else "in"
+        tasks.append(
+            TaskSpec(
+                f"put_{obj}_{prep}_{rec}",
+                "pick_place",
+                f"put the {_noun(obj)} {prep} the {rec}",
+                obj,
+                rec,
+            )
+        )
+    return {t.name: t for t in tasks}
+
+
+TASKS: dict[str, TaskSpec] = _build()
+SUITES: dict[str, tuple[str, ...]] = {
+    **{f: tuple(n for n, t in TASKS.items() if t.family == f) for f in FAMILIES},
+    "all": tuple(TASKS),
+}
+
+
+def get_task(name: str) -> TaskSpec:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+def resolve_tasks(spec: str) -> tuple[str, ...]:
+    """A suite name (``reach``, ``push``, ``pick_place``, ``all``), a task name, or a
+    comma-separated list of either."""
+    out: list[str] = []
+    for tok in (t.strip() for t in spec.split(",")):
+        if not tok:
+            continue
+        if tok in SUITES:
+            out += SUITES[tok]
+        elif tok in TASKS:
+            out.append(tok)
+        else:
+            raise ValueError(
+                f"unknown task or suite {tok!r}; suites: {', '.join(SUITES)}; "
+                f"tasks: {', '.join(TASKS)}"
+            )
+    if not out:
+        raise ValueError(f"empty task spec {spec!r}; suites: {', '.join(SUITES)}")
+    return tuple(dict.fromkeys(out))
+
+
+def init_states(task: str) -> list[int]:
+    """The task's 50 fixed evaluation seeds (disjoint from small training seeds)."""
+    idx = list(TASKS).index(get_task(task).name)
+    return [1_000_000 + 1000 * idx + i for i in range(N_INIT_STATES)]
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Where everything starts: xy [2] and yaw per object, the start TCP (world)."""
+
+    xy: dict[str, np.ndarray]
+    yaw: dict[str, float]
+    home_tcp: np.ndarray
+
+
+def sample_layout(task: TaskSpec, rng: np.random.Generator, n_distractors: int = 0) -> Layout:
+    """Non-overlapping positions for all objects (rejection sampling). Push tasks keep the
+    block at least 12 cm from its zone so there is something to push."""
+    clearance = 0.02
+    for _ in range(200):
+        placed: list[tuple[np.ndarray, float]] = []
+        xy: dict[str, np.ndarray] = {}
+        ok = True
+        for o in OBJECTS:
+            for _ in range(100):
+                p = rng.uniform(LAYOUT_LO + o.footprint * 0.6, LAYOUT_HI - o.footprint * 0.6)
+                r_base = np.linalg.norm(p - BASE_POS[:2])
+                if not LAYOUT_RADIUS[0] <= r_base <= LAYOUT_RADIUS[1]:
+                    continue
+                if all(np.linalg.norm(p - q) > r + o.footprint + clearance for q, r in placed):
+                    break
+            else:
+                ok = False
+                break
+            placed.append((p, o.footprint))
+            xy[o.name] = p
+        if ok and task.family == "push" and np.linalg.norm(xy[task.obj] - xy[task.target]) < 0.12:
+            ok = False
+        if ok:
+            break
+    else:  # pragma: no cover - the box is large enough that this does not happen
+        raise RuntimeError("could not sample a layout")
+    for i in range(n_distractors):  # small extras wherever they fit (best effort)
+        for _ in range(100):
+            p = rng.uniform(LAYOUT_LO - 0.04, LAYOUT_HI + 0.04)
+            if all(np.linalg.norm(p - q) > r + 0.03 for q, r in placed):
+                break
+        placed.append((p, 0.02))
+        xy[f"distractor{i}"] = p
+    yaw = {name: float(rng.uniform(-np.pi, np.pi)) for name in xy}
+    for o in OBJECTS:
+        if o.kind in ("bin", "zone", "plate"):
+            yaw[o.name] = float(rng.uniform(-0.4, 0.4))
+    home = HOME_TCP + np.concatenate([rng.uniform(-0.03, 0.03, 2), rng.uniform(-0.02, 0.02, 1)])
+    return Layout(xy=xy, yaw=yaw, home_tcp=home)
+
+
+# -- success -------------------------------------------------------------------------
+def reach_success(tcp: np.ndarray, obj_pos: np.ndarray, obj: ObjectSpec) -> bool:
+    """TCP within 3 cm of the object's axis and 2-12 cm above its top."""
+    above = tcp[2] - (obj_pos[2] + obj.half_height)
+    return bool(np.linalg.norm(tcp[:2] - obj_pos[:2]) < 0.03 and 0.02 <= above <= 0.12)
+
+
+def push_success(obj_pos: np.ndarray, zone_pos: np.ndarray, zone: ObjectSpec) -> bool:
+    """The object's centre inside the zone and still on the table."""
+    return bool(np.linalg.norm(obj_pos[:2] - zone_pos[:2]) < zone.half_size and obj_pos[2] < 0.05)
+
+
+def place_success(
+    obj_pos: np.ndarray, obj: ObjectSpec, rec_pos: np.ndarray, rec_rot: np.ndarray, rec: ObjectSpec
+) -> bool:
+    """The object's centre over the receptacle (inside its rim) and resting on it."""
+    local = rec_rot.T @ (obj_pos - rec_pos)
+    inner = rec.half_size - 0.01
+    if rec.kind == "plate":
+        inside = np.hypot(*local[:2]) < inner
+    else:
+        inside = np.all(np.abs(local[:2]) < inner)
+    floor = rec.half_height * 2 if rec.kind == "plate" else 0.01  # support surface height
+    resting = abs(obj_pos[2] - obj.half_height - floor) < 0.015
+    return bool(inside and resting)
