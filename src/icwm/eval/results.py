@@ -124,7 +124,8 @@ class ResultStore:
         return len(data) - keep
 
     def records(self) -> list[EpisodeRecord]:
-        return list(iter_records([self.path]))
+        """What is recorded so far ([] before the first episode)."""
+        return list(iter_records([self.path])) if self.path.exists() else []
 
     def done_keys(self) -> set[tuple]:
         return {r.key for r in self.records()}

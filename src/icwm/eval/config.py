@@ -1,0 +1,69 @@
+"""Configs of ``icwm eval`` and ``icwm report`` (frozen dataclasses; tyro makes the flags)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
+STRATEGIES = ("random", "xy", "z", "r")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Closed-loop evaluation: every task of ``suite`` x every viewpoint of ``azimuths``
+    x ``episodes`` fixed initial states; one JSON line per episode in ``out``."""
+
+    checkpoint: str = ""  # training run dir (icwm.train.checkpoint); unused for --policy expert
+    policy: Literal["model", "expert"] = "model"  # expert: the scripted expert (harness check)
+    suite: str = "reach"  # suite name, task name, or a comma list (icwm.envs.tasks)
+    azimuths: str = "all"  # train | heldout | all | comma list of degrees like "45,135"
+    elevation_deg: float | None = None  # None: the checkpoint's (or the default) elevation
+    episodes: int = 10  # per task and viewpoint, from the task's fixed initial states
+    first_episode: int = 0  # index of the first initial state (to split a run)
+    seed: int = 7  # policy-side randomness (probing targets, clip sampling)
+    max_steps: int = 0  # 0: the task family's limit
+    wait_steps: int = 0  # no-op steps after reset before the policy acts
+    ablation: str = "none"  # none | no_actions | no_images | no_context | false_context
+    strategy: str = "random"  # probing strategy: random | xy | z | r
+    n_probes: int = 20  # probing actions per episode (the pool the context is drawn from)
+    n_context: int | None = None  # clips in context; None: what the model was trained with
+    context_sampling: Literal["per_step", "per_episode"] = "per_step"  # paper: per step
+    obs_mode: str = ""  # "": the checkpoint's; rgb | keypoints (expert default keypoints)
+    image_size: int = 0  # 0: the checkpoint's (expert default 64)
+    label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
+    out: str = "runs/eval/results.jsonl"  # appended to; an existing file resumes
+    workers: int = 0  # worker processes; 0: all cores; 1: in this process (debugging)
+    threads_per_worker: int = 1  # torch threads in each worker (workers x threads = cores)
+    mp_context: Literal["spawn", "forkserver"] = "spawn"  # EGL does not survive fork
+    gif_episodes: int = 0  # record this many episodes per task x viewpoint as GIFs
+    backend: str = "icwm.eval.backend:TabletopBackend"  # module:class making envs and tasks
+
+    def __post_init__(self) -> None:
+        if self.ablation not in ABLATIONS:
+            raise ValueError(f"unknown ablation {self.ablation!r}; valid: {', '.join(ABLATIONS)}")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(
+                f"unknown probing strategy {self.strategy!r}; valid: {', '.join(STRATEGIES)}"
+            )
+        if self.policy == "model" and not self.checkpoint:
+            raise ValueError("--checkpoint RUN_DIR is required (or use --policy expert)")
+        if self.episodes < 1 or self.first_episode < 0:
+            raise ValueError(
+                f"need episodes >= 1 and first_episode >= 0, got {self.episodes}, "
+                f"{self.first_episode}"
+            )
+        if self.n_probes < 1:
+            raise ValueError(f"n_probes must be >= 1, got {self.n_probes}")
+        if self.workers < 0 or self.threads_per_worker < 1:
+            raise ValueError("workers must be >= 0 and threads_per_worker >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportConfig:
+    """Tables (Markdown, CSV) and figures (PNG) from one or more results files."""
+
+    results: tuple[str, ...] = ("runs/eval/results.jsonl",)  # JSONL files from icwm eval
+    out_dir: str = "runs/report"  # report.md, results.csv, figures/*.png go here
+    figures: bool = True
+    title: str = "icwm evaluation report"

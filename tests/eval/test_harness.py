@@ -1,0 +1,110 @@
+from pathlib import Path
+
+import pytest
+
+from icwm.eval.config import EvalConfig
+from icwm.eval.harness import run_evaluation
+from icwm.eval.results import ResultStore
+
+HERE = Path(__file__).parent
+
+
+@pytest.fixture
+def fakes(monkeypatch):
+    monkeypatch.syspath_prepend(str(HERE))
+    import icwm_eval_fakes
+
+    icwm_eval_fakes.INTERRUPT.update(after_resets=None, resets=0)
+    return icwm_eval_fakes
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(
+        policy="expert", suite="near,far", azimuths="30,45", episodes=6, workers=1,
+        out=str(tmp_path / "res.jsonl"), backend="icwm_eval_fakes:FakeBackend",
+    )  # fmt: skip
+    base.update(kw)
+    return EvalConfig(**base)
+
+
+def test_expert_through_harness_scores_as_alone(tmp_path, fakes):
+    path = run_evaluation(_cfg(tmp_path), show_progress=False)
+    recs = ResultStore(path).records()
+    assert len(recs) == 2 * 2 * 6
+    for r in recs:
+        assert r.success == fakes.expert_alone(r.task, r.episode), (r.task, r.episode)
+        assert r.error is None and r.model == "expert"
+    rate = sum(r.success for r in recs) / len(recs)
+    assert 0 < rate < 1  # the fake task is winnable but not always: a real comparison
+    assert {r.azimuth_deg for r in recs} == {30.0, 45.0}
+
+
+def test_resume_after_interruption_counts_each_episode_once(tmp_path, fakes):
+    cfg = _cfg(tmp_path)
+    fakes.INTERRUPT.update(after_resets=7)  # ^C during the 8th episode
+    with pytest.raises(KeyboardInterrupt):
+        run_evaluation(cfg, show_progress=False)
+    path = Path(cfg.out)
+    first = ResultStore(path).records()
+    assert len(first) == 7
+    with open(path, "ab") as f:  # and a crash mid-write left half a line behind
+        f.write(b'{"model": "expert", "task": "ne')
+    fakes.INTERRUPT.update(after_resets=None, resets=0)
+    run_evaluation(cfg, show_progress=False)
+    recs = ResultStore(path).records()
+    assert len(recs) == 24 and len({r.key for r in recs}) == 24
+    assert recs[:7] == first  # finished episodes were kept, not re-run
+    assert fakes.INTERRUPT["resets"] == 24 - 7  # only the missing ones ran
+    assert len(path.read_text().splitlines()) == 24  # the torn line was removed
+    fakes.INTERRUPT.update(resets=0)
+    run_evaluation(cfg, show_progress=False)  # nothing left to do
+    assert fakes.INTERRUPT["resets"] == 0
+    assert len(ResultStore(path).records()) == 24
+
+
+def test_crashing_episode_is_recorded_and_run_goes_on(tmp_path, fakes):
+    path = run_evaluation(_cfg(tmp_path, suite="crashy,near", azimuths="30"), show_progress=False)
+    recs = ResultStore(path).records()
+    assert len(recs) == 12
+    crashed = [r for r in recs if r.error]
+    assert crashed and all(r.task == "crashy" and not r.success for r in crashed)
+    assert "simulated physics blow-up" in crashed[0].error
+    assert any(r.success for r in recs if r.task == "near")
+
+
+def test_gifs_for_first_episodes(tmp_path, fakes):
+    run_evaluation(_cfg(tmp_path, suite="near", azimuths="30", episodes=3, gif_episodes=1),
+                   show_progress=False)  # fmt: skip
+    gifs = sorted((tmp_path / "gifs").glob("**/*.gif"))
+    assert [g.name for g in gifs] == ["near_az30_ep0.gif"]
+    assert gifs[0].read_bytes()[:6] == b"GIF89a"
+
+
+def test_bad_options_name_valid_choices(tmp_path):
+    with pytest.raises(ValueError, match="valid: none, no_actions"):
+        _cfg(tmp_path, ablation="nope")
+    with pytest.raises(ValueError, match="valid: random, xy, z, r"):
+        _cfg(tmp_path, strategy="spiral")
+    with pytest.raises(ValueError, match="--checkpoint"):
+        EvalConfig()
+
+
+def test_too_many_episodes_is_an_error(tmp_path, fakes):
+    with pytest.raises(ValueError, match="50 fixed initial states"):
+        run_evaluation(_cfg(tmp_path, episodes=51), show_progress=False)
+
+
+@pytest.mark.timeout(120)
+def test_worker_processes_and_a_dying_worker(tmp_path, fakes, monkeypatch):
+    monkeypatch.setenv("ICWM_FAKE_DIE", "1")  # episode 1 (target 0.81) kills its worker
+    cfg = _cfg(tmp_path, suite="far", azimuths="30", episodes=6, workers=2)
+    path = run_evaluation(cfg, show_progress=False)
+    recs = ResultStore(path).records()
+    assert sorted(r.episode for r in recs) == list(range(6))
+    died = [r.episode for r in recs if r.error]
+    assert died == [1]  # found exactly, the episodes in flight with it were re-run
+    for r in recs:
+        if r.error:
+            assert "worker process died" in r.error and not r.success
+        else:
+            assert r.success == fakes.expert_alone("far", r.episode)
