@@ -70,7 +70,7 @@ class ActionTokenizer(abc.ABC):
 
     @abc.abstractmethod
     def _values_to_chunk(self, values: np.ndarray) -> np.ndarray:
-        """flat [T*D] values -> [T, D] float64 in normalised units."""
+        """[B, T*D] values -> [B, T, D] float64 in normalised units."""
 
     @property
     def pad_value(self) -> float:
@@ -106,38 +106,51 @@ class ActionTokenizer(abc.ABC):
                 f"expected an action chunk of shape (T, D) = {self.expected_shape}, "
                 f"got {chunk.shape}"
             )
-        if not np.isfinite(chunk).all():
-            raise ValueError("action chunk contains NaN or inf")
-        normalized = chunk if self.normalizer is None else self.normalizer.normalize(chunk)
-        return self._encode_normalized(normalized)
+        return self.batch_encode(chunk[None])[0]
 
     def decode(self, ids: Sequence[int], strict: bool = False) -> np.ndarray:
         """ids -> raw actions [T, D] (float64). See the module docstring for ``strict``."""
-        ids = self._check_ids(ids)
-        self.decode_calls += 1
-        values = self._decode_values(ids)
-        expected = self.time_horizon * self.action_dim
-        if len(values) != expected:
-            if strict:
-                raise TokenizerDecodeError(
-                    f"ids decoded to {len(values)} values, expected T*D = {expected} "
-                    f"(T={self.time_horizon}, D={self.action_dim})"
-                )
-            self.decode_failures += 1
-            values = np.concatenate([values, np.full(expected, self.pad_value)])[:expected]
-        normalized = self._values_to_chunk(values)
-        return normalized if self.normalizer is None else self.normalizer.denormalize(normalized)
+        return self.batch_decode([ids], strict=strict)[0]
 
     def batch_encode(self, chunks: np.ndarray) -> list[list[int]]:
         """[B, T, D] raw -> B id lists (lengths may differ)."""
-        return [self.encode(c) for c in np.asarray(chunks)]
+        chunks = np.asarray(chunks, dtype=np.float64)
+        if chunks.ndim != 3 or chunks.shape[1:] != self.expected_shape:
+            raise ValueError(
+                f"expected action chunks of shape (B, T, D) with (T, D) = "
+                f"{self.expected_shape}, got {chunks.shape}"
+            )
+        if not np.isfinite(chunks).all():
+            raise ValueError("action chunk contains NaN or inf")
+        normalized = chunks if self.normalizer is None else self.normalizer.normalize(chunks)
+        return self._encode_normalized_batch(normalized)
+
+    def _encode_normalized_batch(self, chunks: np.ndarray) -> list[list[int]]:
+        """[B, T, D] normalised -> ids per chunk; override to vectorise."""
+        return [self._encode_normalized(c) for c in chunks]
 
     def batch_decode(self, batch_ids: Sequence[Sequence[int]], strict: bool = False) -> np.ndarray:
-        """B id lists -> [B, T, D] raw."""
-        out = np.zeros((len(batch_ids), *self.expected_shape))
-        for i, ids in enumerate(batch_ids):
-            out[i] = self.decode(ids, strict=strict)
-        return out
+        """B id lists -> raw actions [B, T, D] (float64)."""
+        checked = [self._check_ids(ids) for ids in batch_ids]
+        expected = self.time_horizon * self.action_dim
+        values = np.full((len(checked), expected), self.pad_value)
+        for row, decoded in enumerate(self._decode_values_batch(checked)):
+            self.decode_calls += 1
+            if len(decoded) != expected:
+                if strict:
+                    raise TokenizerDecodeError(
+                        f"ids decoded to {len(decoded)} values, expected T*D = {expected} "
+                        f"(T={self.time_horizon}, D={self.action_dim})"
+                    )
+                self.decode_failures += 1  # relaxed: pad with pad_value / truncate
+            n = min(len(decoded), expected)
+            values[row, :n] = decoded[:n]
+        normalized = self._values_to_chunk(values)
+        return normalized if self.normalizer is None else self.normalizer.denormalize(normalized)
+
+    def _decode_values_batch(self, batch_ids: list[list[int]]) -> list[np.ndarray]:
+        """Per row: flat decoded values; override to vectorise."""
+        return [self._decode_values(ids) for ids in batch_ids]
 
     def _check_ids(self, ids: Sequence[int]) -> list[int]:
         if isinstance(ids, np.ndarray):

@@ -57,15 +57,19 @@ class BinningTokenizer(ActionTokenizer):
         )
 
     def _encode_normalized(self, chunk: np.ndarray) -> list[int]:
-        scaled = (np.clip(chunk, -1.0, 1.0) + 1.0) * 0.5 * self.n_bins
-        return np.clip(np.floor(scaled), 0, self.n_bins - 1).astype(np.int64).ravel().tolist()
+        return self._encode_normalized_batch(chunk[None])[0]
+
+    def _encode_normalized_batch(self, chunks: np.ndarray) -> list[list[int]]:
+        scaled = (np.clip(chunks, -1.0, 1.0) + 1.0) * 0.5 * self.n_bins
+        bins = np.clip(np.floor(scaled), 0, self.n_bins - 1).astype(np.int64)
+        return bins.reshape(len(chunks), -1).tolist()
 
     def _decode_values(self, ids: list[int]) -> np.ndarray:
         return np.asarray(ids, dtype=np.float64)
 
     def _values_to_chunk(self, values: np.ndarray) -> np.ndarray:
         centres = (values + 0.5) / self.n_bins * 2.0 - 1.0
-        return centres.reshape(self.time_horizon, self.action_dim)
+        return centres.reshape(*centres.shape[:-1], self.time_horizon, self.action_dim)
 
     def _config(self) -> dict[str, Any]:
         return {"n_bins": self.n_bins, "vocab_size": self.n_bins}

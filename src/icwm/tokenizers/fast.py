@@ -73,27 +73,36 @@ class FastTokenizer(ActionTokenizer):
     # --- the DCT half, usable without BPE (tests, analysis) -------------------------------
 
     def chunk_to_coefficients(self, normalized: np.ndarray) -> np.ndarray:
-        """[T, D] normalised -> [T*D] ints, time-major (lowest frequencies first)."""
-        coeffs = dct(normalized, type=2, axis=0, norm="ortho") * self.scale
-        ints = np.rint(coeffs).astype(np.int64).reshape(-1)
+        """[..., T, D] normalised -> [..., T*D] ints, time-major (lowest frequencies first)."""
+        coeffs = dct(normalized, type=2, axis=-2, norm="ortho") * self.scale
+        ints = np.rint(coeffs).astype(np.int64)
+        ints = ints.reshape(*ints.shape[:-2], -1)
         # Only a published tokenizer fed un-normalised data can leave the range.
-        hi = self.max_token if self.max_token is not None else None
-        return np.clip(ints, self.min_token, hi)
+        return np.clip(ints, self.min_token, self.max_token)
 
     def coefficients_to_chunk(self, ints: np.ndarray) -> np.ndarray:
-        """[T*D] ints -> [T, D] normalised."""
-        coeffs = np.asarray(ints, dtype=np.float64).reshape(self.time_horizon, self.action_dim)
-        return idct(coeffs / self.scale, type=2, axis=0, norm="ortho")
+        """[..., T*D] ints -> [..., T, D] normalised."""
+        ints = np.asarray(ints, dtype=np.float64)
+        coeffs = ints.reshape(*ints.shape[:-1], self.time_horizon, self.action_dim)
+        return idct(coeffs / self.scale, type=2, axis=-2, norm="ortho")
 
     # --- ActionTokenizer ------------------------------------------------------------------
 
     def _encode_normalized(self, chunk: np.ndarray) -> list[int]:
-        text = "".join(chr(v - self.min_token) for v in self.chunk_to_coefficients(chunk))
-        return self.bpe.encode(text).ids
+        return self._encode_normalized_batch(chunk[None])[0]
+
+    def _encode_normalized_batch(self, chunks: np.ndarray) -> list[list[int]]:
+        texts = [_to_text(ints, self.min_token) for ints in self.chunk_to_coefficients(chunks)]
+        if len(texts) == 1:
+            return [self.bpe.encode(texts[0]).ids]
+        return [e.ids for e in self.bpe.encode_batch(texts)]
 
     def _decode_values(self, ids: list[int]) -> np.ndarray:
-        text = self.bpe.decode(ids, skip_special_tokens=False)
-        return np.array([ord(c) + self.min_token for c in text], dtype=np.int64)
+        return self._decode_values_batch([ids])[0]
+
+    def _decode_values_batch(self, batch_ids: list[list[int]]) -> list[np.ndarray]:
+        texts = self.bpe.decode_batch(batch_ids, skip_special_tokens=False)
+        return [np.array([ord(c) for c in t], dtype=np.int64) + self.min_token for t in texts]
 
     def _values_to_chunk(self, values: np.ndarray) -> np.ndarray:
         return self.coefficients_to_chunk(values)
@@ -135,10 +144,8 @@ class FastTokenizer(ActionTokenizer):
             action_dim=d,
             normalizer=normalizer,
         )
-        texts = [
-            "".join(chr(v + bound) for v in tok.chunk_to_coefficients(c))
-            for c in normalizer.normalize(chunks)
-        ]
+        ints = tok.chunk_to_coefficients(normalizer.normalize(chunks))
+        texts = [_to_text(row, tok.min_token) for row in ints]
         trainer = trainers.BpeTrainer(
             vocab_size=vocab_size,
             min_frequency=min_frequency,
@@ -214,6 +221,11 @@ class FastTokenizer(ActionTokenizer):
                 f"model's {tok.vocab_size} ids"
             )
         return tok
+
+
+def _to_text(ints: np.ndarray, min_token: int) -> str:
+    """[n] ints >= min_token -> one character each (the BPE's input)."""
+    return "".join(map(chr, (ints - min_token).tolist()))
 
 
 def _empty_bpe() -> Tokenizer:

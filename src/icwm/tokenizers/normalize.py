@@ -15,6 +15,7 @@ The gripper of our data is binary (-1 open, +1 close). Two things keep it intact
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import numpy as np
@@ -43,6 +44,11 @@ class QuantileNormalizer:
     @property
     def action_dim(self) -> int:
         return len(self.low)
+
+    @functools.cached_property
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) as [D] arrays, built once: per-call conversion dominated encode."""
+        return np.asarray(self.low), np.asarray(self.high)
 
     @classmethod
     def fit(cls, actions: np.ndarray, q_low: float = 0.01, q_high: float = 0.99):
@@ -79,13 +85,13 @@ class QuantileNormalizer:
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """Raw [..., D] -> [-1, 1] (clipped), float64."""
         x = self._check(x)
-        low, high = np.asarray(self.low), np.asarray(self.high)
+        low, high = self._arrays
         return np.clip(2.0 * (x - low) / (high - low) - 1.0, -1.0, 1.0)
 
     def denormalize(self, y: np.ndarray) -> np.ndarray:
         """[-1, 1] [..., D] -> raw units; binary dimensions snap to their nearer level."""
         y = self._check(y)
-        low, high = np.asarray(self.low), np.asarray(self.high)
+        low, high = self._arrays
         x = (np.clip(y, -1.0, 1.0) + 1.0) * 0.5 * (high - low) + low
         for d, levels in enumerate(self.binary_levels):
             if levels is not None:
