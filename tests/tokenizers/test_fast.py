@@ -61,7 +61,9 @@ def test_any_chunk_in_range_round_trips_strictly(fast_tok, y):
     characters (the whole integer range is in the alphabet)."""
     y[:, 6] = np.sign(y[:, 6]) + (y[:, 6] == 0)
     raw = fast_tok.normalizer.denormalize(y)
-    decoded = fast_tok.decode(fast_tok.encode(raw), strict=True)
+    ids = fast_tok.encode(raw)
+    assert 1 <= len(ids) <= fast_tok.max_ids_per_chunk
+    decoded = fast_tok.decode(ids, strict=True)
     err = np.abs(fast_tok.normalizer.normalize(decoded) - y)[:, :6]
     assert err.max() <= rounding_bound(fast_tok.scale) + 1e-9
 
@@ -160,3 +162,25 @@ def test_wrong_chunk_shape_raises_naming_expected(fast_tok, shape):
 def test_fit_rejects_vocab_smaller_than_alphabet(train_chunks):
     with pytest.raises(ValueError, match="47 base symbols"):
         FastTokenizer.fit(train_chunks, vocab_size=40, scale=10.0)
+
+
+def test_alphabet_covers_every_reachable_coefficient(fast_tok):
+    bound = math.ceil(math.sqrt(T) * fast_tok.scale)
+    assert fast_tok.min_token == -bound
+    vocab = fast_tok.bpe.get_vocab()
+    assert all(chr(i) in vocab for i in range(2 * bound + 1))
+    extreme = np.ones((T, D))  # the largest DC coefficient: round(sqrt(5) * 10) = 22
+    assert fast_tok.chunk_to_coefficients(extreme)[:D].tolist() == [22] * D
+
+
+def test_batch_paths_match_single_chunk_paths(fast_tok, test_chunks):
+    chunks = test_chunks[:64]
+    batch_ids = fast_tok.batch_encode(chunks)
+    assert batch_ids == [fast_tok.encode(c) for c in chunks]
+    batch_ids[3] = batch_ids[3][:-1]  # one broken row: only it is padded and counted
+    before = fast_tok.decode_failures
+    decoded = fast_tok.batch_decode(batch_ids)
+    assert fast_tok.decode_failures == before + 1
+    assert np.array_equal(decoded, np.stack([fast_tok.decode(ids) for ids in batch_ids]))
+    with pytest.raises(ValueError, match=r"\(B, T, D\)"):
+        fast_tok.batch_encode(chunks[:, :4])

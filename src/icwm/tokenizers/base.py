@@ -95,6 +95,12 @@ class ActionTokenizer(abc.ABC):
         return (self.time_horizon, self.action_dim)
 
     @property
+    def max_ids_per_chunk(self) -> int:
+        """Upper bound on len(encode(chunk)): T*D (FAST's BPE only ever merges characters,
+        one per value). A generation budget for the model."""
+        return self.time_horizon * self.action_dim
+
+    @property
     def decode_failure_rate(self) -> float:
         return self.decode_failures / self.decode_calls if self.decode_calls else 0.0
 
