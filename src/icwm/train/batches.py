@@ -1,0 +1,162 @@
+"""The training sample stream, a pure function of (seed, step), and the target transform.
+
+Exact resume needs the data a resumed run sees to be the data the uninterrupted run would
+have seen. So nothing here keeps hidden state across steps:
+
+- ``global_batch(step)`` is slice ``[step*B, (step+1)*B)`` of an endless stream made of one
+  seeded permutation of the dataset per epoch;
+- every item also gets its own seed from ``(seed, step, slot)`` and its epoch, and
+  ``SeededItems`` runs the dataset's ``__getitem__`` under them (global RNGs seeded, and
+  ``dataset.set_epoch(epoch)`` for datasets that derive their randomness from it), so the
+  dataset's own randomness (which N context clips are drawn) repeats too, in any worker,
+  with any number of workers, and differs from epoch to epoch;
+- each process of a multi-GPU run takes an interleaved share of the same global batch, so
+  the global batch does not depend on the number of processes.
+
+``ActionTokenCollate`` turns each sample's raw action chunk into FAST token ids and pads
+them into ``action_tokens`` [B, L] (``-100`` marks padding, which the loss ignores).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import random
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+IGNORE_INDEX = -100
+
+
+def epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:
+    return np.random.default_rng([seed, epoch, 0x5EED]).permutation(n)
+
+
+def global_batch(step: int, n: int, batch_size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dataset indices [batch_size] of the global batch at ``step`` and each one's epoch
+    [batch_size] (a batch may straddle two epochs)."""
+    start = step * batch_size
+    out, epochs, pos = [], [], start
+    while pos < start + batch_size:
+        e, offset = divmod(pos, n)
+        take = min(n - offset, start + batch_size - pos)
+        out.append(epoch_permutation(n, seed, e)[offset : offset + take])
+        epochs.append(np.full(take, e, dtype=np.int64))
+        pos += take
+    return np.concatenate(out), np.concatenate(epochs)
+
+
+def item_seeds(step: int, batch_size: int, seed: int) -> np.ndarray:
+    """One 63-bit seed per slot of the global batch at ``step`` [batch_size]."""
+    rng = np.random.default_rng([seed, step, 0x17E5])
+    return rng.integers(0, 2**63 - 1, size=batch_size, dtype=np.int64)
+
+
+class StepBatchSampler:
+    """Yields, for steps ``start_step .. total_steps-1``, this process's share of the global
+    batch as ``(dataset index, item seed, epoch)`` keys. Batch sampler for a DataLoader."""
+
+    def __init__(
+        self,
+        n: int,
+        batch_size: int,
+        seed: int,
+        start_step: int,
+        total_steps: int,
+        rank: int = 0,
+        world_size: int = 1,
+    ):
+        if n < 1:
+            raise ValueError("the training dataset is empty")
+        if batch_size % world_size:
+            raise ValueError(
+                f"batch_size {batch_size} must be divisible by the number of processes "
+                f"{world_size} (batch_size is the global batch)"
+            )
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.start_step, self.total_steps = start_step, total_steps
+        self.rank, self.world_size = rank, world_size
+
+    def __len__(self) -> int:
+        return max(0, self.total_steps - self.start_step)
+
+    def __iter__(self) -> Iterator[list[tuple[int, int, int]]]:
+        share = slice(self.rank, None, self.world_size)
+        for step in range(self.start_step, self.total_steps):
+            idx, epochs = global_batch(step, self.n, self.batch_size, self.seed)
+            seeds = item_seeds(step, self.batch_size, self.seed)
+            keys = zip(idx[share], seeds[share], epochs[share], strict=True)
+            yield [(int(i), int(s), int(e)) for i, s, e in keys]
+
+
+@contextlib.contextmanager
+def seeded_rngs(seed: int):
+    """Run a block with python/numpy/torch global RNGs seeded from ``seed``, then put the
+    caller's RNG states back (so dropout in the main process is not disturbed)."""
+    # The legacy global numpy RNG is exactly what is being managed here.
+    py, th = random.getstate(), torch.get_rng_state()
+    np_ = np.random.get_state()  # noqa: NPY002
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002
+    # Not torch.manual_seed: it also queues CUDA seeding and costs ~5 ms per call.
+    torch.default_generator.manual_seed(seed)
+    try:
+        yield
+    finally:
+        random.setstate(py)
+        np.random.set_state(np_)  # noqa: NPY002
+        torch.set_rng_state(th)
+
+
+class SeededItems(torch.utils.data.Dataset):
+    """Wraps a dataset so that ``self[(index, seed, epoch)]`` is ``dataset[index]`` computed
+    with the global RNGs seeded from ``seed`` and, if the dataset has ``set_epoch``, at
+    ``epoch`` (DemoDataset draws its context clips from (its seed, epoch, index)). Setting
+    the epoch per item, inside whichever worker runs it, keeps workers in step."""
+
+    def __init__(self, dataset: Any):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int, int]) -> dict[str, Any]:
+        index, seed, epoch = key
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        with seeded_rngs(seed):
+            return self.dataset[index]
+
+
+def pad_token_ids(ids: Sequence[Sequence[int]], pad: int = IGNORE_INDEX) -> torch.Tensor:
+    """Ragged token id lists -> [B, L] long, right-padded with ``pad``."""
+    length = max((len(x) for x in ids), default=0)
+    out = torch.full((len(ids), max(1, length)), pad, dtype=torch.long)
+    for row, x in enumerate(ids):
+        if len(x):
+            out[row, : len(x)] = torch.as_tensor(list(x), dtype=torch.long)
+    return out
+
+
+class ActionTokenCollate:
+    """samples -> ``collate(samples)`` plus ``action_tokens`` [B, L] from the tokenizer.
+
+    Tokenising here (in the DataLoader workers) keeps the model free of the tokenizer: it
+    only ever sees token ids. ``tokenizer.encode(chunk [T, D]) -> list[int]``.
+    """
+
+    def __init__(self, collate: Callable[[list[dict]], dict], tokenizer: Any):
+        self.collate, self.tokenizer = collate, tokenizer
+
+    def __call__(self, samples: list[dict[str, Any]]) -> dict[str, Any]:
+        ids = []
+        for s in samples:
+            tokens = self.tokenizer.encode(np.asarray(s["actions"], dtype=np.float32))
+            if len(tokens) == 0:
+                raise ValueError("the action tokenizer returned no tokens for a chunk")
+            ids.append(tokens)
+        batch = self.collate(samples)
+        batch["action_tokens"] = pad_token_ids(ids)
+        return batch

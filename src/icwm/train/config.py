@@ -1,0 +1,130 @@
+"""TrainConfig: everything a training run depends on, saved as JSON in the run directory.
+
+``config_to_dict`` / ``config_from_dict`` round-trip any nested frozen dataclass through
+JSON (tuples come back as tuples), so a checkpoint can rebuild the exact model it holds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from typing import Any, Literal
+
+from icwm.data.dataset import DatasetConfig
+from icwm.models.config import ModelConfig
+
+MIXED_PRECISION = ("no", "bf16", "fp16")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig
+    data: DatasetConfig
+    tokenizer: str  # directory of a fitted action tokenizer (icwm tokenizer fit)
+    out: str  # run directory: config.json, checkpoints/, tb/
+    steps: int = 2000  # optimiser steps
+    batch_size: int = 64  # global batch (split across processes)
+    lr: float = 3e-4  # peak learning rate, reached at the end of warmup
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.0  # cosine floor as a fraction of the peak
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0  # max global grad norm; 0 disables clipping
+    betas: tuple[float, float] = (0.9, 0.95)
+    num_workers: int = 0  # DataLoader worker processes
+    log_every: int = 10  # steps between TensorBoard / progress-bar updates
+    ckpt_every: int = 500  # steps between checkpoints (the last step always saves one)
+    keep_checkpoints: int = 2  # newest checkpoints kept on disk (older ones are deleted)
+    seed: int = 0
+    mixed_precision: Literal["no", "bf16", "fp16"] = "no"
+    # Continue from <out>/checkpoints/latest if there is one (else start fresh). Without it a
+    # run directory that already holds checkpoints is refused rather than overwritten.
+    resume: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mixed_precision not in MIXED_PRECISION:
+            raise ValueError(
+                f"mixed_precision={self.mixed_precision!r} is not one of {MIXED_PRECISION}"
+            )
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.warmup_steps < 0 or self.num_workers < 0 or self.grad_clip < 0:
+            raise ValueError("warmup_steps, num_workers and grad_clip must be >= 0")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+
+    def aligned(self) -> TrainConfig:
+        """This config with the data fields that must agree with the model copied from it.
+
+        The model config is the source of truth: the dataset draws as many clips as the
+        variant reads (0 for mv / exp), of the model's clip length, chunk and observation
+        mode, so ``--model.variant mv`` alone is enough to switch variants.
+        """
+        m = self.model
+        data = dataclasses.replace(
+            self.data,
+            n_context=m.context_size,
+            clip_steps=m.clip_steps,
+            chunk=m.chunk,
+            obs_mode=m.obs_mode,
+        )
+        return dataclasses.replace(self, data=data)
+
+
+# Fields that may differ when resuming: they do not change what is computed.
+RESUMABLE_CHANGES = frozenset({"out", "resume", "num_workers", "log_every", "ckpt_every"})
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Rebuild dataclass ``cls`` from ``config_to_dict`` output; unknown keys are an error
+    (a config from a newer or different version should not load silently)."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        valid = sorted(names)
+        raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}; valid: {valid}")
+    return cls(**{k: _convert(hints[k], v) for k, v in data.items()})
+
+
+def _convert(tp: Any, value: Any) -> Any:
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return config_from_dict(tp, value)
+    if origin in (typing.Union, types.UnionType):
+        # Prefer a tuple/dataclass member for list/dict JSON values, else keep the value.
+        for arg in typing.get_args(tp):
+            if arg is type(None):
+                continue
+            if isinstance(value, list) and typing.get_origin(arg) is tuple:
+                return _convert(arg, value)
+            if isinstance(value, dict) and dataclasses.is_dataclass(arg):
+                return _convert(arg, value)
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v) for v in value)
+        return tuple(_convert(a, v) for a, v in zip(args, value, strict=True))
+    return value
+
+
+def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted names of the fields where two configs of the same type differ."""
+    out = []
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(x) and dataclasses.is_dataclass(y):
+            out += config_diff(x, y, f"{prefix}{f.name}.")
+        elif x != y:
+            out.append(f"{prefix}{f.name}")
+    return out

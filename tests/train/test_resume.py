@@ -1,0 +1,64 @@
+import dataclasses
+import json
+
+import pytest
+import torch
+from train_toys import fit_toy, toy_config
+
+from icwm.train.checkpoint import CheckpointError, latest_checkpoint
+
+
+def _weights(model):
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path, num_workers):
+    # With workers, the dataset's randomness runs in other processes; only the per-item
+    # seeds keep it in step across a resume.
+    straight = _weights(fit_toy(toy_config(tmp_path / "a", num_workers=num_workers)))
+
+    cfg = toy_config(tmp_path / "b", resume=True, num_workers=num_workers)
+    first = _weights(fit_toy(cfg, stop_after=6))  # killed at step 6: last checkpoint is 4
+    assert latest_checkpoint(tmp_path / "b" / "run" / "checkpoints").name == "step_00000004"
+    resumed = _weights(fit_toy(cfg))  # fresh model object, state from checkpoint 4
+
+    assert any(not torch.equal(first[k], straight[k]) for k in straight)
+    for k in straight:
+        torch.testing.assert_close(resumed[k], straight[k], rtol=1e-6, atol=1e-7, msg=k)
+
+
+def test_different_seed_gives_different_weights(tmp_path):
+    # Guards the test above: equality must come from the resume, not from training being
+    # insensitive to the data stream.
+    a = _weights(fit_toy(toy_config(tmp_path / "a")))
+    b = _weights(fit_toy(toy_config(tmp_path / "b", seed=1)))
+    assert any(not torch.allclose(a[k], b[k]) for k in a)
+
+
+def test_existing_run_without_resume_is_refused(tmp_path):
+    cfg = toy_config(tmp_path, steps=4)
+    fit_toy(cfg)
+    with pytest.raises(FileExistsError, match="--resume"):
+        fit_toy(cfg)
+
+
+def test_resume_with_other_model_config_is_refused(tmp_path):
+    cfg = toy_config(tmp_path, steps=4, resume=True)
+    fit_toy(cfg)
+    other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, d_model=64))
+    with pytest.raises(CheckpointError, match=r"model\.d_model"):
+        fit_toy(other)
+
+
+def test_run_dir_has_config_tensorboard_and_checkpoints(tmp_path):
+    cfg = toy_config(tmp_path, steps=8, keep_checkpoints=1)
+    fit_toy(cfg)
+    run = tmp_path / "run"
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["steps"] == 8 and saved["model"]["variant"] == cfg.model.variant
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    ckpts = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert ckpts == ["latest", "step_00000008"]  # older ones pruned, no temp dirs left
+    state = json.loads((run / "checkpoints" / "step_00000008" / "trainer_state.json").read_text())
+    assert state["step"] == 8 and state["samples_seen"] == 64 and state["epoch"] == 1
