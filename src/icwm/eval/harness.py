@@ -200,8 +200,11 @@ def _run_batch(cfg, info, specs, n_workers, on_record) -> list[EpisodeSpec]:
         in_flight: dict[cf.Future, EpisodeSpec] = {}
         while queue or in_flight:
             while queue and len(in_flight) < n_workers:
-                spec = queue.pop()
-                in_flight[pool.submit(_run_in_worker, spec)] = spec
+                try:
+                    in_flight[pool.submit(_run_in_worker, queue[-1])] = queue[-1]
+                except cf.process.BrokenProcessPool:  # broke since the last wait
+                    return list(in_flight.values()) + list(reversed(queue))
+                queue.pop()
             finished, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
             broken = False
             for fut in finished:
