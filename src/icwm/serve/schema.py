@@ -169,3 +169,13 @@ def check_fields(message: dict[str, Any], required: tuple[str, ...], optional: t
     unknown = sorted(str(k) for k in message if k not in allowed)
     if unknown:
         raise ProtocolError(f"{kind} has unknown field(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def check_flag(message: dict[str, Any], key: str) -> bool:
+    """An optional boolean field (absent or null: False)."""
+    value = message.get(key)
+    if value is None:
+        return False
+    if not isinstance(value, bool):
+        raise ProtocolError(f"{key} must be true or false, got {type(value).__name__}")
+    return value

@@ -27,6 +27,7 @@ from icwm.serve.schema import (
     check_actions,
     check_array,
     check_fields,
+    check_flag,
     check_instruction,
     check_obs_dict,
 )
@@ -113,10 +114,11 @@ class Session:
                 f"probe_clips needs at least one clip of at least one action, "
                 f"got actions of shape {tuple(actions.shape)}"
             )
-        psi = message.get("psi") or {}
+        psi = message.get("psi")
+        psi = {} if psi is None else psi
         if not isinstance(psi, dict):
             raise ProtocolError("psi must be a map (or absent)")
-        append = bool(message.get("append", False))
+        append = check_flag(message, "append")
         if append and self.actions and self.actions[0].shape != actions.shape[1:]:
             raise ProtocolError(
                 f"appended clips have {actions.shape[1]} actions each, the pool "
@@ -150,8 +152,9 @@ class Session:
         m = self.meta
         obs = check_array(message["obs"], "obs", m.obs_dtype, m.obs_shape)
         action = message.get("action")
+        clip_end = check_flag(message, "clip_end")
         if action is None:
-            if message.get("clip_end"):
+            if clip_end:
                 raise ProtocolError("a probe_frame that ends a clip needs the action before it")
             self._pending = (obs, [], obs)
             return self._frame_reply()
@@ -164,7 +167,7 @@ class Session:
         start, acts, _ = self._pending
         acts.append(action)
         self._pending = (start, acts, obs)
-        if message.get("clip_end"):
+        if clip_end:
             if self.actions and len(self.actions[0]) != len(acts):
                 self._pending = None
                 raise ProtocolError(
@@ -220,9 +223,10 @@ class Session:
         """A new episode: the policy forgets per-episode state; the pool is kept (it belongs
         to the configuration, not the episode) unless ``clear_pool``."""
         check_fields(message, (), ("clear_pool",))
+        clear_pool = check_flag(message, "clear_pool")
         with self.model_lock:
             self.policy.reset()
-        if message.get("clear_pool"):
+        if clear_pool:
             self.start_obs, self.actions, self.end_obs, self.psi = [], [], [], {}
             self._pending = None
             self._context_dirty = False
