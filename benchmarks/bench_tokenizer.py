@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from icwm.tokenizers import BinningTokenizer, FastTokenizer, sliding_chunks
+from icwm.tokenizers import BinningTokenizer, FastTokenizer, QuantileNormalizer, sliding_chunks
 from icwm.tokenizers.commands import load_action_sequences
 
 
@@ -56,13 +56,16 @@ def measure(tok, chunks: np.ndarray) -> dict[str, float]:
     single_us = 1e6 * (time.perf_counter() - t3) / min(500, len(chunks))
     lengths = np.array([len(i) for i in ids])
     err = np.abs(decoded - chunks)
+    low, high = np.asarray(tok.normalizer.low), np.asarray(tok.normalizer.high)
+    clipped = (chunks < low) | (chunks > high)
     return {
         "tokens mean": lengths.mean(),
         "tokens p95": np.percentile(lengths, 95),
         "tokens max": lengths.max(),
         "abs err mean": err.mean(),
         "abs err max": err.max(),
-        "arm err max": err[..., :6].max(),
+        "err max, unclipped": err[~clipped].max(),
+        "clipped values %": 100 * clipped.mean(),
         "encode us/chunk": 1e6 * (t1 - t0) / len(chunks),
         "decode us/chunk": 1e6 * (t2 - t1) / len(chunks),
         "enc+dec us, 1 chunk": single_us,
@@ -78,6 +81,13 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=5)
     parser.add_argument("--vocab-size", type=int, default=1024)
     parser.add_argument("--scales", type=float, nargs="+", default=[10.0])
+    parser.add_argument(
+        "--quantiles",
+        type=float,
+        nargs="+",
+        default=[0.01],
+        help="0 = min/max; -1 = the fixed action range [-1, 1]",
+    )
     args = parser.parse_args()
 
     if args.dataset or args.actions:
@@ -86,6 +96,9 @@ def main() -> None:
     else:
         sequences = synthetic_demos(args.episodes, seed=0)
         source = f"{args.episodes} synthetic expert-like episodes"
+    # shuffled before the split so every task appears on both sides
+    order = np.random.default_rng(0).permutation(len(sequences))
+    sequences = [sequences[i] for i in order]
     split = max(1, int(0.8 * len(sequences)))
     if split == len(sequences):
         raise SystemExit("need at least 2 sequences to fit on some and measure on others")
@@ -97,24 +110,30 @@ def main() -> None:
     )
 
     results = {}
-    binning = BinningTokenizer.fit(train)
-    results["binning 256"] = measure(binning, held_out)
-    for scale in args.scales:
-        t1 = time.perf_counter()
-        fast = FastTokenizer.fit(train, vocab_size=args.vocab_size, scale=scale)
-        fit_s = time.perf_counter() - t1
-        results[f"fast s={scale:g} v={fast.vocab_size}"] = measure(fast, held_out)
-        print(f"  fast scale {scale:g}: BPE fit {fit_s:.2f} s")
+    for q in args.quantiles:
+        fixed = (-1.0, 1.0) if q < 0 else None
+        normalizer = QuantileNormalizer.fit(train, max(q, 0.0), 1.0 - max(q, 0.0), fixed)
+        binning = BinningTokenizer.fit(train, normalizer=normalizer)
+        results[f"bin256 q={q:g}"] = measure(binning, held_out)
+        for scale in args.scales:
+            t1 = time.perf_counter()
+            fast = FastTokenizer.fit(
+                train, vocab_size=args.vocab_size, scale=scale, normalizer=normalizer
+            )
+            fit_s = time.perf_counter() - t1
+            results[f"fast q={q:g} s={scale:g} v={fast.vocab_size}"] = measure(fast, held_out)
+            print(f"  fast q={q:g} scale {scale:g}: BPE fit {fit_s:.2f} s")
 
     names = list(results)
     width = max(len(k) for k in results[names[0]])
-    print(f"\n  {'':<{width}}  " + "  ".join(f"{n:>20}" for n in names))
+    print(f"\n  {'':<{width}}  " + "  ".join(f"{n:>22}" for n in names))
     for key in results[names[0]]:
-        cells = "  ".join(f"{results[n][key]:>20.4g}" for n in names)
+        cells = "  ".join(f"{results[n][key]:>22.4g}" for n in names)
         print(f"  {key:<{width}}  {cells}")
-    base = results["binning 256"]["tokens mean"]
-    for n in names[1:]:
-        print(f"  {n}: tokens/chunk ratio vs binning = {results[n]['tokens mean'] / base:.3f}")
+    for n in names:
+        if n.startswith("fast"):
+            base = results[f"bin256 q={n.split()[1][2:]}"]["tokens mean"]
+            print(f"  {n}: tokens/chunk ratio vs binning = {results[n]['tokens mean'] / base:.3f}")
 
 
 if __name__ == "__main__":

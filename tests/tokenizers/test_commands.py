@@ -78,6 +78,41 @@ def test_fit_binning_with_stride(actions_npz, tmp_path):
     assert isinstance(tok, BinningTokenizer) and tok.vocab_size == 64 and tok.time_horizon == 4
 
 
+def test_quantile_zero_uses_min_max_and_clips_nothing(actions_npz, tmp_path, capsys):
+    out = tmp_path / "minmax"
+    cli.main(
+        [
+            "tokenizer",
+            "fit",
+            "--actions",
+            str(actions_npz),
+            "--out",
+            str(out),
+            "--vocab-size",
+            "256",
+            "--quantile",
+            "0",
+        ]
+    )
+    tok = load_tokenizer(out)
+    chunks = sliding_chunks(list(np.load(actions_npz).values()), 5)
+    assert np.allclose(tok.normalizer.low, chunks.min(axis=(0, 1)))
+    assert "clipped values %  0\n" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="quantile"):
+        cli.main(
+            [
+                "tokenizer",
+                "fit",
+                "--actions",
+                str(actions_npz),
+                "--out",
+                str(out),
+                "--quantile",
+                "0.7",
+            ]
+        )
+
+
 def test_bad_sources_are_named(actions_npz, tmp_path):
     with pytest.raises(SystemExit, match="exactly one of"):
         cli.main(["tokenizer", "fit", "--out", str(tmp_path / "x")])

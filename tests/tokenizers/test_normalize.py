@@ -48,3 +48,11 @@ def test_dict_round_trip_and_bad_input():
         QuantileNormalizer.from_dict({"low": [0.0]})
     with pytest.raises(ValueError, match="NaN"):
         QuantileNormalizer.fit(np.array([[0.0], [np.nan]]))
+
+
+def test_fixed_range_ignores_quantiles_but_keeps_binary_levels():
+    x = np.stack([np.linspace(-0.1, 0.1, 100), np.repeat([-1.0, 1.0], 50)], axis=1)
+    norm = QuantileNormalizer.fit(x, fixed_range=(-1.0, 1.0))
+    assert norm.low == (-1.0, -1.0) and norm.high == (1.0, 1.0)
+    assert np.allclose(norm.normalize(x), x)
+    assert norm.binary_levels == (None, (-1.0, 1.0))

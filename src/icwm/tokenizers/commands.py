@@ -37,6 +37,11 @@ class FitConfig:
     """time horizon T of a chunk"""
     stride: int = 1
     """steps between consecutive chunk windows"""
+    normalize: Literal["quantile", "unit"] = "quantile"
+    """quantile: per-dim [q, 1-q] quantiles -> [-1, 1], beyond clipped (FAST's default);
+    unit: the action space's own [-1, 1] for every dim, so no valid action is clipped"""
+    quantile: float = 0.01
+    """q for --normalize quantile; 0 uses min/max"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,20 +91,27 @@ def fit(cfg: FitConfig) -> None:
     """Fit a FAST (or binning) tokenizer on a dataset's action chunks and save it."""
     from icwm.tokenizers.binning import BinningTokenizer
     from icwm.tokenizers.fast import FastTokenizer
+    from icwm.tokenizers.normalize import QuantileNormalizer
 
+    if not 0.0 <= cfg.quantile < 0.5:
+        raise SystemExit(f"--quantile must be in [0, 0.5), got {cfg.quantile}")
     sequences = load_action_sequences(cfg.dataset, cfg.actions)
     chunks = sliding_chunks(sequences, cfg.chunk, cfg.stride)
+    fixed = (-1.0, 1.0) if cfg.normalize == "unit" else None
+    normalizer = QuantileNormalizer.fit(chunks, cfg.quantile, 1.0 - cfg.quantile, fixed)
     print(
         f"fitting {cfg.kind} on {len(chunks)} chunks of {chunks.shape[1:]} "
         f"from {len(sequences)} sequences"
     )
     tok: ActionTokenizer
     if cfg.kind == "fast":
-        tok = FastTokenizer.fit(chunks, vocab_size=cfg.vocab_size, scale=cfg.scale)
+        tok = FastTokenizer.fit(
+            chunks, vocab_size=cfg.vocab_size, scale=cfg.scale, normalizer=normalizer
+        )
         if tok.vocab_size < cfg.vocab_size:
             print(f"note: BPE stopped at {tok.vocab_size} ids (< {cfg.vocab_size} requested)")
     else:
-        tok = BinningTokenizer.fit(chunks, n_bins=cfg.n_bins)
+        tok = BinningTokenizer.fit(chunks, n_bins=cfg.n_bins, normalizer=normalizer)
     tok.save(cfg.out)
     print(f"saved to {cfg.out} (vocab {tok.vocab_size})")
     print(format_stats(measure(tok, chunks)))

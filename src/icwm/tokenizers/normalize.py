@@ -51,8 +51,19 @@ class QuantileNormalizer:
         return np.asarray(self.low), np.asarray(self.high)
 
     @classmethod
-    def fit(cls, actions: np.ndarray, q_low: float = 0.01, q_high: float = 0.99):
-        """Fit from raw actions of shape [..., D] (all leading axes are pooled)."""
+    def fit(
+        cls,
+        actions: np.ndarray,
+        q_low: float = 0.01,
+        q_high: float = 0.99,
+        fixed_range: tuple[float, float] | None = None,
+    ) -> QuantileNormalizer:
+        """Fit from raw actions of shape [..., D] (all leading axes are pooled).
+
+        ``fixed_range=(lo, hi)`` maps that range for every dim instead of the quantiles
+        (e.g. the action space's own [-1, 1]: nothing the env accepts is ever clipped);
+        binary dims are still detected from the data.
+        """
         flat = np.asarray(actions, dtype=np.float64)
         if flat.ndim < 1 or flat.size == 0:
             raise ValueError(f"need a non-empty array [..., D] to fit, got shape {flat.shape}")
@@ -68,6 +79,8 @@ class QuantileNormalizer:
                 low[d], high[d] = lo_all[d], hi_all[d]
             if high[d] - low[d] < _EPS:  # constant: unit half-range around it
                 low[d], high[d] = low[d] - 1.0, high[d] + 1.0
+            if fixed_range is not None:
+                low[d], high[d] = fixed_range
             values = np.unique(flat[:, d])
             levels.append((float(values[0]), float(values[1])) if len(values) == 2 else None)
         return cls(
