@@ -24,6 +24,7 @@ class ServeConfig:
     serialize_inference: bool = True
     echo_obs_mode: Literal["rgb", "keypoints"] = "rgb"
     echo_obs_shape: tuple[int, ...] = (64, 64, 3)
+    echo_delay_ms: float = 0.0  # the echo policy's stand-in for model compute (benchmarks)
     log_level: str = "INFO"
 
 
@@ -31,7 +32,9 @@ def build_policy(cfg: ServeConfig):
     if cfg.policy == "echo":
         from icwm.serve.echo_policy import ContextEchoPolicy
 
-        return ContextEchoPolicy(obs_mode=cfg.echo_obs_mode, obs_shape=cfg.echo_obs_shape)
+        return ContextEchoPolicy(
+            obs_mode=cfg.echo_obs_mode, obs_shape=cfg.echo_obs_shape, delay_ms=cfg.echo_delay_ms
+        )
     if not cfg.checkpoint:
         raise SystemExit("icwm serve: give --checkpoint RUN_DIR (or --policy echo to smoke-test)")
     if not os.path.isdir(cfg.checkpoint):
