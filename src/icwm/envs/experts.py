@@ -135,6 +135,10 @@ class PushExpert(_Expert):
     PUSH_Z = 0.022
     SAFE_Z = 0.1
 
+    def reset(self) -> None:
+        super().reset()
+        self.last_obj = np.zeros(2)
+
     def act(self, obs_or_env=None) -> np.ndarray:
         o = _spec(self.spec.obj)
         obj = self._obj(o.name)[:3]
@@ -159,14 +163,20 @@ class PushExpert(_Expert):
             return self._move(goal, 1.0, yaw)
         if self.phase == 1:  # descend behind the object
             if self._near(pre, 0.01):
-                self.phase = 2
+                self.phase, self.timer = 2, 1
             return self._move(pre, 1.0, yaw)
-        # push: aim a little past the object's centre along d, correct the lateral drift
-        if lateral > 0.02 or behind < 0.0:
+        # push: aim a little past the object's centre along d, correct the lateral drift;
+        # if the object stops moving (wedged under a finger), back off and start again.
+        if self.timer % 10 == 0:
+            stalled = np.linalg.norm(obj[:2] - self.last_obj) < 0.002
+            self.last_obj = obj[:2].copy()
+        else:
+            stalled = False
+        if lateral > 0.02 or behind < 0.0 or stalled:
             self.phase = 0
             goal = np.array([tcp[0], tcp[1], self.SAFE_Z])
             return self._move(goal, 1.0, yaw)
-        target = obj[:2] - d * (back - 0.03)
+        target = obj[:2] - d * (back - 0.035)
         goal = np.array([*target, self.PUSH_Z])
         a = self._move(goal, 1.0, yaw)
         a[:3] = np.clip(a[:3], -0.35, 0.35)  # push slowly: the object should not tumble

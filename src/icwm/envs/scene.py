@@ -261,7 +261,10 @@ def scene_xml(
            castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" material="floor"
           contype="0" conaffinity="0"/>
-    <geom name="table" type="box" size="0.65 0.55 0.02" pos="0.05 0 -0.02" material="table"
+    <geom name="table_visual" type="box" size="0.65 0.55 0.02" pos="0.05 0 -0.02"
+          material="table" contype="0" conaffinity="0"/>
+    <!-- The table top collides as a plane: fewer contact points than box-on-box. -->
+    <geom name="table" type="plane" size="0.65 0.55 0.01" pos="0.05 0 0" rgba="0 0 0 0"
           contype="1" conaffinity="3" friction="0.5 0.01 0.001"/>
     {_robot_xml(morphology)}
     {objects}

@@ -90,7 +90,7 @@ class TabletopConfig:
 @functools.lru_cache(maxsize=16)
 def _workspace(link_scale: float, max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
     """Reachable box of the nominal TCP in the base frame, by forward kinematics over
-    20k uniform joint samples within the limits. Kept: samples inside the cell's safety
+    8k uniform joint samples within the limits. Kept: samples inside the cell's safety
     region over the table (``SAFETY_LO``/``SAFETY_HI``, world frame, as a real cell's
     configured limits) with the tool within ``max_tilt`` of pointing down (the
     controller's orientation limit); the box is the 1st-99th percentile per axis, so a
@@ -98,14 +98,12 @@ def _workspace(link_scale: float, max_tilt: float) -> tuple[np.ndarray, np.ndarr
     model = mujoco.MjModel.from_xml_string(scene_xml(Morphology(link_scale=link_scale)))
     ctl = IKController(model)
     rng = np.random.default_rng(0)
-    qs = rng.uniform(ctl.lo, ctl.hi, size=(20000, 6))
-    pts = []
-    for q in qs:
-        pos, rot = ctl.fk(q)
-        p = pos - BASE_POS
-        if np.all(pos >= SAFETY_LO) and np.all(pos <= SAFETY_HI) and rot[2, 2] >= np.cos(max_tilt):
-            pts.append(p)
-    arr = np.asarray(pts)
+    qs = rng.uniform(ctl.lo, ctl.hi, size=(8000, 6))
+    fk = [ctl.fk(q) for q in qs]
+    pos = np.array([p for p, _ in fk])
+    up = np.array([r[2, 2] for _, r in fk])
+    keep = np.all(pos >= SAFETY_LO, 1) & np.all(pos <= SAFETY_HI, 1) & (up >= np.cos(max_tilt))
+    arr = pos[keep] - BASE_POS
     return np.percentile(arr, 1, axis=0), np.percentile(arr, 99, axis=0)
 
 
@@ -250,6 +248,10 @@ class TabletopEnv:
         mujoco.mj_forward(self.model, self.data)
 
     # -- observations -------------------------------------------------------------------
+    def observe(self) -> dict[str, np.ndarray]:
+        """The observation dict of the current state (what reset/step return)."""
+        return self._obs()
+
     def _obs(self) -> dict[str, np.ndarray]:
         obs: dict[str, np.ndarray] = {}
         size = self.cfg.image_size

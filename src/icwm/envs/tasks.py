@@ -146,29 +146,30 @@ def sample_layout(task: TaskSpec, rng: np.random.Generator, n_distractors: int =
         xy: dict[str, np.ndarray] = {}
         ok = True
         for o in OBJECTS:
-            for _ in range(100):
-                p = rng.uniform(LAYOUT_LO + o.footprint * 0.6, LAYOUT_HI - o.footprint * 0.6)
-                r_base = np.linalg.norm(p - BASE_POS[:2])
-                if not LAYOUT_RADIUS[0] <= r_base <= LAYOUT_RADIUS[1]:
-                    continue
-                if all(np.linalg.norm(p - q) > r + o.footprint + clearance for q, r in placed):
-                    break
-            else:
+            # 64 candidates at once; keep the first that is reachable and free.
+            c = rng.uniform(LAYOUT_LO + o.footprint * 0.6, LAYOUT_HI - o.footprint * 0.6, (64, 2))
+            r_base = np.linalg.norm(c - BASE_POS[:2], axis=1)
+            good = (r_base >= LAYOUT_RADIUS[0]) & (r_base <= LAYOUT_RADIUS[1])
+            for q, r in placed:
+                good &= np.linalg.norm(c - q, axis=1) > r + o.footprint + clearance
+            if not good.any():
                 ok = False
                 break
+            p = c[np.argmax(good)]
             placed.append((p, o.footprint))
             xy[o.name] = p
-        if ok and task.family == "push" and np.linalg.norm(xy[task.obj] - xy[task.target]) < 0.12:
-            ok = False
+        if ok and task.family == "push":
+            ok = _push_path_clear(task, xy)
         if ok:
             break
     else:  # pragma: no cover - the box is large enough that this does not happen
         raise RuntimeError("could not sample a layout")
     for i in range(n_distractors):  # small extras wherever they fit (best effort)
-        for _ in range(100):
-            p = rng.uniform(LAYOUT_LO - 0.04, LAYOUT_HI + 0.04)
-            if all(np.linalg.norm(p - q) > r + 0.03 for q, r in placed):
-                break
+        c = rng.uniform(LAYOUT_LO - 0.04, LAYOUT_HI + 0.04, (64, 2))
+        good = np.ones(len(c), dtype=bool)
+        for q, r in placed:
+            good &= np.linalg.norm(c - q, axis=1) > r + 0.03
+        p = c[np.argmax(good)]
         placed.append((p, 0.02))
         xy[f"distractor{i}"] = p
     yaw = {name: float(rng.uniform(-np.pi, np.pi)) for name in xy}
@@ -177,6 +178,28 @@ def sample_layout(task: TaskSpec, rng: np.random.Generator, n_distractors: int =
             yaw[o.name] = float(rng.uniform(-0.4, 0.4))
     home = HOME_TCP + np.concatenate([rng.uniform(-0.03, 0.03, 2), rng.uniform(-0.02, 0.02, 1)])
     return Layout(xy=xy, yaw=yaw, home_tcp=home)
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    t = np.clip((p - a) @ (b - a) / max((b - a) @ (b - a), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(p - (a + t * (b - a))))
+
+
+def _push_path_clear(task: TaskSpec, xy: dict[str, np.ndarray]) -> bool:
+    """At least 12 cm to push, and nothing else in the corridor the object and the
+    gripper sweep (from behind the object to the zone centre)."""
+    start, end = xy[task.obj], xy[task.target]
+    if np.linalg.norm(end - start) < 0.12:
+        return False
+    d = (end - start) / np.linalg.norm(end - start)
+    obj = next(o for o in OBJECTS if o.name == task.obj)
+    behind = start - d * (obj.footprint + 0.05)
+    for o in OBJECTS:
+        if o.name in (task.obj, task.target) or o.kind == "zone":
+            continue
+        if _segment_distance(xy[o.name], behind, end) < o.footprint + obj.footprint + 0.02:
+            return False
+    return True
 
 
 # -- success -------------------------------------------------------------------------
