@@ -4,6 +4,7 @@ encode/decode time. The tokenizers are fitted on some episodes and measured on o
     python benchmarks/bench_tokenizer.py                       # synthetic expert-like demos
     python benchmarks/bench_tokenizer.py --dataset DIR         # an icwm dataset
     python benchmarks/bench_tokenizer.py --actions FILE.npz    # raw [L, 7] sequences
+    python benchmarks/bench_tokenizer.py --tabletop-per-task 12 --quantiles 0.01 -1
 
 Synthetic demos imitate a scripted tabletop expert: the end-effector is driven toward a
 few waypoints by a saturated proportional controller (so translations ramp down
@@ -44,6 +45,30 @@ def synthetic_demos(n: int, seed: int) -> list[np.ndarray]:
     return episodes
 
 
+def tabletop_demos(per_task: int) -> list[np.ndarray]:
+    """Scripted-expert episodes of every tabletop task (keypoint obs, nothing rendered),
+    successful ones only, no-op steps dropped as in the data pipeline."""
+    from icwm.data.cleaning import clean_episode
+    from icwm.envs import make_env
+    from icwm.envs.experts import expert_for
+    from icwm.envs.tasks import TASKS
+
+    episodes = []
+    for task in TASKS:
+        env = make_env("tabletop", task=task, obs_mode="keypoints")
+        for ep in range(per_task):
+            obs, _ = env.reset(seed=1000 + ep)
+            expert, actions, done, truncated = expert_for(env), [], False, False
+            while not (done or truncated):
+                actions.append(np.asarray(expert.act(obs), dtype=np.float64))
+                obs, _, done, truncated, _ = env.step(actions[-1])
+            keep, _ = clean_episode(np.asarray(actions), bool(done))
+            if keep is not None:
+                episodes.append(np.asarray(actions)[keep])
+        env.close()
+    return episodes
+
+
 def measure(tok, chunks: np.ndarray) -> dict[str, float]:
     t0 = time.perf_counter()
     ids = tok.batch_encode(chunks)
@@ -78,6 +103,9 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path)
     parser.add_argument("--actions", type=Path)
     parser.add_argument("--episodes", type=int, default=200, help="synthetic episodes")
+    parser.add_argument(
+        "--tabletop-per-task", type=int, default=0, help="roll the tabletop experts instead"
+    )
     parser.add_argument("--chunk", type=int, default=5)
     parser.add_argument("--vocab-size", type=int, default=1024)
     parser.add_argument("--scales", type=float, nargs="+", default=[10.0])
@@ -93,6 +121,9 @@ def main() -> None:
     if args.dataset or args.actions:
         sequences = load_action_sequences(args.dataset, args.actions)
         source = str(args.dataset or args.actions)
+    elif args.tabletop_per_task:
+        sequences = tabletop_demos(args.tabletop_per_task)
+        source = f"{len(sequences)} tabletop expert episodes"
     else:
         sequences = synthetic_demos(args.episodes, seed=0)
         source = f"{args.episodes} synthetic expert-like episodes"
