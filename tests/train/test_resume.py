@@ -62,3 +62,37 @@ def test_run_dir_has_config_tensorboard_and_checkpoints(tmp_path):
     assert ckpts == ["latest", "step_00000008"]  # older ones pruned, no temp dirs left
     state = json.loads((run / "checkpoints" / "step_00000008" / "trainer_state.json").read_text())
     assert state["step"] == 8 and state["samples_seen"] == 64 and state["epoch"] == 1
+
+
+def test_killed_process_resumes_to_the_same_weights(tmp_path):
+    """SIGKILL a real training process after its first checkpoint, resume here."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    straight = _weights(fit_toy(toy_config(tmp_path / "a", steps=16)))
+    cfg = toy_config(tmp_path / "b", steps=16, resume=True)
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1])\n"
+        "from train_toys import fit_toy, toy_config\n"
+        "from pathlib import Path\n"
+        "fit_toy(toy_config(Path(sys.argv[2]), steps=16, resume=True), delay_s=0.02)\n"
+    )
+    here = str(Path(__file__).parent)
+    proc = subprocess.Popen([sys.executable, "-c", script, here, str(tmp_path / "b")])
+    latest = tmp_path / "b" / "run" / "checkpoints" / "latest"
+    deadline = time.monotonic() + 120
+    while not latest.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    killed_at = latest_checkpoint(latest.parent).name
+    assert killed_at != "step_00000016"
+
+    resumed = _weights(fit_toy(cfg))
+    for k in straight:
+        torch.testing.assert_close(resumed[k], straight[k], rtol=1e-6, atol=1e-7, msg=k)

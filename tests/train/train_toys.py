@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -70,14 +71,17 @@ class ToyDataset(torch.utils.data.Dataset):
     """Keypoints plus numpy-global noise (the randomness a real dataset has when it draws
     context clips), action = a function of the keypoints."""
 
-    def __init__(self, n: int = 37, k: int = 4):
+    def __init__(self, n: int = 37, k: int = 4, delay_s: float = 0.0):
         rng = np.random.default_rng(0)
         self.obs = rng.uniform(-1, 1, size=(n, k, 2)).astype(np.float32)
+        self.delay_s = delay_s  # slows a run down so that a test can kill it mid-way
 
     def __len__(self):
         return len(self.obs)
 
     def __getitem__(self, i):
+        if self.delay_s:
+            time.sleep(self.delay_s)
         noise = np.random.normal(0, 0.05, self.obs[i].shape)  # noqa: NPY002
         obs = self.obs[i] + noise.astype(np.float32)
         actions = np.tile(np.tanh(obs.sum(0, keepdims=True))[:, :1], (5, 7)).astype(np.float32)
@@ -110,7 +114,7 @@ def toy_config(tmp_path: Path, **changes) -> TrainConfig:
     return dataclasses.replace(cfg, **changes)
 
 
-def fit_toy(cfg: TrainConfig, stop_after: int | None = None) -> ToyModel:
+def fit_toy(cfg: TrainConfig, stop_after: int | None = None, delay_s: float = 0.0) -> ToyModel:
     """Seeded fresh toy model, trained (or resumed) by icwm.train.loop.fit."""
     from icwm.train.loop import fit
 
@@ -121,7 +125,14 @@ def fit_toy(cfg: TrainConfig, stop_after: int | None = None) -> ToyModel:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        fit(cfg, model, ToyDataset(), toy_collate, ToyTokenizer(), stop_after=stop_after)
+        fit(
+            cfg,
+            model,
+            ToyDataset(delay_s=delay_s),
+            toy_collate,
+            ToyTokenizer(),
+            stop_after=stop_after,
+        )
     finally:
         torch.set_num_threads(threads)
     return model

@@ -151,12 +151,13 @@ class ActionTokenCollate:
         self.collate, self.tokenizer = collate, tokenizer
 
     def __call__(self, samples: list[dict[str, Any]]) -> dict[str, Any]:
-        ids = []
-        for s in samples:
-            tokens = self.tokenizer.encode(np.asarray(s["actions"], dtype=np.float32))
-            if len(tokens) == 0:
-                raise ValueError("the action tokenizer returned no tokens for a chunk")
-            ids.append(tokens)
+        chunks = np.stack([np.asarray(s["actions"], dtype=np.float32) for s in samples])
+        if hasattr(self.tokenizer, "batch_encode"):  # vectorised (icwm.tokenizers)
+            ids = self.tokenizer.batch_encode(chunks)
+        else:
+            ids = [self.tokenizer.encode(chunk) for chunk in chunks]
+        if any(len(x) == 0 for x in ids):
+            raise ValueError("the action tokenizer returned no tokens for a chunk")
         batch = self.collate(samples)
         batch["action_tokens"] = pad_token_ids(ids)
         return batch
