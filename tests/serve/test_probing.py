@@ -1,7 +1,16 @@
 import numpy as np
 import pytest
 
-from icwm.client.robot import RobotInterface, probe, sample_probe_target, step_toward
+from icwm.client.robot import (
+    ORIENT_TILT,
+    ORIENT_YAW,
+    RobotInterface,
+    probe,
+    rot_from_rpy,
+    rotvec_from_rot,
+    sample_probe_target,
+    step_toward,
+)
 
 LO, HI = np.array([-0.3, -0.2, 0.0]), np.array([0.3, 0.2, 0.4])
 POSE = np.array([0.05, -0.05, 0.2, 0.1, 0.0, -0.2])
@@ -21,6 +30,17 @@ def test_targets_lie_in_the_box_and_follow_the_strategy_axes(strategy):
     np.testing.assert_array_equal(moved, np.array(expected, bool))
     for axis in np.flatnonzero(moved[:3]):
         assert (targets[:, axis] >= LO[axis]).all() and (targets[:, axis] <= HI[axis]).all()
+    if moved[3]:  # orientations stay within the ranges around the reference (here: POSE)
+        offset = np.abs(targets[:, 3:] - POSE[3:]).max(0)
+        assert (offset <= [ORIENT_TILT, ORIENT_TILT, ORIENT_YAW]).all()
+        assert (offset > 0.8 * np.array([ORIENT_TILT, ORIENT_TILT, ORIENT_YAW])).all()
+
+
+def test_restricted_strategies_keep_above_the_box_floor():
+    low = POSE.copy()
+    low[2] = -0.1  # below the floor: an xy probe must not sweep at this height
+    target = sample_probe_target(LO + [0, 0, 0.1], HI, low, "xy", np.random.default_rng(0))
+    assert target[2] == pytest.approx(0.1)
 
 
 def test_unknown_strategy_and_bad_box_are_named():
@@ -32,10 +52,12 @@ def test_unknown_strategy_and_bad_box_are_named():
 
 
 def test_step_toward_is_a_fixed_increment_and_stops_at_the_target():
-    far = POSE + np.array([0.2, 0.1, 0.0, 0, 0, 0])
+    far = POSE + np.array([0.2, 0.1, 0.0, 0, 0, 1.0])
     a = step_toward(POSE, far, (0.05, 0.5), step=0.5)
     assert a.shape == (7,) and a.dtype == np.float32 and a[6] == -1.0
-    assert np.linalg.norm(a[:6]) == pytest.approx(0.5, rel=1e-6)
+    # Translation and rotation are each capped at the step (in action units).
+    assert np.linalg.norm(a[:3]) == pytest.approx(0.5, rel=1e-6)
+    assert np.linalg.norm(a[3:6]) == pytest.approx(0.5, rel=1e-6)
     np.testing.assert_allclose(a[:3] / np.linalg.norm(a[:3]), [2 / 5**0.5, 1 / 5**0.5, 0], 1e-6)
     near = POSE + np.array([0.01, 0, 0, 0, 0, 0])  # 0.2 action units away: one short step
     np.testing.assert_allclose(
@@ -45,6 +67,20 @@ def test_step_toward_is_a_fixed_increment_and_stops_at_the_target():
     p0, p1 = np.zeros(6), np.zeros(6)
     p0[5], p1[5] = 3.1, -3.1
     assert 0 < step_toward(p0, p1, (0.05, 0.5))[5] < 0.2
+
+
+def test_rotation_helpers_agree_with_the_env_controller():
+    from icwm.envs.controller import rot_from_rotvec, rpy_from_rot
+
+    rng = np.random.default_rng(0)
+    for rpy in rng.uniform(-1.4, 1.4, (50, 3)):
+        r = rot_from_rpy(rpy)
+        np.testing.assert_allclose(rpy_from_rot(r), rpy, atol=1e-9)
+        np.testing.assert_allclose(rot_from_rotvec(rotvec_from_rot(r)), r, atol=1e-9)
+    # A half turn about z: the axis comes from the symmetric part.
+    np.testing.assert_allclose(
+        np.abs(rotvec_from_rot(np.diag([-1.0, -1.0, 1.0]))), [0, 0, np.pi], atol=1e-9
+    )
 
 
 def test_probe_records_clips_and_returns_home(point_robot):

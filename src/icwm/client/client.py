@@ -173,7 +173,7 @@ class PolicyClient:
         sends every frame while the robot moves (``probe_frame``) instead of the whole
         pool at the end (a connection lost mid-stream raises: probe again). Returns the
         server's last reply (``pool_size``, timing)."""
-        clip_steps = clip_steps or self.metadata.get("clip_steps") or 4
+        clip_steps = clip_steps or self.metadata.get("clip_steps") or 5
         obs_key = self.metadata["obs_key"]
         replies: list[dict[str, Any]] = []
 

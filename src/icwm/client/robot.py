@@ -45,16 +45,50 @@ class RobotInterface(Protocol):
         """(metres, radians) that an action component of 1.0 moves in one step."""
 
 
+# Orientation targets: roll/pitch within +-ORIENT_TILT of the home orientation, yaw
+# +-ORIENT_YAW (the ranges of icwm.envs.probing, so deployment clips look like training's).
+ORIENT_TILT, ORIENT_YAW = 0.35, 0.8
+
+
+def rot_from_rpy(rpy: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw [3] -> rotation [3, 3] = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cr, cp, cy = np.cos(rpy)
+    sr, sp, sy = np.sin(rpy)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def rotvec_from_rot(r: np.ndarray) -> np.ndarray:
+    """Rotation [3, 3] -> rotation vector [3] (axis * angle, angle in [0, pi])."""
+    angle = np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * axis  # small-angle limit
+    if np.pi - angle < 1e-6:  # axis from the symmetric part: r = 2 a a^T - I
+        a = np.sqrt(np.clip((np.diag(r) + 1.0) / 2.0, 0.0, None))
+        i = int(np.argmax(a))
+        a = (r[i] + np.eye(3)[i]) / (2 * a[i])
+        return a / np.linalg.norm(a) * angle
+    return axis / (2 * np.sin(angle)) * angle
+
+
 def sample_probe_target(
     lo: np.ndarray,
     hi: np.ndarray,
     current_pose: np.ndarray,
     strategy: str,
     rng: np.random.Generator,
-    max_rot_rad: float = 0.5,
+    home_rpy: np.ndarray | None = None,
 ) -> np.ndarray:
-    """A target pose [6]. ``random``: position uniform in the box and a random rotation
-    offset; ``xy``/``z``: only those position axes move; ``r``: only the orientation."""
+    """A target pose [6] (position, roll-pitch-yaw). ``random``: position uniform in the box
+    and an orientation near ``home_rpy`` (default: the current one); ``xy``/``z``: only
+    those position axes move; ``r``: only the orientation. Position axes that stay keep
+    the current value, raised to the box's floor (probing stays above the objects)."""
     if strategy not in PROBE_STRATEGIES:
         raise ValueError(f"unknown probe strategy {strategy!r}; valid: {list(PROBE_STRATEGIES)}")
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
@@ -66,8 +100,13 @@ def sample_probe_target(
         target[:2] = position[:2]
     if strategy in ("random", "z"):
         target[2] = position[2]
+    target[2] = max(target[2], lo[2])
     if strategy in ("random", "r"):
-        target[3:6] += rng.uniform(-max_rot_rad, max_rot_rad, size=3)
+        ref = target[3:6] if home_rpy is None else np.asarray(home_rpy, np.float64)
+        offset = rng.uniform(
+            [-ORIENT_TILT, -ORIENT_TILT, -ORIENT_YAW], [ORIENT_TILT, ORIENT_TILT, ORIENT_YAW]
+        )
+        target[3:6] = ref + offset
     return target
 
 
@@ -76,24 +115,29 @@ def step_toward(
     target: np.ndarray,
     action_scale: tuple[float, float],
     step: float = 0.5,
+    gripper: float = GRIPPER_OPEN,
 ) -> np.ndarray:
-    """One normalised action [7]: toward ``target``, at most ``step`` (in action units, so a
-    fixed-size increment) and less when the target is closer; gripper open."""
+    """One normalised action [7] toward ``target``: the translation and the rotation (a
+    base-frame rotation vector, as the controller reads droll/dpitch/dyaw) are each at most
+    ``step`` action units, a fixed-size increment, and less when the target is closer."""
+    if not 0.0 < step <= 1.0:
+        raise ValueError(f"step must be in (0, 1], got {step}")
     pos_scale, rot_scale = action_scale
-    delta = np.asarray(target, np.float64) - np.asarray(current_pose, np.float64)
-    delta[3:6] = (delta[3:6] + np.pi) % (2 * np.pi) - np.pi  # shortest way round
-    units = np.concatenate([delta[:3] / pos_scale, delta[3:6] / rot_scale])
-    norm = float(np.linalg.norm(units))
-    if norm > step:
-        units *= step / norm
-    return np.append(np.clip(units, -1.0, 1.0), GRIPPER_OPEN).astype(np.float32)
+    current, target = np.asarray(current_pose, np.float64), np.asarray(target, np.float64)
+    dp = (target[:3] - current[:3]) / pos_scale
+    dr = rotvec_from_rot(rot_from_rpy(target[3:6]) @ rot_from_rpy(current[3:6]).T) / rot_scale
+    for d in (dp, dr):
+        n = float(np.linalg.norm(d))
+        if n > step:
+            d *= step / n
+    return np.concatenate([dp, dr, [gripper]]).clip(-1.0, 1.0).astype(np.float32)
 
 
 def probe(
     robot: RobotInterface,
     obs_key: str,
     n_probes: int = 20,
-    clip_steps: int = 4,
+    clip_steps: int = 5,
     strategy: str = "random",
     step: float = 0.5,
     seed: int | None = None,
@@ -115,11 +159,12 @@ def probe(
         return np.asarray(obs[obs_key])
 
     robot.home()
+    home_rpy = robot.ee_pose()[3:6]
     for _ in range(n_probes):
         o_start = observe()
         if on_frame:
             on_frame(o_start, None, False)
-        target = sample_probe_target(lo, hi, robot.ee_pose(), strategy, rng)
+        target = sample_probe_target(lo, hi, robot.ee_pose(), strategy, rng, home_rpy)
         clip = []
         for k in range(clip_steps):
             a = step_toward(robot.ee_pose(), target, robot.action_scale, step)

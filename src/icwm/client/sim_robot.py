@@ -72,7 +72,8 @@ class SimRobot:
     def home(self) -> None:
         if self.home_mode == "reset":
             self.env.set_state(self._home_state)
-            self._obs = self.env._obs()  # the restored state's observation
+            observe = getattr(self.env, "observe", None) or self.env._obs
+            self._obs = observe()  # the restored state's observation
             return
         for _ in range(self.max_home_steps):
             if np.linalg.norm(self.ee_pose()[:3] - self._home_pose[:3]) < 0.005:
