@@ -84,7 +84,7 @@ def fake_pool(meta: dict, rng: np.random.Generator, m: int = 20):
 
 def run_level(url: str, sessions: int, seconds: float) -> dict[str, float]:
     latencies: list[list[float]] = [[] for _ in range(sessions)]
-    server_ms: list[list[float]] = [[] for _ in range(sessions)]
+    queue_ms: list[list[float]] = [[] for _ in range(sessions)]
     clients = [PolicyClient(url) for _ in range(sessions)]
     for i, c in enumerate(clients):
         c.send_pool(*fake_pool(c.metadata, np.random.default_rng(i)))
@@ -99,7 +99,7 @@ def run_level(url: str, sessions: int, seconds: float) -> dict[str, float]:
             t0 = time.perf_counter()
             c.infer(obs, "put the red block on the plate")
             latencies[i].append((time.perf_counter() - t0) * 1e3)
-            server_ms[i].append(c.last_timing.get("server_ms", float("nan")))
+            queue_ms[i].append(c.last_timing.get("queue_ms", float("nan")))
 
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(sessions)]
     for t in threads:
@@ -114,14 +114,14 @@ def run_level(url: str, sessions: int, seconds: float) -> dict[str, float]:
     for c in clients:
         c.close()
     lat = np.concatenate([np.array(x) for x in latencies])
-    srv = np.concatenate([np.array(x) for x in server_ms])
+    queue = np.concatenate([np.array(x) for x in queue_ms])
     return {
         "sessions": sessions,
         "requests": len(lat),
         "rps": len(lat) / elapsed,
         "p50_ms": float(np.percentile(lat, 50)),
         "p99_ms": float(np.percentile(lat, 99)),
-        "server_p50_ms": float(np.nanpercentile(srv, 50)),
+        "queue_p50_ms": float(np.nanpercentile(queue, 50)),
     }
 
 
@@ -170,7 +170,7 @@ def main() -> None:
         )
         print(
             f"{'sessions':>8} {'requests':>9} {'req/s':>9} {'p50 ms':>8} {'p99 ms':>8} "
-            f"{'server p50':>10} {'vs 1 session':>12} {'p50 / in-proc':>13}"
+            f"{'queue p50':>10} {'vs 1 session':>12} {'p50 / in-proc':>13}"
         )
         first = None
         for n in levels:
@@ -178,7 +178,7 @@ def main() -> None:
             first = first or r["rps"]
             print(
                 f"{n:>8} {r['requests']:>9} {r['rps']:>9.1f} {r['p50_ms']:>8.2f} "
-                f"{r['p99_ms']:>8.2f} {r['server_p50_ms']:>10.2f} {r['rps'] / first:>11.2f}x "
+                f"{r['p99_ms']:>8.2f} {r['queue_p50_ms']:>10.2f} {r['rps'] / first:>11.2f}x "
                 f"{r['p50_ms'] / base_ms:>12.1f}x",
                 flush=True,
             )

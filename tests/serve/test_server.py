@@ -66,7 +66,7 @@ def test_probe_then_infer_returns_the_policy_chunk_and_timing(server):
     want = expected_actions(ClipPool(start, actions, end, {}), IMAGE, 5)
     np.testing.assert_allclose(chunk, want, atol=1e-6)
     assert chunk.shape == (5, 7) and chunk.dtype == np.float32
-    assert {"infer_ms", "server_ms"} <= set(client.last_timing)
+    assert {"infer_ms", "queue_ms", "server_ms"} <= set(client.last_timing)
     assert client.last_timing["server_ms"] >= client.last_timing["infer_ms"]
     # The context is installed once per session, not once per step.
     for _ in range(5):

@@ -15,7 +15,9 @@ Conversation (server -> client first):
     client  metadata     {}                                                 ask again
     server  ok | actions | metadata | error                                 one per request
 
-Each reply carries ``timing`` (milliseconds, measured on the server). Errors are
+Each reply carries ``timing`` (milliseconds, measured on the server): ``server_ms`` from
+receipt to reply, and where they apply ``context_ms`` (installing the pool),
+``queue_ms`` (waiting for the shared model) and ``infer_ms`` (the policy call). Errors are
 ``{type: "error", message, request, traceback?}``; the traceback is only sent for server
 faults, not for bad input. This module imports nothing heavier than numpy and msgpack so the
 robot-side client can use it.

@@ -208,7 +208,9 @@ class Session:
                 "probe_clips (the whole pool) or probe_frame messages"
             )
         t0 = time.perf_counter()
-        with self.model_lock:
+        with self.model_lock:  # queue_ms: waiting for other sessions' model calls
+            timing["queue_ms"] = _ms(t0)
+            t0 = time.perf_counter()
             actions = self.policy.predict_action(obs, instruction)
         timing["infer_ms"] = _ms(t0)
         actions = np.asarray(actions, dtype=np.float32)
