@@ -1,0 +1,235 @@
+"""QwenActionModel: ICWM / MV / EXP on a Qwen2.5-VL backbone (the paper's model).
+
+loss:            NLL of the assistant's action tokens (+ end token), one forward per batch.
+encode_context:  runs the context prefix once (use_cache) and keeps its key/values.
+generate:        greedy decoding restricted to the action tokens and the end token; with a
+                 context cache only the query part (image, instruction) is computed.
+
+Positions. Qwen2.5-VL rotates queries/keys by 3-D M-RoPE positions (temporal, height,
+width) from ``get_rope_index``: text advances all three by one per token, an image's tokens
+share a start and spread over its grid, and the next text resumes after the grid's largest
+index. Every row's positions are computed here and passed explicitly, so the model never
+falls back on its stateful ``rope_deltas``. For the cached path, the positions of a suffix
+equal the suffix's own ``get_rope_index`` shifted by the prefix's next position (all three
+components start from the running offset), which the tests check against the full sequence.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from icwm.models.base import ActionModel, action_token_batch
+from icwm.models.qwen.config import QwenConfig
+from icwm.models.qwen.sequence import (
+    ABLATIONS,
+    EncodedPrompt,
+    PatchSpec,
+    PromptBuilder,
+    batch_rows,
+    pixel_values,
+)
+from icwm.models.qwen.vocab import ActionVocab
+
+
+@dataclasses.dataclass
+class PrefixCache:
+    """The context prefix of one row, computed once.
+
+    ids:           [P] the prefix token ids (system prompt, clips, "Current view: ")
+    cache:         the transformers key/value cache after the prefix (copied per use)
+    next_position: the M-RoPE position the first query token takes
+    """
+
+    ids: list[int]
+    cache: Any
+    next_position: int
+
+
+class QwenActionModel(ActionModel):
+    def __init__(
+        self,
+        backbone: Any,
+        tokenizer: Any,
+        vocab: ActionVocab,
+        spec: PatchSpec,
+        action_tokenizer: Any,
+        variant: str,
+        qcfg: QwenConfig,
+        max_context: int,
+        max_action_tokens: int,
+    ) -> None:
+        super().__init__()
+        self.backbone = backbone  # Qwen2_5_VLForConditionalGeneration
+        self.tokenizer, self.vocab, self.spec, self.qcfg = tokenizer, vocab, spec, qcfg
+        self.variant = variant
+        self.max_action_tokens = max_action_tokens
+        self.ablation = "none"  # context ablation applied when building prompts
+        self.builder = PromptBuilder(
+            tokenizer, vocab, qcfg, variant, spec, action_tokenizer, max_context
+        )
+        self.action_tokenizer = action_tokenizer
+        self.pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
+
+    def set_ablation(self, name: str) -> None:
+        if name not in ABLATIONS:
+            raise ValueError(f"unknown ablation {name!r}: valid are {ABLATIONS}")
+        self.ablation = name
+
+    @property
+    def device(self) -> torch.device:
+        return self.backbone.get_input_embeddings().weight.device
+
+    # --- shared pieces --------------------------------------------------------------------
+
+    def _vision(self, images: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """[M, 3, H, W] uint8 -> (pixel_values, image_grid_thw) on the model's device."""
+        if len(images) == 0:
+            return None, None
+        return pixel_values(images.to(self.device), self.qcfg.image_size, self.spec)
+
+    def _positions(
+        self, ids: torch.Tensor, grid: torch.Tensor | None, attention_mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """[B, L] ids -> [3, B, L] M-RoPE positions (0-based per row)."""
+        mm_types = (ids == self.backbone.config.image_token_id).int()
+        positions, _ = self.backbone.model.get_rope_index(
+            ids, mm_token_type_ids=mm_types, image_grid_thw=grid, attention_mask=attention_mask
+        )
+        return positions
+
+    # --- training -------------------------------------------------------------------------
+
+    def collate(self, encoded: list[EncodedPrompt]) -> dict[str, torch.Tensor]:
+        """Right-padded input_ids / attention_mask / labels [B, L] and the batch's images."""
+        length = max(len(e.ids) for e in encoded)
+        ids = torch.full((len(encoded), length), self.pad_id, dtype=torch.long)
+        mask = torch.zeros((len(encoded), length), dtype=torch.long)
+        labels = torch.full((len(encoded), length), -100, dtype=torch.long)
+        for b, e in enumerate(encoded):
+            ids[b, : len(e.ids)] = torch.tensor(e.ids)
+            mask[b, : len(e.ids)] = 1
+            labels[b, : len(e.ids)] = torch.tensor(e.labels())
+        images = torch.cat([e.images for e in encoded])  # row-major, as the placeholders
+        return {"input_ids": ids, "attention_mask": mask, "labels": labels, "images": images}
+
+    def loss(self, batch: dict[str, Any]) -> torch.Tensor:
+        if "action_tokens" not in batch:
+            batch = {
+                **batch,
+                "action_tokens": action_token_batch(self.action_tokenizer, batch["actions"]),
+            }
+        encoded = [self.builder.encode(r, True, self.ablation) for r in batch_rows(batch)]
+        inputs = {k: v.to(self.device) for k, v in self.collate(encoded).items()}
+        pixels, grid = self._vision(inputs["images"])
+        positions = self._positions(inputs["input_ids"], grid, inputs["attention_mask"])
+        hidden = self.backbone.model(
+            input_ids=inputs["input_ids"],
+            attention_mask=inputs["attention_mask"],
+            position_ids=positions,
+            pixel_values=pixels,
+            image_grid_thw=grid,
+            use_cache=False,
+        ).last_hidden_state  # [B, L, H]
+        # Logits only where a label follows: the 150k-wide head over every context token
+        # would cost more memory than the backbone itself.
+        targets = inputs["labels"][:, 1:]
+        selected = targets != -100
+        logits = self.backbone.lm_head(hidden[:, :-1][selected])  # [n_targets, vocab]
+        return F.cross_entropy(logits.float(), targets[selected])
+
+    # --- inference ------------------------------------------------------------------------
+
+    def _prefill(
+        self, ids: list[int], images: torch.Tensor, offset: int, cache: Any | None
+    ) -> tuple[torch.Tensor, Any, int]:
+        """Run ``ids`` (one row) after ``cache``; returns (last logits [V], cache, next pos)."""
+        input_ids = torch.tensor([ids], dtype=torch.long, device=self.device)
+        pixels, grid = self._vision(images)
+        positions = self._positions(input_ids, grid, None) + offset
+        out = self.backbone(
+            input_ids=input_ids,
+            position_ids=positions,
+            pixel_values=pixels,
+            image_grid_thw=grid,
+            cache=cache,
+            use_cache=True,
+            logits_to_keep=1,
+        )
+        return out.logits[0, -1], out.cache, int(positions.max()) + 1
+
+    @torch.no_grad()
+    def encode_context(self, batch: dict[str, Any]) -> list[PrefixCache]:
+        """One PrefixCache per batch row (the query fields of ``batch`` are not needed)."""
+        caches = []
+        for row in batch_rows(_with_placeholder_query(batch)):
+            enc = self.builder.encode(row, False, self.ablation)
+            prefix_ids = enc.ids[: enc.prefix_len]
+            _, cache, next_pos = self._prefill(prefix_ids, enc.images[:-1], 0, None)
+            caches.append(PrefixCache(prefix_ids, cache, next_pos))
+        return caches
+
+    @torch.no_grad()
+    def generate(
+        self,
+        batch: dict[str, Any],
+        context_cache: list[PrefixCache] | None = None,
+        max_new_tokens: int | None = None,
+    ) -> list[list[int]]:
+        """Greedy action ids per row (0 .. V-1), stopping at the end token.
+
+        Rows are decoded one at a time (each has its own prefix and lengths, so no padding
+        enters the cached path). A single PrefixCache is shared by all rows.
+        """
+        # The end token is not counted: at most max_action_tokens action ids per row.
+        max_new = min(max_new_tokens or self.max_action_tokens, self.max_action_tokens)
+        rows = batch_rows(batch)
+        if context_cache is not None and len(context_cache) not in (1, len(rows)):
+            raise ValueError(
+                f"context_cache has {len(context_cache)} entries for a batch of {len(rows)} "
+                "rows: pass one per row or one shared by all"
+            )
+        results = []
+        for b, row in enumerate(rows):
+            enc = self.builder.encode(row, False, self.ablation)
+            if context_cache is None:
+                logits, cache, pos = self._prefill(enc.ids, enc.images, 0, None)
+            else:
+                prefix = context_cache[b if len(context_cache) > 1 else 0]
+                suffix, query_image = enc.ids[enc.prefix_len :], enc.images[-1:]
+                cache = copy.deepcopy(prefix.cache)  # the prefix stays reusable
+                logits, cache, pos = self._prefill(suffix, query_image, prefix.next_position, cache)
+            results.append(self._greedy(logits, cache, pos, max_new))
+        return results
+
+    def _greedy(self, logits: torch.Tensor, cache: Any, position: int, max_new: int) -> list[int]:
+        allowed = self.vocab.allowed_ids.to(logits.device)  # [V + 1]: actions, end
+        tokens: list[int] = []
+        for _ in range(max_new):
+            choice = int(allowed[logits[allowed].argmax()])
+            if choice == self.vocab.end_id:
+                break
+            tokens.append(choice)
+            if len(tokens) == max_new:
+                break
+            step = torch.tensor([[choice]], device=self.device)
+            positions = torch.full((3, 1, 1), position, dtype=torch.long, device=self.device)
+            position += 1
+            out = self.backbone(input_ids=step, position_ids=positions, cache=cache, use_cache=True)
+            logits, cache = out.logits[0, -1], out.cache
+        return self.vocab.to_actions(tokens)
+
+
+def _with_placeholder_query(batch: dict[str, Any]) -> dict[str, Any]:
+    """encode_context needs only the clips; stand in a blank query where none is given."""
+    if "query_obs" in batch:
+        return batch
+    start = torch.as_tensor(batch["context_start"])
+    n = len(start)
+    filled = {"query_obs": torch.zeros_like(start[:, 0]), "instruction": [""] * n}
+    filled["camera"] = batch.get("camera", torch.zeros(n, 2))
+    return {**batch, **filled}
