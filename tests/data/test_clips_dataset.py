@@ -9,6 +9,7 @@ import torch
 from icwm.data.clips import ClipSampler, ProbeClips, SegmentClips, false_context_key
 from icwm.data.dataset import DatasetConfig, DemoDataset, collate
 from icwm.data.frames import FrameReader
+from icwm.data.store import validate
 from icwm.types import SAMPLE_KEYS, ClipPool
 
 VIEW_OF_AZ = {30.0: 0, 60.0: 1, 210.0: 2, 240.0: 3}
@@ -63,8 +64,18 @@ def test_probe_pool_round_trip_and_sampling(small_store):
     store, rig = small_store
     obs = np.arange(20 * 3 * 2, dtype=np.float32).reshape(20, 3, 2)
     pool = ClipPool(obs, np.zeros((20, 5, 7), np.float32), obs + 1, rig[0].to_dict())
-    store.write_probes("random", rig[0].key, pool, obs_mode="keypoints")
-    back = store.read_probes("random", rig[0].key)
+    store.write_probes("random", rig[0].key, {"keypoints": pool})
+    back = store.read_probes("random", rig[0].key, "keypoints")
+    with pytest.raises(ValueError, match="not 'rgb'"):
+        store.read_probes("random", rig[0].key, "rgb")
+    assert validate(store.root)["probe_pools"] == 1
+    ds = DemoDataset(
+        DatasetConfig(
+            path=str(store.root), views="30", obs_mode="keypoints", context_source="probes"
+        )
+    )
+    assert ds[0]["context_start"].shape == (5, 3, 2)
+    assert set(ds[0]["context_end"][:, 0, 0].tolist()) <= set((obs + 1)[:, 0, 0].tolist())
     np.testing.assert_array_equal(back.end_obs, obs + 1)
     drawn = ClipSampler({rig[0].key: ProbeClips(back)}).sample(
         rig[0].key, 5, np.random.default_rng(1)

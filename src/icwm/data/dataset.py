@@ -162,9 +162,11 @@ class DemoDataset(torch.utils.data.Dataset):
         for k in keys:
             if cfg.context_source == "probes":
                 if k in store.probe_keys(cfg.probe_strategy):
-                    sources[k] = ProbeClips(store.read_probes(cfg.probe_strategy, k))
+                    sources[k] = ProbeClips(store.read_probes(cfg.probe_strategy, k, cfg.obs_mode))
                 elif k in self.view_keys:
-                    store.read_probes(cfg.probe_strategy, k)  # raises, naming what exists
+                    store.read_probes(
+                        cfg.probe_strategy, k, cfg.obs_mode
+                    )  # raises, naming what exists
             elif self.episodes_by_view[k]:
                 psi = self.psis[k].to_dict()
                 eps = self.episodes_by_view[k]

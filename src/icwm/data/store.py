@@ -13,8 +13,9 @@ Layout (``SCHEMA.md`` in every dataset root says the same)::
           images/                       uint8 [L,H,W,3], one chunk per frame
           keypoints/                    float32 [L,K,2], one chunk
       probes/<strategy>/<psi.key>/
-        meta.json                       psi, strategy, obs mode, clip_steps
-        start_obs/ actions/ end_obs/    [M,...obs] [M,k,7] [M,...obs]
+        meta.json                       psi, strategy, modes, clip_steps
+        actions/                        [M,k,7]
+        start_images/ end_images/       [M,H,W,3] (and/or start_keypoints/ end_keypoints/)
       rejected/<episode_id>.json        failed expert runs (so a resumed collect skips them)
 
 Why a directory of small zarr arrays rather than one big array per field: (1) atomicity
@@ -60,7 +61,8 @@ episodes/<episode_id>/kept_index  int32   [L]     step index in the raw run (aft
 episodes/<episode_id>/views/<psi_key>/meta.json: psi (SystemConfig dict), modes
 episodes/<episode_id>/views/<psi_key>/images     uint8   [L, H, W, 3]  render of states[t]
 episodes/<episode_id>/views/<psi_key>/keypoints  float32 [L, K, 2]     in [-1, 1]
-probes/<strategy>/<psi_key>/{{start_obs, actions [M, k, 7], end_obs}} + meta.json
+probes/<strategy>/<psi_key>/{{actions [M, k, 7], start_images, end_images [M, H, W, 3],
+    start_keypoints, end_keypoints [M, K, 2]}} + meta.json (psi, modes)
 rejected/<episode_id>.json: expert runs that failed (kept out of the dataset)
 
 Arrays are zarr v3, zstd with checksum; images one chunk per frame. Every episode and
@@ -86,6 +88,8 @@ class Episode:
     seed: int
     kept_index: np.ndarray | None = None  # [L] raw step index of each kept step
     source: str = "expert"
+    # How to rebuild the simulator that replays ``states`` (task, morphology, scene options).
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -254,6 +258,7 @@ class EpisodeStore:
                 seed=int(ep.seed),
                 length=L,
                 source=ep.source,
+                env=ep.env,
             )
             write_json_atomic(tmp / "meta.json", meta)
 
@@ -270,6 +275,7 @@ class EpisodeStore:
             success=m["success"],
             seed=m["seed"],
             source=m.get("source", "expert"),
+            env=m.get("env", {}),
         )
 
     def read_actions(self, episode_id: str) -> np.ndarray:
@@ -353,24 +359,33 @@ class EpisodeStore:
     def probe_strategies(self) -> list[str]:
         return self._complete(self.root / "probes")
 
-    def write_probes(self, strategy: str, key: str, pool: Any, obs_mode: str, **meta: Any) -> None:
-        """pool: an ``icwm.types.ClipPool`` recorded under ``key``."""
+    def write_probes(self, strategy: str, key: str, pools: dict[str, Any], **meta: Any) -> None:
+        """pools: obs mode ("rgb" / "keypoints") -> ``icwm.types.ClipPool`` recorded under
+        ``key``; the modes are two renderings of the same motions (same actions)."""
+        if not pools or set(pools) - set(OBS_ARRAYS):
+            raise ValueError(f"pools must map obs modes {sorted(OBS_ARRAYS)} to ClipPools")
+        first = next(iter(pools.values()))
+        for mode, pool in pools.items():
+            if not np.array_equal(pool.actions, first.actions):
+                raise ValueError(f"probe pool {mode!r}: actions differ from the other mode's")
         with atomic_dir(self.probe_dir(strategy, key)) as tmp:
-            write_array(tmp / "start_obs", pool.start_obs)
-            write_array(tmp / "actions", pool.actions.astype(np.float32))
-            write_array(tmp / "end_obs", pool.end_obs)
+            write_array(tmp / "actions", first.actions.astype(np.float32))
+            for mode, pool in pools.items():
+                write_array(tmp / f"start_{OBS_ARRAYS[mode]}", pool.start_obs)
+                write_array(tmp / f"end_{OBS_ARRAYS[mode]}", pool.end_obs)
             info = dict(
-                psi=pool.psi,
+                psi=first.psi,
                 key=key,
                 strategy=strategy,
-                obs_mode=obs_mode,
-                n_clips=len(pool),
-                clip_steps=int(pool.actions.shape[1]),
+                modes=sorted(pools),
+                n_clips=len(first),
+                clip_steps=int(first.actions.shape[1]),
                 **meta,
             )
             write_json_atomic(tmp / "meta.json", info)
 
-    def read_probes(self, strategy: str, key: str) -> Any:
+    def read_probes(self, strategy: str, key: str, obs_mode: str = "rgb") -> Any:
+        """The probe pool of ``key`` as an ``icwm.types.ClipPool`` in ``obs_mode``."""
         from icwm.types import ClipPool
 
         d = self.probe_dir(strategy, key)
@@ -380,10 +395,15 @@ class EpisodeStore:
                 f"no {strategy!r} probe pool for {key} in {self.root}; have: {have or 'none'}"
             )
         m = read_json(d / "meta.json")
+        if obs_mode not in m.get("modes", []):
+            raise DatasetError(
+                f"probe pool {strategy}/{key} has modes {m.get('modes')}, not {obs_mode!r}"
+            )
+        name = OBS_ARRAYS[obs_mode]
         return ClipPool(
-            start_obs=open_array(d / "start_obs")[...],
+            start_obs=open_array(d / f"start_{name}")[...],
             actions=open_array(d / "actions")[...],
-            end_obs=open_array(d / "end_obs")[...],
+            end_obs=open_array(d / f"end_{name}")[...],
             psi=m["psi"],
         )
 

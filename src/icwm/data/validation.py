@@ -111,13 +111,25 @@ def validate(
     for strategy in store.probe_strategies():
         for key in store.probe_keys(strategy):
             d = store.probe_dir(strategy, key)
-            read_json(d / "meta.json")
             what = f"probe pool {strategy}/{key}"
-            start = open_array(d / "start_obs")
-            m, tail, kind = start.shape[0], tuple(start.shape[1:]), start.dtype.kind
-            for name in ("start_obs", "end_obs"):
-                _check_array(d / name, f"{what} {name}", m, start.ndim, tail, kind, read_chunks)
+            pmeta = read_json(d / "meta.json")
+            actions = _check_array(d / "actions", f"{what} actions", None, 3, None, "f", False)
+            m = actions.shape[0]
             _check_array(d / "actions", f"{what} actions", m, 3, None, "f", read_chunks)
+            for mode in pmeta.get("modes", []):
+                name = OBS_ARRAYS[mode]
+                start = open_array(d / f"start_{name}")
+                tail, kind = tuple(start.shape[1:]), start.dtype.kind
+                for part in ("start", "end"):
+                    _check_array(
+                        d / f"{part}_{name}",
+                        f"{what} {part}_{name}",
+                        m,
+                        start.ndim,
+                        tail,
+                        kind,
+                        read_chunks,
+                    )
             n_pools += 1
     return {"episodes": len(ids), "steps": steps, "views": len(expected), "probe_pools": n_pools}
 

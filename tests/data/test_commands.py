@@ -1,0 +1,123 @@
+"""collect / render / validate / info end to end on the tabletop env (tiny sizes)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from icwm.data.commands import CollectConfig, InfoConfig, ValidateConfig, collect, info, validate
+from icwm.data.rendering import RenderConfig, render
+from icwm.data.store import EpisodeStore
+from icwm.envs.psi import SystemConfig, camera_rig
+
+TASK = "put_red_block_on_plate"
+
+
+def test_replay_from_another_view_reproduces_the_trajectory(tmp_path):
+    from icwm.envs.experts import expert_for
+    from icwm.envs.tabletop import TabletopConfig, TabletopEnv
+
+    # A live expert run watched through camera az=30: the reference states and frames.
+    psi30 = SystemConfig().with_azimuth(30)
+    env = TabletopEnv(TabletopConfig(task=TASK, image_size=64, psi=psi30))
+    obs, _ = env.reset(seed=3)
+    expert = expert_for(env)
+    live_state, live_img, live_kp = [], [], []
+    for _ in range(env.max_steps):
+        live_state.append(env.get_state())
+        live_img.append(obs["image"])
+        live_kp.append(env.keypoints(psi30.camera))
+        # float32, as stored: collect steps with the stored action so that replay is exact
+        obs, _, term, trunc, _ = env.step(np.float32(expert.act(env)))
+        if term or trunc:
+            break
+    # Collected through the default camera (az=90, no images), then rendered from 30 and 90.
+    root = tmp_path / "ds"
+    collect(CollectConfig(out=str(root), tasks=TASK, episodes=1, seed_start=3))
+    render(RenderConfig(path=str(root), azimuths="30,90", image_size=64, workers=1))
+    store = EpisodeStore(root)
+    (eid,) = store.episode_ids()
+    ep = store.read_episode(eid)
+    kept = ep.kept_index
+    assert len(kept) > 10
+    # Same trajectory: the recorded states are the live run's, and replaying the recorded
+    # actions from the same reset reproduces them exactly.
+    np.testing.assert_array_equal(ep.states, np.array(live_state)[kept])
+    env.reset(seed=3)
+    for t in range(len(kept) - 1):
+        assert kept[t + 1] == kept[t] + 1  # no no-op steps in this expert run
+        np.testing.assert_array_equal(env.get_state(), ep.states[t])
+        env.step(ep.actions[t])
+    # Rendering from 30 shows what the live camera at 30 saw. The live frames lag by one
+    # physics substep (mj_step leaves the kinematics of the previous substep), so allow
+    # millimetres: keypoints within 5e-3 of the image half-width, pixels nearly equal.
+    kp = store.view_array(eid, psi30.key, "keypoints")[...]
+    np.testing.assert_allclose(kp, np.array(live_kp)[kept], atol=5e-3)
+    img = store.view_array(eid, psi30.key, "rgb")[...].astype(float)
+    assert np.abs(img - np.array(live_img)[kept]).mean() < 2.0
+    # The other view shows the same states from elsewhere: the end-effector moves in both.
+    kp90 = store.view_array(eid, SystemConfig().key, "keypoints")[...]
+    assert np.abs(kp90 - kp).max() > 0.1
+    assert np.ptp(kp90[:, 0], axis=0).max() > 0.05 and np.ptp(kp[:, 0], axis=0).max() > 0.05
+
+
+def _render_cmd(root):
+    return [sys.executable, "-m", "icwm", "data", "render", "--path", str(root),
+            "--azimuths", "30,60,240", "--image-size", "64", "--workers", "1"]  # fmt: skip
+
+
+def _snapshot(store: EpisodeStore) -> dict[str, np.ndarray]:
+    out = {}
+    for e in store.episode_ids():
+        out[f"{e}/actions"] = store.read_actions(e)
+        for k in store.view_keys(e):
+            out[f"{e}/{k}/rgb"] = store.view_array(e, k, "rgb")[...]
+            out[f"{e}/{k}/kp"] = store.view_array(e, k, "keypoints")[...]
+    return out
+
+
+def test_render_resumes_after_kill_to_the_same_dataset(tmp_path):
+    import shutil
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    collect(CollectConfig(out=str(a), tasks=TASK, episodes=4))
+    shutil.copytree(a, b)
+    render(RenderConfig(path=str(a), azimuths="30,60,240", image_size=64, workers=1))
+    store_b = EpisodeStore(b)
+    proc = subprocess.Popen(_render_cmd(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if sum(len(store_b.view_keys(e)) for e in store_b.episode_ids()) >= 3:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_views = sum(len(store_b.view_keys(e)) for e in store_b.episode_ids())
+    assert 0 < n_views < 12, f"kill landed at {n_views} of 12 views; not mid-run"
+    with pytest.raises(SystemExit):  # an interrupted dataset is incomplete, never corrupt
+        validate(ValidateConfig(path=str(b), views=tuple(p.key for p in camera_rig("30,60,240"))))
+    render(RenderConfig(path=str(b), azimuths="30,60,240", image_size=64, workers=2))
+    snap_a, snap_b = _snapshot(EpisodeStore(a)), _snapshot(store_b)
+    assert snap_a.keys() == snap_b.keys() and len(snap_a) == 4 * (1 + 3 * 2)
+    for k in snap_a:
+        np.testing.assert_array_equal(snap_a[k], snap_b[k], err_msg=k)
+    assert not list(b.rglob(".tmp-*"))
+    validate(ValidateConfig(path=str(b)))
+
+
+def test_collect_resumes_and_reports(tmp_path, capsys):
+    root = tmp_path / "ds"
+    counts = collect(CollectConfig(out=str(root), tasks="reach_red_block", episodes=2))
+    assert counts.episodes_in == 2
+    counts = collect(CollectConfig(out=str(root), tasks="reach_red_block", episodes=3))
+    assert counts.episodes_in == 1  # the first two seeds are skipped
+    out = capsys.readouterr().out
+    assert "2 already done" in out and "no-op steps dropped" in out
+    info(InfoConfig(path=str(root)))
+    assert "episodes  3" in capsys.readouterr().out
