@@ -11,6 +11,7 @@ over the image, (0, 0) is the image centre; points outside the view fall outside
 
 from __future__ import annotations
 
+import functools
 import math
 
 import mujoco
@@ -30,14 +31,17 @@ def free_camera(cam: CameraConfig, out: mujoco.MjvCamera | None = None) -> mujoc
     return c
 
 
+@functools.lru_cache(maxsize=256)
 def camera_axes(cam: CameraConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(centre [3], right [3], up [3], forward [3]) of the camera in the world frame."""
+    az, el = math.radians(cam.azimuth_deg), math.radians(cam.elevation_deg)
     centre = np.asarray(cam.position())
-    forward = np.asarray(cam.lookat) - centre
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, (0.0, 0.0, 1.0))
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
+    # forward points from the camera to lookat; right = forward x world-z; up = right x fwd
+    forward = -np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    right = np.array([-math.sin(az), math.cos(az), 0.0])
+    up = np.array([-math.sin(el) * math.cos(az), -math.sin(el) * math.sin(az), math.cos(el)])
+    for v in (centre, forward, right, up):
+        v.setflags(write=False)
     return centre, right, up, forward
 
 

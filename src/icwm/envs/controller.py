@@ -26,7 +26,7 @@ class ControllerConfig:
     max_rot_step: float = 0.5  # radians per action at |a| = 1
     max_lead: float = 0.06  # how far the target may run ahead of the measured TCP (m)
     max_tilt: float = 1.0  # max angle (rad) between the tool axis and straight down
-    ik_iters: int = 4
+    ik_iters: int = 2  # warm-started from the last solution: the step is small
     ik_damping: float = 0.03
     rot_weight: float = 0.3  # metres of error per radian in the IK objective
 

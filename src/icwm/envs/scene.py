@@ -227,7 +227,7 @@ def scene_xml(
     return f"""
 <mujoco model="icwm_tabletop">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.0025" integrator="implicitfast" cone="elliptic" impratio="5"/>
+  <option timestep="0.005" integrator="implicitfast" cone="elliptic" impratio="5"/>
   <visual>
     <quality shadowsize="0" offsamples="0"/>
     <global offwidth="256" offheight="256" fovy="45"/>
@@ -241,7 +241,7 @@ def scene_xml(
   </asset>
   <default>
     <joint damping="2" armature="0.05"/>
-    <geom solref="0.005 1" solimp="0.95 0.99 0.001"/>
+    <geom solref="0.01 1" solimp="0.95 0.99 0.001"/>
     <default class="visual"><geom contype="0" conaffinity="0" group="1"/></default>
     <default class="link"><geom contype="0" conaffinity="0" rgba=".82 .82 .85 1" mass="1"/>
     </default>

@@ -137,6 +137,8 @@ class TabletopEnv:
         self._free_adr.update(
             {f"distractor{i}": m.joint(f"distractor{i}").qposadr[0] for i in range(cfg.distractors)}
         )
+        extra = [f"distractor{i}" for i in range(cfg.distractors)]
+        self._pose_ids = {n: m.body(n).id for n in list(OBJECT_NAMES) + extra}
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
         self._rng = np.random.default_rng()
         self.steps = 0
@@ -317,8 +319,7 @@ class TabletopEnv:
 
     def object_poses(self) -> dict[str, np.ndarray]:
         d = self.data
-        names = list(OBJECT_NAMES) + [f"distractor{i}" for i in range(self.cfg.distractors)]
-        ids = {n: self.model.body(n).id for n in names}
+        ids = self._pose_ids
         return {n: np.concatenate([d.xpos[i] - BASE_POS, d.xquat[i]]) for n, i in ids.items()}
 
     def close(self) -> None:
