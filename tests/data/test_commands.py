@@ -121,3 +121,26 @@ def test_collect_resumes_and_reports(tmp_path, capsys):
     assert "2 already done" in out and "no-op steps dropped" in out
     info(InfoConfig(path=str(root)))
     assert "episodes  3" in capsys.readouterr().out
+
+
+def test_probe_pools_per_view_feed_the_dataset(tmp_path, capsys):
+    from icwm.data.dataset import DatasetConfig, DemoDataset
+    from icwm.data.rendering import ProbeConfig, probe
+
+    root = tmp_path / "ds"
+    collect(CollectConfig(out=str(root), tasks="reach_red_block", episodes=2))
+    render(RenderConfig(path=str(root), azimuths="30,240", modes="keypoints", workers=1))
+    cfg = ProbeConfig(path=str(root), azimuths="30,240", n_probes=6, modes="keypoints", workers=1)
+    assert probe(cfg) == 2
+    assert probe(cfg) == 0  # resume: both pools exist
+    store = EpisodeStore(root)
+    for psi in camera_rig("30,240"):
+        pool = store.read_probes("random", psi.key, "keypoints")
+        assert SystemConfig.from_dict(pool.psi) == psi and pool.actions.shape == (6, 5, 7)
+        assert np.abs(pool.end_obs[:, 0] - pool.start_obs[:, 0]).max() > 0.01  # the EE moved
+    ds = DemoDataset(DatasetConfig(path=str(root), views="stored", obs_mode="keypoints",
+                                   context_source="probes"))  # fmt: skip
+    s = ds[0]
+    pool = store.read_probes("random", s["psi_key"], "keypoints")
+    for clip in s["context_start"].numpy():  # every context clip is from its own view's pool
+        assert any(np.array_equal(clip, p) for p in pool.start_obs)
