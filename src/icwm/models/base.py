@@ -2,16 +2,47 @@
 implement it, so training, evaluation, probing and serving never depend on which one runs.
 
 A batch is a dict of collated samples (keys: ``icwm.types.SAMPLE_KEYS``) plus
-``action_tokens`` [B, L] long (padded with ``-100``) made by the model's action tokenizer.
+``action_tokens`` [B, L] long (padded with ``-100``) made by the model's action tokenizer
+(``action_token_batch``; a model computes it from ``actions`` when the key is missing).
 """
 
 from __future__ import annotations
 
 import abc
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, Protocol
 
+import numpy as np
 import torch
 from torch import nn
+
+
+class ActionTokenizer(Protocol):
+    """What a model needs from an action tokenizer (FAST or binning, ``icwm.tokenizers``):
+    ids are ``0 .. vocab_size-1``; the model adds its own end token after them."""
+
+    vocab_size: int
+
+    def encode(self, chunk: np.ndarray) -> Sequence[int]:
+        """[T, 7] actions in [-1, 1] -> ids."""
+
+    def decode(self, ids: Sequence[int]) -> np.ndarray:
+        """ids -> [T, 7] actions."""
+
+
+def as_tensor(x: Any, device: torch.device) -> torch.Tensor:
+    """numpy arrays and tensors alike (batches may come from a collate or straight from numpy)."""
+    return torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x, device=device)
+
+
+def action_token_batch(tokenizer: ActionTokenizer, actions: Any) -> torch.Tensor:
+    """Target chunks [B, T, 7] -> ids [B, L] long, right-padded with -100."""
+    chunks = actions.detach().cpu().numpy() if isinstance(actions, torch.Tensor) else actions
+    rows = [list(tokenizer.encode(np.asarray(chunk, dtype=np.float32))) for chunk in chunks]
+    out = torch.full((len(rows), max(map(len, rows), default=0)), -100, dtype=torch.long)
+    for i, row in enumerate(rows):
+        out[i, : len(row)] = torch.tensor(row, dtype=torch.long)
+    return out
 
 
 class ActionModel(nn.Module, abc.ABC):
@@ -31,7 +62,10 @@ class ActionModel(nn.Module, abc.ABC):
     @abc.abstractmethod
     @torch.no_grad()
     def generate(
-        self, batch: dict[str, Any], context_cache: Any | None = None, max_new_tokens: int = 64
+        self,
+        batch: dict[str, Any],
+        context_cache: Any | None = None,
+        max_new_tokens: int | None = None,
     ) -> list[list[int]]:
         """Greedy action-token ids per batch row, constrained to the action vocabulary,
         stopping at the end token. ``context_cache`` comes from ``encode_context`` and

@@ -1,0 +1,149 @@
+"""Observation and clip encoders of the small backbone.
+
+Every image (query, clip start, clip end) goes through the same ``ObsEncoder``; a sample
+holds 2N+1 images, so the encoder is the main cost and emits few tokens. Encodings depend
+only on the image, which is what makes the per-clip context cache possible.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from icwm.models.config import ModelConfig
+from icwm.types import ACTION_DIM
+
+
+class SpatialSoftmax(nn.Module):
+    """Feature maps [M, C, H, W] -> expected (x, y) of each channel [M, C, 2] in [-1, 1].
+
+    The visuomotor standard: each channel becomes a soft keypoint, so position is explicit
+    (a flatten+linear head had ~5x the action error in a trial here).
+    """
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        m, c, h, w = features.shape
+        attention = features.flatten(2).softmax(dim=-1).view(m, c, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, device=features.device, dtype=features.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=features.device, dtype=features.dtype)
+        x = (attention.sum(dim=2) * xs).sum(dim=-1)
+        y = (attention.sum(dim=3) * ys).sum(dim=-1)
+        return torch.stack([x, y], dim=-1)
+
+
+class RGBEncoder(nn.Module):
+    """uint8 images [M, 3, H, W] -> features [M, 2 * spatial_keypoints]."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_channels = 3
+        for i, out_channels in enumerate(cfg.conv_channels):
+            # The first layer halves the resolution; later ones keep it for localisation.
+            stride = 2 if i == 0 else 1
+            layers += [nn.Conv2d(in_channels, out_channels, 3, stride, 1), nn.GELU()]
+            in_channels = out_channels
+        layers.append(nn.Conv2d(in_channels, cfg.spatial_keypoints, 1))
+        self.stem = nn.Sequential(*layers)
+        self.softmax = SpatialSoftmax()
+        self.out_dim = 2 * cfg.spatial_keypoints
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.float() / 255.0 - 0.5
+        return self.softmax(self.stem(x)).flatten(1)
+
+
+class KeypointEncoder(nn.Module):
+    """Keypoints [M, K, 2] (normalised pixel coordinates) -> features [M, 2K]."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.out_dim = 2 * cfg.n_keypoints
+
+    def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
+        return keypoints.float().flatten(1)
+
+
+class ObsEncoder(nn.Module):
+    """obs [M, ...] -> (features [M, F], tokens [M, tokens_per_image, d_model]).
+
+    ``features`` are the low-dimensional localisation (spatial-softmax keypoints or the
+    given keypoints); fused clips use them directly, tokens feed the transformer.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = RGBEncoder(cfg) if cfg.obs_mode == "rgb" else KeypointEncoder(cfg)
+        self.feature_dim = self.backbone.out_dim
+        self.to_tokens = nn.Sequential(
+            nn.Linear(self.feature_dim, cfg.keypoint_hidden),
+            nn.GELU(),
+            nn.Linear(cfg.keypoint_hidden, cfg.tokens_per_image * cfg.d_model),
+        )
+
+    def check(self, obs: torch.Tensor, what: str) -> None:
+        cfg = self.cfg
+        if cfg.obs_mode == "rgb":
+            expected = (3, cfg.image_size, cfg.image_size)
+        else:
+            expected = (cfg.n_keypoints, 2)
+        if tuple(obs.shape[-len(expected) :]) != expected:
+            raise ValueError(
+                f"{what} has shape {tuple(obs.shape)}, expected [..., "
+                f"{', '.join(map(str, expected))}] for obs_mode={cfg.obs_mode!r}"
+            )
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.backbone(obs)
+        tokens = self.to_tokens(features).view(
+            len(obs), self.cfg.tokens_per_image, self.cfg.d_model
+        )
+        return features, tokens
+
+
+class FusedClipEncoder(nn.Module):
+    """One clip -> ``clip_tokens`` tokens from [f(o_s), a (Kc x 7 flat), f(o_e), f(o_e)-f(o_s)].
+
+    Seeing start, action and end together lets one MLP compute how the action moved the
+    image: the signal that identifies the viewpoint. The paper's three separate tokens
+    leave that pairing to attention, which stayed on the no-information plateau here.
+    """
+
+    def __init__(self, cfg: ModelConfig, feature_dim: int):
+        super().__init__()
+        self.cfg = cfg
+        n_in = feature_dim * (3 if cfg.clip_delta else 2) + cfg.clip_steps * ACTION_DIM
+        hidden = 2 * cfg.d_model
+        self.mlp = nn.Sequential(
+            nn.Linear(n_in, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, cfg.clip_tokens * cfg.d_model),
+        )
+
+    def forward(
+        self, start: torch.Tensor, actions: torch.Tensor, end: torch.Tensor
+    ) -> torch.Tensor:
+        """start, end: [M, F] features; actions [M, Kc, 7] -> [M, clip_tokens, d]."""
+        parts = [start, actions.flatten(1), end]
+        if self.cfg.clip_delta:
+            parts.append(end - start)
+        out = self.mlp(torch.cat(parts, dim=-1))
+        return out.view(len(start), self.cfg.clip_tokens, self.cfg.d_model)
+
+
+class ActionEmbedding(nn.Module):
+    """Separate layout: a clip's actions [M, Kc, 7] -> one token [M, 1, d]."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.clip_steps * ACTION_DIM, cfg.d_model),
+            nn.GELU(),
+            nn.Linear(cfg.d_model, cfg.d_model),
+        )
+
+    def forward(self, actions: torch.Tensor) -> torch.Tensor:
+        return self.mlp(actions.flatten(1))[:, None]

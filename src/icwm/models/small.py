@@ -1,0 +1,265 @@
+"""The small CPU backbone: pi(action tokens | N clips, query obs, instruction).
+
+Sequence (one row)::
+
+    [clip_1 ... clip_N] [query obs, instruction words, (proprio), <act>] a_1 ... a_L
+
+``fused`` clips are ``clip_tokens`` tokens from one MLP over the clip; ``separate`` clips
+are the paper's ``[o_s tokens, a token, o_e tokens]``. Learned type embeddings mark the
+parts; context tokens get no clip-index embedding (the clips are a set, N can change at
+evaluation time). The head covers the action vocabulary plus an end token only, so greedy
+decoding is constrained to action ids by construction. mv, exp and icwm build exactly the
+same modules (equal parameter counts); mv and exp just never receive clips.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from icwm.models.base import ActionModel, action_token_batch, as_tensor
+from icwm.models.cache import ContextCache
+from icwm.models.config import ModelConfig
+from icwm.models.encoders import ActionEmbedding, FusedClipEncoder, ObsEncoder
+from icwm.models.text import InstructionEmbedding, WordTokenizer, camera_text
+from icwm.models.transformer import KV, Decoder, concat_kv
+
+# Type embedding rows.
+CLIP, CLIP_START, CLIP_ACTION, CLIP_END, QUERY, INSTRUCTION, PROPRIO, ACTION = range(8)
+
+
+class SmallICWM(ActionModel):
+    def __init__(self, cfg: ModelConfig, tokenizer: Any):
+        super().__init__()
+        if cfg.backbone != "small":
+            raise ValueError(f"SmallICWM needs backbone='small', got {cfg.backbone!r}")
+        self.cfg, self.variant, self.tokenizer = cfg, cfg.variant, tokenizer
+        self.action_vocab = int(tokenizer.vocab_size)
+        self.end_id = self.action_vocab  # the head's last row
+        d = cfg.d_model
+
+        self.obs_encoder = ObsEncoder(cfg)
+        if cfg.clip_layout == "fused":
+            self.clip_encoder = FusedClipEncoder(cfg, self.obs_encoder.feature_dim)
+            self.tokens_per_clip = cfg.clip_tokens
+        else:
+            self.clip_action = ActionEmbedding(cfg)
+            self.tokens_per_clip = 2 * cfg.tokens_per_image + 1
+        self.clip_slot = nn.Embedding(self.tokens_per_clip, d)  # position inside one clip
+        self.words = WordTokenizer(cfg.instruction_vocab)
+        self.instruction = InstructionEmbedding(len(self.words), d, cfg.number_frequencies)
+        self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.use_proprio else None
+        self.type_embedding = nn.Embedding(8, d)
+        self.query_len = cfg.tokens_per_image + cfg.max_instruction_words + int(cfg.use_proprio) + 1
+        self.tail_position = nn.Embedding(self.query_len + cfg.max_action_tokens, d)
+        self.action_embedding = nn.Embedding(self.action_vocab + 1, d)
+        self.decoder = Decoder(d, cfg.n_layer, cfg.n_head, cfg.dropout)
+        self.head = nn.Linear(d, self.action_vocab + 1, bias=False)
+        self.apply(_init_weights)
+
+    # ---- context --------------------------------------------------------------------
+    def encode_context(self, batch: dict[str, Any]) -> ContextCache:
+        """Clips of ``batch`` -> ContextCache with tokens and the key/value prefix.
+
+        Reads context_start [B, N, ...obs], context_actions [B, N, Kc, 7], context_end and
+        context_mask [B, N] (optional, default all valid). N may be 0.
+        """
+        cfg, device = self.cfg, self.device
+        start = as_tensor(batch["context_start"], device)
+        actions = as_tensor(batch["context_actions"], device).float()
+        end = as_tensor(batch["context_end"], device)
+        b, n = actions.shape[:2]
+        if n > cfg.max_context:
+            raise ValueError(f"{n} context clips exceed max_context={cfg.max_context}")
+        if actions.shape[2:] != (cfg.clip_steps, 7):
+            raise ValueError(
+                f"context_actions has shape {tuple(actions.shape)}, expected "
+                f"[B, N, clip_steps={cfg.clip_steps}, 7]"
+            )
+        mask = batch.get("context_mask")
+        valid = (
+            torch.ones(b, n, dtype=torch.bool, device=device)
+            if mask is None
+            else as_tensor(mask, device).bool()
+        )
+        self.obs_encoder.check(start, "context_start")
+        self.obs_encoder.check(end, "context_end")
+        # One encoder call for every clip image (start and end frames together).
+        images = torch.cat([start.flatten(0, 1), end.flatten(0, 1)])
+        features, tokens = self.obs_encoder(images)
+        f_start, f_end = features[: b * n], features[b * n :]
+        t_start, t_end = tokens[: b * n], tokens[b * n :]
+        if cfg.clip_layout == "fused":
+            clip = self.clip_encoder(f_start, actions.flatten(0, 1), f_end)
+            types = torch.full((self.tokens_per_clip,), CLIP, device=device)
+        else:
+            clip = torch.cat([t_start, self.clip_action(actions.flatten(0, 1)), t_end], dim=1)
+            tpi = cfg.tokens_per_image
+            types = torch.tensor(
+                [CLIP_START] * tpi + [CLIP_ACTION] + [CLIP_END] * tpi, device=device
+            )
+        clip = clip + self.type_embedding(types) + self.clip_slot.weight
+        cache = ContextCache(
+            clip.view(b, n, self.tokens_per_clip, cfg.d_model),
+            valid,
+            None,
+            cfg.context_attention == "per_clip",
+        )
+        return self.run_context(cache)
+
+    def run_context(self, cache: ContextCache) -> ContextCache:
+        """Fill ``cache.kv`` (the transformer prefix) if it is missing."""
+        if cache.kv is not None:
+            return cache
+        b, n, tpc, d = cache.clip_tokens.shape
+        valid = cache.token_valid
+        s = n * tpc
+        eye = torch.eye(s, dtype=torch.bool, device=valid.device)
+        if cache.per_clip:
+            clip_id = torch.arange(n, device=valid.device).repeat_interleave(tpc)
+            structure = clip_id[:, None] == clip_id[None, :]
+        else:
+            structure = torch.ones(s, s, dtype=torch.bool, device=valid.device).tril()
+        allowed = (structure[None] & valid[:, None, :]) | eye[None]
+        _, kv = self.decoder(cache.clip_tokens.reshape(b, s, d), allowed)
+        return ContextCache(cache.clip_tokens, cache.clip_valid, kv, cache.per_clip)
+
+    # ---- query part ---------------------------------------------------------------------
+    def instruction_texts(self, batch: dict[str, Any]) -> list[str]:
+        texts = list(batch["instruction"])
+        if self.variant == "exp":
+            camera = as_tensor(batch["camera"], torch.device("cpu")).float().view(len(texts), 2)
+            texts = [
+                f"{t} {camera_text(float(az), float(el))}"
+                for t, (az, el) in zip(texts, camera, strict=True)
+            ]
+        return texts
+
+    def query_tokens(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> tokens [B, query_len, d] and key validity [B, query_len]."""
+        cfg, device = self.cfg, self.device
+        query = as_tensor(batch["query_obs"], device)
+        self.obs_encoder.check(query, "query_obs")
+        b = len(query)
+        _, obs = self.obs_encoder(query)
+        obs = obs + self.type_embedding.weight[QUERY]
+        ids, values = self.words.encode(self.instruction_texts(batch), cfg.max_instruction_words)
+        ids, values = ids.to(device), values.to(device)
+        words = self.instruction(ids, values) + self.type_embedding.weight[INSTRUCTION]
+        parts, valid = (
+            [obs, words],
+            [torch.ones(b, obs.shape[1], dtype=torch.bool, device=device), ids != 0],
+        )
+        if self.proprio is not None:
+            proprio = as_tensor(batch["proprio"], device).float().view(b, -1)
+            parts.append(self.proprio(proprio)[:, None] + self.type_embedding.weight[PROPRIO])
+            valid.append(torch.ones(b, 1, dtype=torch.bool, device=device))
+        parts.append(self.type_embedding.weight[ACTION].expand(b, 1, -1))  # <act>: predicts a_1
+        valid.append(torch.ones(b, 1, dtype=torch.bool, device=device))
+        x = torch.cat(parts, dim=1)
+        return x + self.tail_position.weight[: x.shape[1]], torch.cat(valid, dim=1)
+
+    def embed_actions(self, ids: torch.Tensor, offset: int) -> torch.Tensor:
+        """Action ids [B, L] at tail positions offset.. -> [B, L, d]."""
+        positions = self.tail_position.weight[offset : offset + ids.shape[1]]
+        return self.action_embedding(ids) + self.type_embedding.weight[ACTION] + positions
+
+    def _context_for(self, batch: dict[str, Any], cache: ContextCache | None, b: int):
+        """(past kv, past key validity [B, S]) of the context, or (None, empty)."""
+        if self.variant != "icwm":
+            return None, torch.zeros(b, 0, dtype=torch.bool, device=self.device)
+        cache = self.encode_context(batch) if cache is None else self.run_context(cache)
+        cache = cache.expand(b)
+        return cache.kv, cache.token_valid
+
+    def _run_tail(self, x, valid, past, past_valid) -> tuple[torch.Tensor, list[KV]]:
+        t = x.shape[1]
+        causal = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()
+        eye = torch.eye(t, dtype=torch.bool, device=x.device)
+        own = (causal[None] & valid[:, None, :]) | eye[None]
+        allowed = torch.cat([past_valid[:, None, :].expand(-1, t, -1), own], dim=2)
+        return self.decoder(x, allowed, past)
+
+    # ---- training -------------------------------------------------------------------------
+    def forward(
+        self, batch: dict[str, Any], context_cache: ContextCache | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> logits [B, L+1, V+1] predicting (a_1 .. a_L, end), targets [B, L+1] (-100 pad)."""
+        tokens = batch.get("action_tokens")
+        if tokens is None:
+            tokens = action_token_batch(self.tokenizer, batch["actions"])
+        tokens = as_tensor(tokens, self.device).long()
+        b, length = tokens.shape
+        if length > self.cfg.max_action_tokens:
+            raise ValueError(
+                f"{length} action tokens exceed max_action_tokens={self.cfg.max_action_tokens}"
+            )
+        if (
+            (tokens >= self.action_vocab) | (tokens < -100) | ((tokens < 0) & (tokens != -100))
+        ).any():
+            raise ValueError(
+                f"action_tokens must be ids in [0, {self.action_vocab}) or -100 padding"
+            )
+        x_q, valid_q = self.query_tokens(batch)
+        past, past_valid = self._context_for(batch, context_cache, b)
+        real = tokens != -100
+        x = torch.cat([x_q, self.embed_actions(tokens.clamp(min=0), x_q.shape[1])], dim=1)
+        out, _ = self._run_tail(x, torch.cat([valid_q, real], 1), past, past_valid)
+        logits = self.head(out[:, x_q.shape[1] - 1 :])
+        targets = torch.cat([tokens, torch.full((b, 1), -100, device=self.device)], dim=1)
+        targets[torch.arange(b, device=self.device), real.sum(1)] = self.end_id
+        return logits, targets
+
+    def loss(self, batch: dict[str, Any]) -> torch.Tensor:
+        logits, targets = self(batch)
+        return F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
+
+    # ---- inference ------------------------------------------------------------------------
+    @torch.no_grad()
+    def generate(
+        self,
+        batch: dict[str, Any],
+        context_cache: ContextCache | None = None,
+        max_new_tokens: int | None = None,
+    ) -> list[list[int]]:
+        """Greedy ids per row, without the end token. Incremental: one token per decoder call
+        against the key/values of the context and of everything generated so far."""
+        limit = min(max_new_tokens or self.cfg.max_action_tokens, self.cfg.max_action_tokens)
+        x_q, valid_q = self.query_tokens(batch)
+        b = len(x_q)
+        past, past_valid = self._context_for(batch, context_cache, b)
+        out, kv = self._run_tail(x_q, valid_q, past, past_valid)
+        kv = kv if past is None else concat_kv(past, kv)
+        valid = torch.cat([past_valid, valid_q], dim=1)
+        ids = torch.empty(b, 0, dtype=torch.long, device=self.device)
+        done = torch.zeros(b, dtype=torch.bool, device=self.device)
+        for step in range(limit + 1):
+            next_id = self.head(out[:, -1]).argmax(-1)
+            next_id = torch.where(done, self.end_id, next_id)
+            if step == limit:  # out of budget: the row ends here
+                break
+            done = done | (next_id == self.end_id)
+            if done.all():
+                break
+            ids = torch.cat([ids, next_id[:, None]], dim=1)
+            x = self.embed_actions(next_id[:, None], x_q.shape[1] + step)
+            valid = torch.cat([valid, torch.ones(b, 1, dtype=torch.bool, device=self.device)], 1)
+            out, new = self.decoder(x, valid[:, None, :], kv)
+            kv = concat_kv(kv, new)
+        return [[int(i) for i in row if i != self.end_id] for row in ids.tolist()]
+
+    @property
+    def device(self) -> torch.device:
+        return self.head.weight.device
+
+
+def _init_weights(module: nn.Module) -> None:
+    if isinstance(module, nn.Linear):
+        nn.init.normal_(module.weight, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Embedding):
+        nn.init.normal_(module.weight, std=0.02)
