@@ -330,3 +330,47 @@ def test_client_reconnects_with_backoff_and_replays_the_pool():
 def test_unreachable_server_gives_up_after_the_retries():
     with pytest.raises(ConnectionError, match="after 3 attempts"):
         PolicyClient("ws://127.0.0.1:9", max_retries=2, backoff_s=0.01)
+
+
+class OraclePolicy(ContextEchoPolicy):
+    """An EXP-like policy: reads the camera angle via set_system and wants proprio."""
+
+    def __init__(self):
+        super().__init__(obs_shape=OBS_SHAPE, variant="exp", clip_steps=3)
+        self.camera = None
+
+    def set_system(self, psi):
+        self.camera = psi.camera.azimuth_deg
+
+    def predict_action(self, obs, instruction):
+        out = super().predict_action(obs, instruction)
+        out[:, 0] = self.camera / 360.0 if self.camera is not None else -1.0
+        out[:, 1] = obs["proprio"][0]
+        return out
+
+    def metadata(self):
+        meta = {**super().metadata(), "use_proprio": True, "backbone": "oracle"}
+        del meta["model"]  # as ModelPolicy: the backbone names the model
+        return meta
+
+
+def test_psi_reaches_set_system_and_proprio_is_required_when_used():
+    from icwm.envs.psi import SystemConfig
+
+    srv = PolicyServer(OraclePolicy(), ServerOptions(port=0, ping_interval_s=None))
+    with ServerThread(srv) as url:
+        client = PolicyClient(url)
+        assert client.metadata["model"] == "oracle" and client.metadata["use_proprio"]
+        with pytest.raises(ServerError, match=r"missing key\(s\) \['proprio'\]"):
+            client.infer({"image": IMAGE}, "x")
+        proprio = np.full(8, 0.5, np.float32)
+        assert client.infer({"image": IMAGE, "proprio": proprio}, "x")[0, 0] == -1.0
+        with pytest.raises(ServerError, match="psi is not a SystemConfig"):
+            client.send_pool(*pool_arrays(), psi={"camera": {"elevation_deg": 120}})
+        psi = SystemConfig().with_azimuth(90.0).to_dict()
+        client.send_pool(*pool_arrays(), psi=psi)
+        chunk = client.infer({"image": IMAGE, "proprio": proprio}, "x")
+        np.testing.assert_allclose(chunk[:, :2], [[0.25, 0.5]] * 5)
+        with pytest.raises(ServerError, match=r"obs\['proprio'\] has dtype float64"):
+            client.infer({"image": IMAGE, "proprio": proprio.astype(np.float64)}, "x")
+        client.close()

@@ -31,7 +31,8 @@ class ServerMetadata:
     context_size: int = 5  # N clips the policy samples from the pool per step
     chunk_size: int = 5  # T actions per reply
     action_dim: int = ACTION_DIM
-    proprio_dim: int = 0  # 0: proprio not used (the paper's default)
+    proprio_dim: int = 0  # length of obs["proprio"] if fixed; 0: any length
+    use_proprio: bool = False  # the policy reads obs["proprio"] (the paper's default: no)
     clip_steps: int | None = None  # actions per probe clip the policy was trained on
     model: str = ""  # a human-readable name of the checkpoint / model
     max_pool_size: int = 256
@@ -70,6 +71,8 @@ class ServerMetadata:
         """From ``Policy.metadata()``. Accepts ``obs_shape`` directly, or ``image_size``
         (rgb) / ``num_keypoints`` (keypoints) to build it; unknown keys are ignored."""
         d = {**meta, **overrides}
+        if not d.get("model") and d.get("backbone"):
+            d["model"] = str(d["backbone"])
         mode = d.get("obs_mode")
         if mode not in OBS_MODES:
             raise ValueError(
@@ -132,7 +135,7 @@ def check_obs_dict(obs: Any, meta: ServerMetadata) -> dict[str, np.ndarray]:
     """The ``obs`` of an infer request: the obs-mode key, plus ``proprio`` where used."""
     if not isinstance(obs, dict):
         raise ProtocolError(f"obs must be a map of arrays, got {type(obs).__name__}")
-    required = [meta.obs_key] + (["proprio"] if meta.proprio_dim else [])
+    required = [meta.obs_key] + (["proprio"] if meta.use_proprio or meta.proprio_dim else [])
     allowed = set(required) | {"proprio"}
     missing = [k for k in required if k not in obs]
     if missing:

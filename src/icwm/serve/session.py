@@ -41,6 +41,20 @@ def fork_policy(policy: Policy) -> Policy:
     return fork() if callable(fork) else copy.copy(policy)
 
 
+def system_config(psi: dict[str, Any]):
+    """The client's psi (optional) as a SystemConfig, or None if it sent none."""
+    if not psi:
+        return None
+    from icwm.envs.psi import SystemConfig  # dataclasses only, no simulator
+
+    try:
+        cfg = SystemConfig.from_dict(psi)
+        float(cfg.camera.azimuth_deg), float(cfg.camera.elevation_deg)  # noqa: B018
+    except (ValueError, TypeError) as e:
+        raise ProtocolError(f"psi is not a SystemConfig dict: {e}") from None
+    return cfg
+
+
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
@@ -118,6 +132,7 @@ class Session:
         psi = {} if psi is None else psi
         if not isinstance(psi, dict):
             raise ProtocolError("psi must be a map (or absent)")
+        system_config(psi)  # checked before the pool changes
         append = check_flag(message, "append")
         if append and self.actions and self.actions[0].shape != actions.shape[1:]:
             raise ProtocolError(
@@ -239,7 +254,11 @@ class Session:
 
     def _install_context(self) -> None:
         pool = self.pool()
+        set_system = getattr(self.policy, "set_system", None)
+        psi = system_config(self.psi) if callable(set_system) else None
         with self.model_lock:
+            if psi is not None:  # the EXP baseline reads the camera angle from psi
+                set_system(psi)
             self.policy.set_context(pool)
         self._context_dirty = False
         self.context_installs += 1
