@@ -3,6 +3,7 @@ loaded back with the same code a user with Qwen2.5-VL-3B-Instruct runs."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -228,37 +229,46 @@ def test_generation_returns_decodable_action_ids_only(trained, action_tokenizer)
 
 def test_cached_and_uncached_generation_agree(trained, action_tokenizer):
     batch = make_batch(action_tokenizer, seed=7)
-    caches = trained.encode_context(batch)
-    assert len(caches) == 2
+    context = trained.encode_context(batch)
+    prefixes = context.prefixes()
+    assert len(context) == len(prefixes) == 2
     enc = trained.builder.encode(row(batch), False)
-    assert caches[0].ids == enc.ids[: enc.prefix_len]
+    assert prefixes[0].ids == enc.ids[: enc.prefix_len]
     # First-step logits of the two paths.
     full, _, pos_full = trained._prefill(enc.ids, enc.images, 0, None)
-    import copy
-
-    cache = copy.deepcopy(caches[0].cache)
-    suffix = enc.ids[enc.prefix_len :]
-    cached, _, pos_cached = trained._prefill(
-        suffix, enc.images[-1:], caches[0].next_position, cache
-    )
+    suffix, query = enc.ids[enc.prefix_len :], enc.images[-1:]
+    start = prefixes[0].next_position
+    cached, _, pos_cached = trained._prefill(suffix, query, start, copy.deepcopy(prefixes[0].cache))
     torch.testing.assert_close(cached, full, atol=1e-4, rtol=1e-4)
     assert pos_cached == pos_full
-    # A wrong offset changes the logits: the test above can fail.
-    shifted, _, _ = trained._prefill(
-        suffix, enc.images[-1:], caches[0].next_position + 7, copy.deepcopy(caches[0].cache)
-    )
+    # A wrong offset changes the logits: the comparison above can fail.
+    shifted, _, _ = trained._prefill(suffix, query, start + 7, copy.deepcopy(prefixes[0].cache))
     assert not torch.allclose(shifted, full, atol=1e-4)
     # Whole generations, per-row caches, reused twice (the cache must not be consumed).
     uncached = trained.generate(batch, max_new_tokens=10)
-    assert trained.generate(batch, context_cache=caches, max_new_tokens=10) == uncached
-    assert trained.generate(batch, context_cache=caches, max_new_tokens=10) == uncached
+    assert trained.generate(batch, context_cache=context, max_new_tokens=10) == uncached
+    assert trained.generate(batch, context_cache=context, max_new_tokens=10) == uncached
     assert len({tuple(ids) for ids in uncached}) == 2 or len(set(uncached[0])) > 1
     # One cache shared by every row; the query part alone need not carry the context.
     query_only = {k: batch[k] for k in ("query_obs", "instruction", "camera")}
-    shared = trained.generate(query_only, context_cache=caches[:1], max_new_tokens=10)
+    shared = trained.generate(query_only, context_cache=prefixes[:1], max_new_tokens=10)
     assert shared[0] == uncached[0]
     with pytest.raises(ValueError, match="context_cache has 3 entries"):
-        trained.generate(batch, context_cache=caches + caches[:1])
+        trained.generate(batch, context_cache=prefixes + prefixes[:1])
+
+
+def test_selecting_clips_of_a_pool_matches_passing_them(trained, action_tokenizer):
+    pool = make_batch(action_tokenizer, b=1, n=20, seed=8)  # 20 probes > max_context
+    context = trained.encode_context(pool)
+    index = torch.tensor([7, 2])
+    held = context.select(index)
+    assert context.select(index) is held  # memoised: a held sample reuses its prefix
+    query = {k: pool[k] for k in ("query_obs", "instruction", "camera")}
+    chosen = {k: pool[k][:, index] for k in ("context_start", "context_actions", "context_end")}
+    expected = trained.generate({**query, **chosen}, max_new_tokens=6)
+    assert trained.generate(query, context_cache=held, max_new_tokens=6) == expected
+    with pytest.raises(ValueError, match="exceed max_context"):
+        trained.generate(pool, max_new_tokens=2)
 
 
 def test_suffix_positions_equal_the_full_sequence_positions(icwm, action_tokenizer):
@@ -290,3 +300,16 @@ def test_bad_configs_raise_clear_errors(tmp_path, action_tokenizer):
         build_qwen_model(dataclasses.replace(cfg, qwen_path=str(tmp_path)), action_tokenizer)
     with pytest.raises(ValueError, match="obs_mode must be 'rgb'"):
         build_qwen_model(ModelConfig(backbone="qwen"), action_tokenizer)
+
+
+def test_weights_round_trip_through_safetensors_like_a_training_checkpoint(
+    tmp_path, checkpoint, action_tokenizer, trained
+):
+    import safetensors.torch
+
+    safetensors.torch.save_model(trained, str(tmp_path / "model.safetensors"))  # tied rows
+    fresh = make_model(checkpoint, action_tokenizer, seed=9).eval()
+    batch = make_batch(action_tokenizer, b=1, seed=10)
+    safetensors.torch.load_model(fresh, str(tmp_path / "model.safetensors"))
+    expected = trained.generate(batch, max_new_tokens=6)
+    assert fresh.generate(batch, max_new_tokens=6) == expected

@@ -16,6 +16,7 @@ components start from the running offset), which the tests check against the ful
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 from typing import Any
@@ -48,6 +49,56 @@ class PrefixCache:
     ids: list[int]
     cache: Any
     next_position: int
+
+
+CONTEXT_KEYS = ("context_start", "context_actions", "context_end", "context_mask")
+
+
+class QwenContextCache:
+    """What ``encode_context`` returns: the context clips of B rows and, computed on first
+    use, one PrefixCache per row.
+
+    ``select(index)`` picks clips (e.g. N of a 20-clip probe pool). A causal prefix cannot
+    be gathered from a longer one, so a selection computes its own prefix, memoised by the
+    index: holding the same clips for an episode reuses one prefix at every step, while
+    resampling clips every step recomputes it (as the uncached path would).
+    """
+
+    MEMO_SIZE = 8  # selections kept (each ~28 MB of key/values for 3B, N=5, 224 px)
+
+    def __init__(self, model: QwenActionModel, batch: dict[str, Any]) -> None:
+        self.model, self.batch = model, batch
+        self._prefixes: list[PrefixCache] | None = None
+        self._memo: collections.OrderedDict[tuple, QwenContextCache] = collections.OrderedDict()
+
+    def __len__(self) -> int:
+        first = self.batch.get("context_start", self.batch.get("query_obs"))
+        return len(first)
+
+    def prefixes(self) -> list[PrefixCache]:
+        if self._prefixes is None:
+            self._prefixes = self.model.encode_prefixes(self.batch)
+        return self._prefixes
+
+    def select(self, clip_index: torch.Tensor) -> QwenContextCache:
+        """Clips ``clip_index`` [n] (shared by all rows) or [B, n] of this context."""
+        index = torch.as_tensor(clip_index, dtype=torch.long).cpu()
+        if index.ndim == 1:
+            index = index[None].expand(len(self), -1)
+        if index.shape[0] != len(self):
+            raise ValueError(f"clip_index has {index.shape[0]} rows, the context has {len(self)}")
+        key = tuple(map(tuple, index.tolist()))
+        if key in self._memo:
+            self._memo.move_to_end(key)
+            return self._memo[key]
+        rows = torch.arange(len(self))[:, None]
+        sub = {
+            k: torch.as_tensor(v)[rows, index] for k, v in self.batch.items() if k in CONTEXT_KEYS
+        }
+        self._memo[key] = QwenContextCache(self.model, sub)
+        while len(self._memo) > self.MEMO_SIZE:
+            self._memo.popitem(last=False)
+        return self._memo[key]
 
 
 class QwenActionModel(ActionModel):
@@ -162,9 +213,21 @@ class QwenActionModel(ActionModel):
         )
         return out.logits[0, -1], out.cache, int(positions.max()) + 1
 
+    def encode_context(self, batch: dict[str, Any]) -> QwenContextCache:
+        """The context of ``batch`` (its query fields are not needed). Its prefix is computed
+        here when it fits ``max_context``, else on first use of a ``select``ion."""
+        if "context_start" not in batch and "query_obs" not in batch:
+            raise ValueError("encode_context needs context_start (or, for mv / exp, query_obs)")
+        keys = (*CONTEXT_KEYS, "query_obs", "instruction", "camera")
+        context = QwenContextCache(self, {k: batch[k] for k in keys if k in batch})
+        n_clips = len(batch["context_start"][0]) if "context_start" in batch else 0
+        if self.variant != "icwm" or n_clips <= self.builder.max_context:
+            context.prefixes()
+        return context
+
     @torch.no_grad()
-    def encode_context(self, batch: dict[str, Any]) -> list[PrefixCache]:
-        """One PrefixCache per batch row (the query fields of ``batch`` are not needed)."""
+    def encode_prefixes(self, batch: dict[str, Any]) -> list[PrefixCache]:
+        """One PrefixCache per batch row: the key/values of everything before the query."""
         caches = []
         for row in batch_rows(_with_placeholder_query(batch)):
             enc = self.builder.encode(row, False, self.ablation)
@@ -177,7 +240,7 @@ class QwenActionModel(ActionModel):
     def generate(
         self,
         batch: dict[str, Any],
-        context_cache: list[PrefixCache] | None = None,
+        context_cache: QwenContextCache | list[PrefixCache] | None = None,
         max_new_tokens: int | None = None,
     ) -> list[list[int]]:
         """Greedy action ids per row (0 .. V-1), stopping at the end token.
@@ -188,6 +251,8 @@ class QwenActionModel(ActionModel):
         # The end token is not counted: at most max_action_tokens action ids per row.
         max_new = min(max_new_tokens or self.max_action_tokens, self.max_action_tokens)
         rows = batch_rows(batch)
+        if isinstance(context_cache, QwenContextCache):
+            context_cache = context_cache.prefixes()
         if context_cache is not None and len(context_cache) not in (1, len(rows)):
             raise ValueError(
                 f"context_cache has {len(context_cache)} entries for a batch of {len(rows)} "
@@ -228,8 +293,10 @@ def _with_placeholder_query(batch: dict[str, Any]) -> dict[str, Any]:
     """encode_context needs only the clips; stand in a blank query where none is given."""
     if "query_obs" in batch:
         return batch
-    start = torch.as_tensor(batch["context_start"])
-    n = len(start)
-    filled = {"query_obs": torch.zeros_like(start[:, 0]), "instruction": [""] * n}
-    filled["camera"] = batch.get("camera", torch.zeros(n, 2))
+    n = len(batch["context_start"])
+    filled = {
+        "query_obs": torch.zeros(n, 3, 28, 28, dtype=torch.uint8),  # never part of the prefix
+        "instruction": [""] * n,
+        "camera": batch.get("camera", torch.zeros(n, 2)),
+    }
     return {**batch, **filled}

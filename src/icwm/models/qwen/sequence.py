@@ -174,7 +174,7 @@ class PromptBuilder:
             content.append({"type": "text", "text": "\n"})
         content.append({"type": "text", "text": "Current view: "})
         image(sample["query_obs"])
-        task = f"\nTask: {sample['instruction']}"
+        task = f"\nTask: {sample.get('instruction', '')}"
         if self.variant == "exp":
             az, el = (float(v) for v in torch.as_tensor(sample["camera"]).tolist())
             task += f"\nCamera azimuth {az:.1f} degrees, elevation {el:.1f} degrees."
@@ -214,11 +214,24 @@ class PromptBuilder:
         ids = self._expand_images(raw, len(images))
         starts = [i for i, t in enumerate(ids) if t == self.vision_start_id]
         prefix_len = starts[-1]  # the query image opens the non-context part
-        enc = EncodedPrompt(ids=ids, images=torch.stack(images), prefix_len=prefix_len)
+        enc = EncodedPrompt(ids=ids, images=self._stack(images), prefix_len=prefix_len)
         if with_target:
             enc.target_start = _find_last(ids, target)
             enc.target_len = len(target)
         return enc
+
+    def _stack(self, images: list[torch.Tensor]) -> torch.Tensor:
+        """[M, 3, H, W] uint8; images of other sizes than the first are resized to the model's."""
+        if all(im.shape == images[0].shape for im in images):
+            return torch.stack(images)
+        size = (self.qcfg.image_size,) * 2
+        resized = [
+            F.interpolate(im[None].float(), size=size, mode="bilinear", antialias=True)[0]
+            if im.shape[-2:] != size
+            else im.float()
+            for im in images
+        ]
+        return torch.stack(resized).round().clamp(0, 255).to(torch.uint8)
 
     def _expand_images(self, raw: list[int], n_images: int) -> list[int]:
         if sum(t == self.image_pad_id for t in raw) != n_images:
