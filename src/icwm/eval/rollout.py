@@ -109,6 +109,8 @@ def run_episode(
             policy.reseed(rng)
         if hasattr(policy, "bind"):  # the scripted expert reads the env's privileged state
             policy.bind(env)
+        if hasattr(policy, "set_system"):  # the EXP baseline is told the camera angle
+            policy.set_system(spec.system)
         failures0 = int(getattr(policy, "decode_failures", 0))
         obs = _obs(env.reset(seed=spec.seed, init_state=init_state))
         pool = probe_context(env, policy, spec, opts, rng)

@@ -1,0 +1,276 @@
+"""ModelPolicy: an ActionModel + its action tokenizer as a closed-loop Policy.
+
+Deployment as in the paper: ``probe(env)`` records a pool of M (=20) interaction clips
+under the current configuration; ``set_context(pool)`` installs it; every
+``predict_action`` then draws N clips from the pool (per step = the paper, or once per
+episode), runs the model and decodes the FAST chunk [T, 7]. The caller executes the
+chunk and asks again (replanning after each chunk).
+
+Caching: the whole pool is encoded once in ``set_context`` (clip tokens and, with the
+small backbone's per-clip attention, each clip's key/values); a step's N clips are then
+gathered from that cache, so resampling every step costs no re-encoding.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from icwm.envs.psi import SystemConfig
+from icwm.models.ablations import apply_context_ablation
+from icwm.models.base import ActionModel
+from icwm.types import ACTION_DIM, ClipPool
+
+ContextSampling = Literal["per_step", "per_episode"]
+POLICY_ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
+
+
+def obs_key(obs_mode: str) -> str:
+    return {"rgb": "image", "keypoints": "keypoints"}[obs_mode]
+
+
+def to_model_obs(x: np.ndarray, obs_mode: str) -> torch.Tensor:
+    """Env layout -> model layout: rgb [..., H, W, 3] uint8 -> [..., 3, H, W];
+    keypoints [..., K, 2] -> float32."""
+    x = np.asarray(x)
+    if obs_mode == "rgb":
+        if x.shape[-1] != 3:
+            raise ValueError(f"rgb observations must be [..., H, W, 3], got {x.shape}")
+        return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, -3)).astype(np.uint8))
+    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+
+
+class ModelPolicy:
+    """Implements ``icwm.policy.base.Policy`` (plus ``probe``) over an ActionModel.
+
+    model: an ActionModel (variant mv | exp | icwm); model.cfg is its ModelConfig.
+    tokenizer: the action tokenizer the model was trained with; ``decode(ids, strict=False)``
+      pads/truncates a wrong-length decode and counts it (``decode_failures``).
+    n_context: clips per step (None: what the model was trained with).
+    ablation: context ablation at test time. ``false_context`` is data-side: give
+      ``set_context`` a pool recorded under psi rotated 180 degrees (the harness does).
+    """
+
+    def __init__(
+        self,
+        model: ActionModel,
+        tokenizer: Any,
+        n_context: int | None = None,
+        context_sampling: ContextSampling = "per_step",
+        ablation: str = "none",
+        use_cache: bool = True,
+        seed: int = 0,
+    ) -> None:
+        if ablation not in POLICY_ABLATIONS:
+            raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(POLICY_ABLATIONS)}")
+        if context_sampling not in ("per_step", "per_episode"):
+            raise ValueError(
+                f"unknown context_sampling {context_sampling!r}; valid: per_step, per_episode"
+            )
+        self.model, self.tokenizer, self.cfg = model, tokenizer, model.cfg
+        self.variant = model.variant
+        n = self.cfg.n_context if n_context is None else int(n_context)
+        if self.variant == "icwm" and not 0 <= n <= self.cfg.max_context:
+            raise ValueError(f"n_context={n} must be in [0, max_context={self.cfg.max_context}]")
+        self.n_context = n if self.variant == "icwm" else 0
+        self.context_sampling, self.ablation, self.use_cache = context_sampling, ablation, use_cache
+        self.rng = np.random.default_rng(seed)
+        self._strict_kw = "strict" in inspect.signature(tokenizer.decode).parameters
+        self.decode_failures = 0  # chunks whose ids decoded to the wrong length
+        self.camera: tuple[float, float] | None = None  # EXP's oracle input
+        self.pool: ClipPool | None = None
+        self._pool_batch: dict[str, torch.Tensor] | None = None
+        self._pool_cache = None
+        self._held: np.ndarray | None = None
+
+    # ---- what the harness / server calls -----------------------------------------------
+    @property
+    def uses_context(self) -> bool:
+        """Whether the policy wants a probe pool (the harness probes only then)."""
+        return self.variant == "icwm"
+
+    def reseed(self, rng: np.random.Generator) -> None:
+        self.rng = np.random.default_rng(rng.integers(2**63))
+
+    def set_system(self, psi: SystemConfig) -> None:
+        """The true configuration: only the EXP baseline reads it (its camera angle)."""
+        self.camera = (float(psi.camera.azimuth_deg), float(psi.camera.elevation_deg))
+
+    def reset(self) -> None:
+        self._held = None  # per_episode: a fresh draw of N clips for the next episode
+
+    def fork(self) -> ModelPolicy:
+        """A copy for another session: shared weights, own pool, cache and counters."""
+        other = copy.copy(self)
+        other.pool, other._pool_batch, other._pool_cache, other._held = None, None, None, None
+        other.rng = np.random.default_rng(self.rng.integers(2**63))
+        other.decode_failures = 0
+        return other
+
+    def probe(
+        self, env, n_probes: int = 20, strategy: str = "random",
+        rng: np.random.Generator | None = None, restore: bool = True,
+    ) -> ClipPool:  # fmt: skip
+        """Record the probe pool under env's current psi (``icwm.envs.probing``): targets
+        in the workspace box, clear of the objects; the env is back at its start after
+        (restore=True: the exact simulator state; False: driven back, as on hardware)."""
+        from icwm.envs.probing import run_probe
+
+        clips = run_probe(
+            env, n_probes=n_probes, strategy=strategy, rng=rng if rng is not None else self.rng,
+            clip_steps=self.cfg.clip_steps, restore=restore,
+        )  # fmt: skip
+        key = obs_key(self.cfg.obs_mode)
+        return ClipPool(
+            start_obs=np.stack([s[key] for s, _, _ in clips]),
+            actions=np.stack([a for _, a, _ in clips]).astype(np.float32),
+            end_obs=np.stack([e[key] for _, _, e in clips]),
+            psi=env.psi.to_dict(),
+        )
+
+    def set_context(self, pool: ClipPool | None) -> None:
+        """Install the probe pool (None: no context). Encodes the whole pool once."""
+        self.pool, self._pool_batch, self._pool_cache, self._held = pool, None, None, None
+        if pool is None or not self.uses_context:
+            return
+        if len(pool) == 0:
+            raise ValueError("the probe pool is empty: probe with n_probes >= 1")
+        if pool.actions.shape[1] != self.cfg.clip_steps:
+            raise ValueError(
+                f"probe clips have {pool.actions.shape[1]} actions each, the model was trained "
+                f"on clips of clip_steps={self.cfg.clip_steps}"
+            )
+        batch = {
+            "context_start": to_model_obs(pool.start_obs, self.cfg.obs_mode)[None],
+            "context_actions": torch.from_numpy(pool.actions.astype(np.float32))[None],
+            "context_end": to_model_obs(pool.end_obs, self.cfg.obs_mode)[None],
+            "context_mask": torch.ones(1, len(pool), dtype=torch.bool),
+        }
+        if self.ablation in ("no_actions", "no_images"):
+            # Ablating the pool = ablating every sample drawn from it (element-wise zeros).
+            batch = apply_context_ablation(batch, self.ablation)
+        self._pool_batch = batch
+        if self.use_cache:
+            self._pool_cache = self._encode_pool(batch)
+
+    @torch.no_grad()
+    def _encode_pool(self, batch: dict[str, torch.Tensor]):
+        """The pool's ContextCache, or None when it cannot be cached (then every step
+        encodes its own N clips). A pool larger than the model's max_context is encoded
+        in slices and joined: with per-clip attention a clip's encoding and key/values
+        depend on that clip alone, so the slices are exactly the whole."""
+        m, limit = batch["context_actions"].shape[1], self.cfg.max_context
+        if m <= limit:
+            return self.model.encode_context(batch)
+        if getattr(self.cfg, "context_attention", "causal") != "per_clip":
+            return None
+        parts = [
+            self.model.encode_context({k: v[:, i : i + limit] for k, v in batch.items()})
+            for i in range(0, m, limit)
+        ]
+        from icwm.models.transformer import concat_kv
+
+        kv = parts[0].kv
+        for part in parts[1:]:
+            kv = concat_kv(kv, part.kv)
+        return type(parts[0])(
+            torch.cat([p.clip_tokens for p in parts], 1),
+            torch.cat([p.clip_valid for p in parts], 1),
+            kv,
+            parts[0].per_clip,
+        )
+
+    def predict_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
+        """obs (env layout) -> actions [T, 7] in [-1, 1]."""
+        key = obs_key(self.cfg.obs_mode)
+        if key not in obs:
+            raise ValueError(
+                f"this {self.cfg.obs_mode} policy needs obs[{key!r}]; got keys {sorted(obs)}"
+            )
+        batch: dict[str, Any] = {
+            "query_obs": to_model_obs(obs[key], self.cfg.obs_mode)[None],
+            "instruction": [instruction],
+        }
+        if self.variant == "exp":
+            if self.camera is None:
+                raise ValueError("the EXP policy needs the camera angle: call set_system(psi)")
+            batch["camera"] = torch.tensor([self.camera], dtype=torch.float32)
+        if self.cfg.use_proprio:
+            batch["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
+        cache = self._context(batch)
+        ids = self.model.generate(batch, context_cache=cache)[0]
+        return self._decode(ids)
+
+    def metadata(self) -> dict[str, Any]:
+        cfg = self.cfg
+        shape = (
+            [cfg.image_size, cfg.image_size, 3] if cfg.obs_mode == "rgb" else [cfg.n_keypoints, 2]
+        )
+        return {
+            "variant": self.variant, "backbone": cfg.backbone, "obs_mode": cfg.obs_mode,
+            "obs_shape": shape, "image_size": cfg.image_size, "num_keypoints": cfg.n_keypoints,
+            "chunk_size": cfg.chunk, "context_size": self.n_context, "n_context": self.n_context,
+            "clip_steps": cfg.clip_steps, "context_sampling": self.context_sampling,
+            "ablation": self.ablation, "use_proprio": cfg.use_proprio,
+        }  # fmt: skip
+
+    # ---- internals ------------------------------------------------------------------------
+    def _draw(self) -> np.ndarray:
+        m = len(self.pool)
+        return self.rng.choice(m, size=self.n_context, replace=m < self.n_context)
+
+    def _context(self, batch: dict[str, Any]):
+        """Adds the step's clips to ``batch`` or returns their cache (None for mv / exp)."""
+        if not self.uses_context:
+            return None
+        if self.ablation == "no_context" or self.n_context == 0:
+            empty = self._empty_context()
+            batch.update(empty)
+            return None
+        if self.pool is None:
+            raise RuntimeError(
+                "this icwm policy has no probe pool: call set_context(policy.probe(env)) first"
+            )
+        if self.context_sampling == "per_episode":
+            if self._held is None:
+                self._held = self._draw()
+            index = self._held
+        else:
+            index = self._draw()
+        index_t = torch.as_tensor(index, dtype=torch.long)
+        if self._pool_cache is not None:
+            return self._pool_cache.select(index_t)
+        batch.update({k: v[:, index_t] for k, v in self._pool_batch.items()})
+        return None
+
+    def _empty_context(self) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        obs = (
+            (0, 3, cfg.image_size, cfg.image_size)
+            if cfg.obs_mode == "rgb"
+            else (0, cfg.n_keypoints, 2)
+        )
+        dtype = torch.uint8 if cfg.obs_mode == "rgb" else torch.float32
+        return {
+            "context_start": torch.zeros((1, *obs), dtype=dtype),
+            "context_actions": torch.zeros((1, 0, cfg.clip_steps, ACTION_DIM)),
+            "context_end": torch.zeros((1, *obs), dtype=dtype),
+            "context_mask": torch.zeros((1, 0), dtype=torch.bool),
+        }
+
+    def _decode(self, ids: list[int]) -> np.ndarray:
+        before = getattr(self.tokenizer, "decode_failures", None)
+        chunk = (
+            self.tokenizer.decode(ids, strict=False)
+            if self._strict_kw
+            else self.tokenizer.decode(ids)
+        )
+        after = getattr(self.tokenizer, "decode_failures", None)
+        if before is not None and after is not None:
+            self.decode_failures += int(after) - int(before)
+        chunk = np.asarray(chunk, dtype=np.float32).reshape(-1, ACTION_DIM)
+        return np.clip(chunk, -1.0, 1.0)

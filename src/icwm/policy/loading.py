@@ -1,0 +1,34 @@
+"""``load_policy(checkpoint_dir, **options) -> Policy``: what evaluation and serving call."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from icwm.policy.icwm_policy import ModelPolicy
+
+
+def load_policy(
+    checkpoint_dir: str | os.PathLike,
+    n_context: int | None = None,
+    context_sampling: str = "per_step",
+    ablation: str = "none",
+    use_cache: bool = True,
+    seed: int = 0,
+    device: str = "cpu",
+    **unknown: Any,
+) -> ModelPolicy:
+    """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint
+    directory, via ``icwm.train.checkpoint.load_model``. Options: see ModelPolicy."""
+    if unknown:
+        raise TypeError(
+            f"load_policy got unknown options {sorted(unknown)}; valid: n_context, "
+            "context_sampling, ablation, use_cache, seed, device"
+        )
+    from icwm.train.checkpoint import load_model
+
+    model, tokenizer, _cfg = load_model(checkpoint_dir, device=device)
+    return ModelPolicy(
+        model, tokenizer, n_context=n_context, context_sampling=context_sampling,
+        ablation=ablation, use_cache=use_cache, seed=seed,
+    )  # fmt: skip
