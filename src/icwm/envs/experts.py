@@ -116,7 +116,7 @@ class PickPlaceExpert(_Expert):
                 self.phase, self.timer = 5, 0
             return self._move(over, 1.0)
         if self.phase == 5:  # lower
-            place = np.array([rec_pos[0], rec_pos[1], top + 0.015])
+            place = np.array([rec_pos[0], rec_pos[1], top + 0.004])
             if self._near(place, 0.008) or self.timer > 30:
                 self.phase, self.timer = 6, 0
             return self._move(place, 1.0)
