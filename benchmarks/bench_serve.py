@@ -24,6 +24,8 @@ import numpy as np
 
 from icwm.client import PolicyClient
 
+WARMUP_CALLS = 3
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -94,6 +96,8 @@ def run_level(url: str, sessions: int, seconds: float) -> dict[str, float]:
     def robot(i: int) -> None:
         c = clients[i]
         obs = {c.metadata["obs_key"]: random_obs(c.metadata, np.random.default_rng(100 + i))}
+        for _ in range(WARMUP_CALLS):  # first calls pay for lazy init, not steady state
+            c.infer(obs, "put the red block on the plate")
         barrier.wait()
         while not stop.is_set():
             t0 = time.perf_counter()
@@ -140,6 +144,8 @@ def in_process_baseline(args: argparse.Namespace, meta: dict, seconds: float) ->
     rng = np.random.default_rng(0)
     policy.set_context(ClipPool(*fake_pool(meta, rng), psi={}))
     obs = {meta["obs_key"]: random_obs(meta, rng)}
+    for _ in range(WARMUP_CALLS):
+        policy.predict_action(obs, "put the red block on the plate")
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         policy.predict_action(obs, "put the red block on the plate")
