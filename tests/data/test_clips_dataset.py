@@ -149,3 +149,25 @@ def test_dataset_bad_config_names_choices(small_store):
         DemoDataset(DatasetConfig(path=str(store.root), context_source="probes"))
     with pytest.raises(ValueError, match="not in the dataset"):
         DemoDataset(DatasetConfig(path=str(store.root), tasks=("stack",)))
+
+
+def test_frame_reader_fast_path_matches_zarr_and_names_bad_chunks(small_store):
+    from icwm.data.frames import FrameFile
+    from icwm.data.store import DatasetError
+
+    store, rig = small_store
+    eid, key = "reach-s00002", rig[3].key
+    reader = FrameReader(store, "rgb", store.episode_ids())
+    assert isinstance(reader._array(eid, key), FrameFile)
+    ref = store.view_array(eid, key, "rgb")[...]
+    for t in (0, 7, 14):
+        np.testing.assert_array_equal(reader.frame(eid, key, t), ref[t])
+    chunks = store.view_dir(eid, key) / "images" / "c"
+    (chunks / "5" / "0" / "0" / "0").unlink()
+    with pytest.raises(DatasetError, match="frame 5 is missing"):
+        reader.frame(eid, key, 5)
+    raw = bytearray((chunks / "6" / "0" / "0" / "0").read_bytes())
+    raw[-6] ^= 0xFF
+    (chunks / "6" / "0" / "0" / "0").write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="frame 6 chunk is corrupted"):
+        reader.frame(eid, key, 6)

@@ -1,8 +1,12 @@
 """Random access to single frames and action slices of a store, for samplers and datasets.
 
-Zarr arrays are opened lazily and kept open per process; the cache is dropped when the
-reader is pickled (DataLoader workers with 'spawn' re-open their own). ``load_views``
-reads whole views into RAM for when per-frame file reads are the bottleneck.
+Arrays are opened lazily and kept open per process; the cache is dropped when the reader
+is pickled (DataLoader workers with 'spawn' re-open their own). A frame is one chunk
+file: ``FrameFile`` reads and zstd-decodes it directly (~0.2 ms), because zarr's
+general read path costs ~1-4 ms per call here (its async event-loop round trip), which
+made the loader the bottleneck. It only does so for the layout ``store`` writes
+(bytes + zstd codecs, one chunk per frame, '/' keys) and falls back to zarr otherwise.
+``load_views`` reads whole views into RAM for when even that is too slow.
 """
 
 from __future__ import annotations
@@ -12,7 +16,46 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from icwm.data.store import EpisodeStore
+from icwm.data.store import DatasetError, EpisodeStore
+
+
+class FrameFile:
+    """frames[t] of a frame-chunked zarr array, one chunk-file read + zstd decode each."""
+
+    def __init__(self, path, arr: Any):
+        import numcodecs
+
+        self.path, self.shape, self.dtype = path, tuple(arr.shape), arr.dtype
+        self._zstd = numcodecs.Zstd()
+        self._tail = "/".join(["0"] * (len(self.shape) - 1))
+
+    @staticmethod
+    def supports(arr: Any) -> bool:
+        meta = arr.metadata.to_dict()
+        codecs = [c["name"] for c in meta.get("codecs", [])]
+        little = arr.dtype.itemsize == 1 or arr.dtype.byteorder in ("<", "=", "|")
+        sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator")
+        return (
+            codecs == ["bytes", "zstd"]
+            and little
+            and sep == "/"
+            and tuple(arr.chunks) == (1, *arr.shape[1:])
+        )
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, t: int) -> np.ndarray:
+        if not 0 <= t < self.shape[0]:
+            raise IndexError(f"frame {t} out of range [0, {self.shape[0]}) in {self.path}")
+        f = self.path / "c" / f"{t}/{self._tail}"
+        try:
+            raw = self._zstd.decode(f.read_bytes())
+        except FileNotFoundError:
+            raise DatasetError(f"{self.path}: frame {t} is missing (truncated chunk)") from None
+        except Exception as e:
+            raise DatasetError(f"{self.path}: frame {t} chunk is corrupted ({e})") from None
+        return np.frombuffer(raw, self.dtype).reshape(self.shape[1:])
 
 
 class FrameReader:
@@ -45,6 +88,8 @@ class FrameReader:
             arr = self._open.get((episode_id, key))
             if arr is None:
                 arr = self.store.view_array(episode_id, key, self.obs_mode)
+                if FrameFile.supports(arr):
+                    arr = FrameFile(self.store.view_dir(episode_id, key) / "images", arr)
                 self._open[(episode_id, key)] = arr
         return arr
 
