@@ -224,9 +224,12 @@ class SmallICWM(ActionModel):
         batch: dict[str, Any],
         context_cache: ContextCache | None = None,
         max_new_tokens: int | None = None,
+        min_new_tokens: int = 0,
     ) -> list[list[int]]:
         """Greedy ids per row, without the end token. Incremental: one token per decoder call
-        against the key/values of the context and of everything generated so far."""
+        against the key/values of the context and of everything generated so far.
+        ``min_new_tokens`` suppresses the end token before that many ids (fixed-length
+        generation for latency measurements)."""
         limit = min(max_new_tokens or self.cfg.max_action_tokens, self.cfg.max_action_tokens)
         x_q, valid_q = self.query_tokens(batch)
         b = len(x_q)
@@ -237,7 +240,10 @@ class SmallICWM(ActionModel):
         ids = torch.empty(b, 0, dtype=torch.long, device=self.device)
         done = torch.zeros(b, dtype=torch.bool, device=self.device)
         for step in range(limit + 1):
-            next_id = self.head(out[:, -1]).argmax(-1)
+            logits = self.head(out[:, -1])
+            if step < min_new_tokens:
+                logits[:, self.end_id] = float("-inf")
+            next_id = logits.argmax(-1)
             next_id = torch.where(done, self.end_id, next_id)
             if step == limit:  # out of budget: the row ends here
                 break
