@@ -240,14 +240,18 @@ def _run_pool(cfg, info, todo, n_workers, on_record) -> None:
                 )
 
 
-def run_evaluation(cfg: EvalConfig, show_progress: bool = True) -> Path:
+def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> Path:
     """Evaluate, appending to ``cfg.out`` and skipping episodes already there. Returns the
-    results path."""
+    results path. ``policy``: an already built Policy to run in this process (instead of
+    building one from cfg.checkpoint / cfg.policy; forces workers=1)."""
     store = ResultStore(cfg.out)
     if store.repair():
         tqdm.write(f"{store.path}: dropped a half-written last line (interrupted run)")
     backend = load_backend(cfg.backend)
-    policy = build_policy(cfg, backend)
+    if policy is not None:
+        cfg = dataclasses.replace(cfg, workers=1)
+    else:
+        policy = build_policy(cfg, backend)
     info = run_info(cfg, policy)
     specs = episode_specs(cfg, info, backend)
     records = store.records()
