@@ -16,6 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # name -> "module:factory"; a factory takes keyword arguments and returns an env.
 ENV_FACTORIES: dict[str, str] = {
     "tabletop": "icwm.envs.tabletop:make_tabletop",
+    "libero": "icwm.envs.libero.env:make_libero",
 }
 
 
