@@ -82,7 +82,7 @@ class ModelConfig:
     # (what learns on a CPU); separate = the paper's tokens for o_s, a and o_e.
     clip_layout: Literal["fused", "separate"] = "fused"
     n_context: int = 5  # N clips per sample (ignored by mv, which always has 0)
-    max_context: int = 16  # most clips the model accepts (evaluation may vary N up to this)
+    max_context: int = 16  # most clips per training sample (no parameter depends on N)
     clip_steps: int = 5  # Kc actions per clip
     clip_tokens: int = 1  # tokens a fused clip emits
     clip_delta: bool = True  # fused: also feed enc(o_e) - enc(o_s)

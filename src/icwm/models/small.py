@@ -65,15 +65,15 @@ class SmallICWM(ActionModel):
         """Clips of ``batch`` -> ContextCache with tokens and the key/value prefix.
 
         Reads context_start [B, N, ...obs], context_actions [B, N, Kc, 7], context_end and
-        context_mask [B, N] (optional, default all valid). N may be 0.
+        context_mask [B, N] (optional, default all valid). N may be 0, and may exceed
+        ``max_context`` (no parameter depends on N): a whole probe pool can be encoded once
+        and ``ContextCache.select`` draws from it.
         """
         cfg, device = self.cfg, self.device
         start = as_tensor(batch["context_start"], device)
         actions = as_tensor(batch["context_actions"], device).float()
         end = as_tensor(batch["context_end"], device)
         b, n = actions.shape[:2]
-        if n > cfg.max_context:
-            raise ValueError(f"{n} context clips exceed max_context={cfg.max_context}")
         if actions.shape[2:] != (cfg.clip_steps, 7):
             raise ValueError(
                 f"context_actions has shape {tuple(actions.shape)}, expected "
