@@ -185,3 +185,30 @@ def test_reach_expert_succeeds():
                 break
         wins += info["success"]
     assert wins >= 10
+
+
+@pytest.mark.parametrize("obs_mode", ["rgb", "keypoints"])
+def test_step_observation_matches_the_state(obs_mode):
+    # mj_step leaves xpos & co. one substep behind the state; step must re-sync them, so
+    # the live observation equals the one rendered after set_state of the same state
+    # (what the multi-view replay renders), and reset's too. Moving fast makes a stale
+    # frame differ by several mm.
+    env = make_env(
+        task="push_red_block_to_orange_zone", image_size=64, obs_mode=obs_mode, wrist_camera=True
+    )
+    obs, _ = env.reset(seed=3)
+    actions = [[1, 0, -1, 0, 0, 1, 1], [-1, 1, 0, 0, 0, -1, -1], [0, -1, 1, 1, 0, 0, 1]]
+    for i, a in enumerate([None, *actions]):
+        if a is not None:
+            obs = env.step(np.array(a, dtype=float))[0]
+        live_ee, live_tcp, live_objs = env.ee_pose(), env.tcp_pos(), env.object_poses()
+        env.set_state(env.get_state())
+        again = env.observe()
+        assert obs.keys() == again.keys()
+        for k in obs:
+            np.testing.assert_array_equal(obs[k], again[k], err_msg=f"{k} after step {i}")
+        np.testing.assert_allclose(env.ee_pose(), live_ee, atol=1e-12)
+        np.testing.assert_allclose(env.tcp_pos(), live_tcp, atol=1e-12)
+        for n, p in live_objs.items():
+            np.testing.assert_allclose(env.object_poses()[n], p, atol=1e-12)
+    env.close()

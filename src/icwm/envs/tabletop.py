@@ -195,6 +195,7 @@ class TabletopEnv:
         mujoco.mj_forward(m, d)
         for _ in range(20):  # let contacts settle before the first observation
             mujoco.mj_step(m, d)
+        self._sync_kinematics()
         d.time = 0.0
         self.steps = 0
         return self._obs(), {"success": self.check_success(), "seed": seed}
@@ -212,10 +213,21 @@ class TabletopEnv:
         self.controller.apply(action, self.data.site_xpos[self._tcp_nominal].copy())
         self.data.ctrl[:] = self.controller.ctrl()
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        self._sync_kinematics()
         self.steps += 1
         success = self.check_success()
         truncated = self.steps >= self.max_steps and not success
         return self._obs(), float(success), success, truncated, {"success": success}
+
+    def _sync_kinematics(self) -> None:
+        """Positions-derived quantities of the *current* state. mj_step computes xpos,
+        site_xpos, geom_xpos, cam_xpos ... at the start of a substep and then integrates,
+        so after it they lag the state by one substep (a few mm while moving). Forward
+        kinematics plus camera/light poses is all that observations, success checks and
+        the controller read (~6 us, vs ~60 us for a full mj_forward); the next mj_step
+        recomputes everything else from the state, so physics is unchanged."""
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
 
     def check_success(self) -> bool:
         s, d = self.spec, self.data
