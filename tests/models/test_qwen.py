@@ -41,7 +41,7 @@ def make_model(checkpoint, action_tokenizer, variant="icwm", qcfg=QCFG, seed=0):
         qwen_path=str(checkpoint),
         n_context=N_CLIPS,
         chunk=CHUNK,
-        max_action_tokens=40,
+        max_action_tokens=12,
     )
     return build_qwen_model(cfg, action_tokenizer, qcfg)
 
@@ -178,6 +178,7 @@ def test_one_training_step_lowers_the_loss(checkpoint, action_tokenizer):
     assert torch.isfinite(before) and after.item() < before.item() - 0.05
 
 
+@pytest.mark.slow  # peft's import and a second model: ~15 s here
 def test_lora_and_gradient_checkpointing_train_only_adapters_and_action_rows(
     checkpoint, action_tokenizer
 ):
@@ -218,13 +219,17 @@ def trained(checkpoint, action_tokenizer):
 
 def test_generation_returns_decodable_action_ids_only(trained, action_tokenizer):
     batch = make_batch(action_tokenizer, seed=6)
-    out = trained.generate(batch, max_new_tokens=12)
-    assert len(out) == 2 and all(1 <= len(ids) <= 12 for ids in out)
+    out = trained.generate(batch, max_new_tokens=8)
+    assert len(out) == 2 and all(1 <= len(ids) <= 8 for ids in out)
     for ids in out:
         assert all(isinstance(i, int) and 0 <= i < action_tokenizer.vocab_size for i in ids)
         assert action_tokenizer.decode(ids).shape == (CHUNK, 7)
-    # Default budget: max_action_tokens.
-    assert all(len(ids) <= 40 for ids in trained.generate(batch))
+    # Default budget: max_action_tokens; min_new_tokens holds the end token back.
+    assert all(len(ids) <= 12 for ids in trained.generate(batch))
+    assert [len(ids) for ids in trained.generate(batch, max_new_tokens=5, min_new_tokens=5)] == [
+        5,
+        5,
+    ]
 
 
 def test_cached_and_uncached_generation_agree(trained, action_tokenizer):
@@ -293,7 +298,9 @@ def test_bad_configs_raise_clear_errors(tmp_path, action_tokenizer):
         QwenConfig(image_size=100)
     with pytest.raises(ValueError, match="dtype"):
         QwenConfig(dtype="int8")
-    cfg = ModelConfig(backbone="qwen", obs_mode="rgb")
+    with pytest.raises(ValueError, match="image_size=64"):
+        build_qwen_model(ModelConfig(backbone="qwen", obs_mode="rgb"), action_tokenizer)
+    cfg = ModelConfig(backbone="qwen", obs_mode="rgb", image_size=224)
     with pytest.raises(ValueError, match="qwen_path"):
         build_qwen_model(cfg, action_tokenizer)
     with pytest.raises(FileNotFoundError, match="not a Qwen2.5-VL checkpoint"):

@@ -19,26 +19,29 @@ def build_qwen_model(model_cfg: Any, tokenizer: Any, qwen_cfg: QwenConfig | None
     """A QwenActionModel for ``model_cfg`` (an icwm ModelConfig) and the action tokenizer.
 
     The Qwen settings come from ``qwen_cfg``, else ``model_cfg.qwen`` if the ModelConfig has
-    that field, else defaults; the checkpoint directory from ``model_cfg.qwen_path`` (or
-    ``QwenConfig.path``).
+    that field, else defaults with ``model_cfg.image_size``; the checkpoint directory from
+    ``model_cfg.qwen_path`` (or ``QwenConfig.path``).
     """
-    import transformers
+    _check_transformers()
+    from icwm.models.qwen.loading import load_backbone
 
-    if int(transformers.__version__.split(".")[0]) < 5:
-        raise ImportError(
-            f"the qwen backbone needs transformers >= 5 (found {transformers.__version__})"
-        )
-    from icwm.models.qwen.loading import apply_training_hooks, load_backbone
+    _check_obs_mode(model_cfg)
+    qcfg = qwen_cfg or getattr(model_cfg, "qwen", None) or _default_qwen_config(model_cfg)
+    path = getattr(model_cfg, "qwen_path", None) or qcfg.path
+    backbone, hf_tokenizer, spec = load_backbone(qcfg, path)
+    return assemble_qwen_model(backbone, hf_tokenizer, spec, tokenizer, model_cfg, qcfg)
+
+
+def assemble_qwen_model(
+    backbone: Any, hf_tokenizer: Any, spec: Any, tokenizer: Any, model_cfg: Any, qcfg: QwenConfig
+):
+    """The QwenActionModel around an already built Qwen2.5-VL (``backbone``) and its HF
+    tokenizer: adds the action tokens, applies the training hooks."""
+    from icwm.models.qwen.loading import add_action_vocab, apply_training_hooks
     from icwm.models.qwen.model import QwenActionModel
 
-    qcfg = qwen_cfg or getattr(model_cfg, "qwen", None) or QwenConfig()
-    if getattr(model_cfg, "obs_mode", "rgb") != "rgb":
-        raise ValueError(
-            f"the qwen backbone reads images: ModelConfig.obs_mode must be 'rgb', "
-            f"got {model_cfg.obs_mode!r}"
-        )
-    path = getattr(model_cfg, "qwen_path", None) or qcfg.path
-    backbone, hf_tokenizer, vocab, spec = load_backbone(qcfg, path, tokenizer.vocab_size)
+    _check_obs_mode(model_cfg)
+    vocab = add_action_vocab(backbone, hf_tokenizer, tokenizer.vocab_size)
     backbone = apply_training_hooks(backbone, qcfg, vocab)
     return QwenActionModel(
         backbone=backbone,
@@ -51,3 +54,30 @@ def build_qwen_model(model_cfg: Any, tokenizer: Any, qwen_cfg: QwenConfig | None
         max_context=getattr(model_cfg, "max_context", 16),
         max_action_tokens=getattr(model_cfg, "max_action_tokens", 64),
     )
+
+
+def _check_obs_mode(model_cfg: Any) -> None:
+    if getattr(model_cfg, "obs_mode", "rgb") != "rgb":
+        raise ValueError(
+            f"the qwen backbone reads images: ModelConfig.obs_mode must be 'rgb', "
+            f"got {model_cfg.obs_mode!r}"
+        )
+
+
+def _default_qwen_config(model_cfg: Any) -> QwenConfig:
+    size = getattr(model_cfg, "image_size", 224)
+    if size % 28:
+        raise ValueError(
+            f"ModelConfig.image_size={size}: the qwen backbone needs a multiple of 28 "
+            "(patch 14 x merge 2), e.g. 224 as in the paper"
+        )
+    return QwenConfig(image_size=size)
+
+
+def _check_transformers() -> None:
+    import transformers
+
+    if int(transformers.__version__.split(".")[0]) < 5:
+        raise ImportError(
+            f"the qwen backbone needs transformers >= 5 (found {transformers.__version__})"
+        )

@@ -71,11 +71,8 @@ def load_patch_spec(directory: Path) -> PatchSpec:
     )
 
 
-def load_backbone(
-    qcfg: QwenConfig, path: str | None, action_vocab_size: int
-) -> tuple[Any, Any, ActionVocab, PatchSpec]:
-    """(model, tokenizer, action vocab, patch spec) from a local checkpoint directory, with
-    the action tokens added and the embeddings resized."""
+def load_backbone(qcfg: QwenConfig, path: str | None) -> tuple[Any, Any, PatchSpec]:
+    """(model, tokenizer, patch spec) from a local checkpoint directory."""
     from transformers import Qwen2_5_VLForConditionalGeneration
 
     directory = check_checkpoint_dir(path)
@@ -87,6 +84,11 @@ def load_backbone(
         attn_implementation=qcfg.attn_implementation,
         local_files_only=True,
     )
+    return model, tokenizer, spec
+
+
+def add_action_vocab(model: Any, tokenizer: Any, action_vocab_size: int) -> ActionVocab:
+    """Add the action tokens to ``tokenizer`` and grow ``model``'s embeddings for them."""
     image_id = tokenizer.convert_tokens_to_ids("<|image_pad|>")
     if image_id != model.config.image_token_id:
         raise ValueError(
@@ -95,7 +97,7 @@ def load_backbone(
         )
     vocab = add_action_tokens(tokenizer, action_vocab_size)
     resize_for_vocab(model, len(tokenizer))
-    return model, tokenizer, vocab, spec
+    return vocab
 
 
 def apply_training_hooks(model: Any, qcfg: QwenConfig, vocab: ActionVocab) -> Any:

@@ -242,8 +242,10 @@ class QwenActionModel(ActionModel):
         batch: dict[str, Any],
         context_cache: QwenContextCache | list[PrefixCache] | None = None,
         max_new_tokens: int | None = None,
+        min_new_tokens: int = 0,
     ) -> list[list[int]]:
-        """Greedy action ids per row (0 .. V-1), stopping at the end token.
+        """Greedy action ids per row (0 .. V-1), stopping at the end token (not before
+        ``min_new_tokens``: benchmarks fix the decoded length that way).
 
         Rows are decoded one at a time (each has its own prefix and lengths, so no padding
         enters the cached path). A single PrefixCache is shared by all rows.
@@ -268,14 +270,17 @@ class QwenActionModel(ActionModel):
                 suffix, query_image = enc.ids[enc.prefix_len :], enc.images[-1:]
                 cache = copy.deepcopy(prefix.cache)  # the prefix stays reusable
                 logits, cache, pos = self._prefill(suffix, query_image, prefix.next_position, cache)
-            results.append(self._greedy(logits, cache, pos, max_new))
+            results.append(self._greedy(logits, cache, pos, max_new, min_new_tokens))
         return results
 
-    def _greedy(self, logits: torch.Tensor, cache: Any, position: int, max_new: int) -> list[int]:
-        allowed = self.vocab.allowed_ids.to(logits.device)  # [V + 1]: actions, end
+    def _greedy(
+        self, logits: torch.Tensor, cache: Any, position: int, max_new: int, min_new: int = 0
+    ) -> list[int]:
+        allowed = self.vocab.allowed_ids.to(logits.device)  # [V + 1]: actions, then end
         tokens: list[int] = []
         for _ in range(max_new):
-            choice = int(allowed[logits[allowed].argmax()])
+            choices = allowed if len(tokens) >= min_new else allowed[:-1]
+            choice = int(choices[logits[choices].argmax()])
             if choice == self.vocab.end_id:
                 break
             tokens.append(choice)
