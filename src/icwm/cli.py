@@ -75,7 +75,7 @@ def load_command(name: str):
     module = importlib.import_module(module_name)
     fn = getattr(module, fn_name)
     params = list(inspect.signature(fn).parameters.values())
-    hints = typing.get_type_hints(fn)
+    hints = typing.get_type_hints(fn, include_extras=True)  # keep tyro.conf markers
     if len(params) != 1 or params[0].name not in hints:
         raise TypeError(f"command {name!r}: {target} must take one annotated config argument")
     return fn, hints[params[0].name], getattr(module, "PRESETS", {})
