@@ -10,6 +10,7 @@ markdown | None`` to add computed sections. Rollout GIFs recorded by ``icwm eval
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -45,6 +46,11 @@ def _analysis_files(out_dir: Path, result_paths: Sequence[Path]) -> list[Path]:
 def _gifs(out_dir: Path, result_paths: Sequence[Path]) -> list[Path]:
     dirs = {out_dir.resolve()} | {p.resolve().parent for p in result_paths}
     return sorted({g.resolve() for d in dirs for g in (d / "gifs").glob("**/*.gif")})
+
+
+def _slug(*parts: str) -> str:
+    """A file-name-safe stem: suites may be comma lists of task names."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", "_".join(parts))
 
 
 def _rel(path: Path, base: Path) -> str:
@@ -84,7 +90,7 @@ def build_report(
         md += ["", f"## {suite}", "", tables.main_table(summary, suite)]
         if make_figures:
             for name, fn in (("polar", figures.polar_success), ("splits", figures.split_bars)):
-                png = fn(summary, suite, out / "figures" / f"{suite}_{name}.png")
+                png = fn(summary, suite, out / "figures" / f"{_slug(suite, name)}.png")
                 md += ["", f"![{suite} {name}]({_rel(png, out)})"]
     for factor in ("ablation", "strategy"):
         for title_, table in tables.comparison_tables(summary, factor):
@@ -95,7 +101,7 @@ def build_report(
                 split = tables.comparison_split(summary, conds)
                 png = figures.factor_bars(
                     summary, conds, factor, split,
-                    out / "figures" / f"{suite}_{model}_{other}_{factor}.png",
+                    out / "figures" / f"{_slug(suite, model, other, factor)}.png",
                 )  # fmt: skip
                 md += ["", f"![{suite} {model} {factor}]({_rel(png, out)})"]
 
