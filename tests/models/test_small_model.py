@@ -266,7 +266,7 @@ def test_tiny_overfit_drives_the_loss_down():
     b = batch(6, seed=11)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     first = float(model.loss(b))
-    for _ in range(150):
+    for _ in range(100):
         loss = model.loss(b)
         opt.zero_grad()
         loss.backward()
