@@ -96,3 +96,14 @@ def test_killed_process_resumes_to_the_same_weights(tmp_path):
     resumed = _weights(fit_toy(cfg))
     for k in straight:
         torch.testing.assert_close(resumed[k], straight[k], rtol=1e-6, atol=1e-7, msg=k)
+
+
+def test_bf16_and_fp32_runs_share_a_process(tmp_path):
+    fp32 = _weights(fit_toy(toy_config(tmp_path / "a", steps=4)))
+    bf16 = _weights(fit_toy(toy_config(tmp_path / "b", steps=4, mixed_precision="bf16")))
+    again = _weights(fit_toy(toy_config(tmp_path / "c", steps=4)))
+    assert all(v.dtype == torch.float32 for v in bf16.values())  # fp32 master weights
+    assert any(not torch.equal(fp32[k], bf16[k]) for k in fp32)  # autocast was active
+    for k in fp32:
+        torch.testing.assert_close(bf16[k], fp32[k], rtol=0, atol=1e-2)
+        assert torch.equal(again[k], fp32[k])

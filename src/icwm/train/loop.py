@@ -116,10 +116,15 @@ def fit(
     killed (tests use it to interrupt a run between checkpoints). Returns the run dir.
     """
     from accelerate import Accelerator
+    from accelerate.state import AcceleratorState
     from accelerate.utils import DistributedDataParallelKwargs, send_to_device
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
 
+    # Several runs in one process (the quickstart trains mv, exp and icwm) may ask for
+    # different precisions; accelerate keeps one global state that would refuse that. The
+    # process group (PartialState) is kept.
+    AcceleratorState._reset_state()
     # find_unused_parameters: an MV model never touches its clip encoder.
     ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
     accelerator = Accelerator(mixed_precision=cfg.mixed_precision, kwargs_handlers=[ddp])
