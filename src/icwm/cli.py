@@ -97,9 +97,9 @@ def main(argv: list[str] | None = None) -> None:
             valid = ", ".join(sorted(presets)) or "none (this command has no presets)"
             raise SystemExit(f"icwm {name}: unknown preset {preset!r}. Valid presets: {valid}")
         default = presets[preset]
-    cfg = tyro.cli(
-        config_type, args=rest, default=default, prog=f"icwm {name}", description=fn.__doc__
-    )
+    # No default=None: for a Union of configs (icwm analyze) tyro warns that None matches none.
+    defaults = {} if default is None else {"default": default}
+    cfg = tyro.cli(config_type, args=rest, prog=f"icwm {name}", description=fn.__doc__, **defaults)
     fn(cfg)
 
 
