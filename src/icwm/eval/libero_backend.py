@@ -1,0 +1,102 @@
+"""LIBERO as an evaluation backend: ``icwm eval --backend icwm.eval.libero_backend:LiberoBackend``.
+
+The protocol of the common LIBERO harnesses (OpenVLA, openpi): every task of the suite,
+its fixed initial states (50 per task; ``--episodes 50``), ``--seed 7``, 10 wait steps of
+``[0, 0, 0, 0, 0, 0, -1]`` after each reset, the suite's step limit (Spatial 220,
+Object 280, Goal 300, Long 520, not counting the wait), replanning after every executed
+chunk (the harness's loop), success from the environment.
+
+The wait happens inside ``LiberoEnv.reset`` (``settle_steps``), so leave the harness's
+``--wait-steps`` at 0. Everything is configurable through the environment variables
+below (a backend is built from its name alone, in every worker process), or by
+subclassing ``LiberoBackend`` and overriding ``options``:
+
+- ``ICWM_LIBERO_WAIT_STEPS`` (10), ``ICWM_LIBERO_RENDER_SIZE`` (256),
+  ``ICWM_LIBERO_IMAGE_CONVENTION`` (rot180), ``ICWM_LIBERO_WRIST`` (1)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import numpy as np
+
+from icwm.envs.psi import SystemConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class LiberoOptions:
+    wait_steps: int = 10
+    render_size: int = 256
+    image_convention: str = "rot180"
+    wrist_camera: bool = True
+
+    @classmethod
+    def from_env(cls) -> LiberoOptions:
+        e = os.environ
+        return cls(
+            wait_steps=int(e.get("ICWM_LIBERO_WAIT_STEPS", cls.wait_steps)),
+            render_size=int(e.get("ICWM_LIBERO_RENDER_SIZE", cls.render_size)),
+            image_convention=e.get("ICWM_LIBERO_IMAGE_CONVENTION", cls.image_convention),
+            wrist_camera=e.get("ICWM_LIBERO_WRIST", "1") not in ("0", "false", "False"),
+        )
+
+
+class LiberoBackend:
+    """Same methods as ``icwm.eval.backend.TabletopBackend``; tasks are ``suite:index``."""
+
+    def __init__(self, options: LiberoOptions | None = None) -> None:
+        self.options = options or LiberoOptions.from_env()
+
+    def tasks(self, suite: str) -> tuple[str, ...]:
+        from icwm.envs.libero.suites import resolve_tasks
+
+        return resolve_tasks(suite)
+
+    def n_init_states(self, task: str) -> int:
+        from icwm.envs.libero.suites import init_states
+
+        return len(init_states(task))
+
+    def max_steps(self, task: str) -> int:
+        from icwm.envs.libero.suites import get_task
+
+        return get_task(task).max_steps
+
+    def instruction(self, task: str) -> str:
+        from icwm.envs.libero.suites import get_task
+
+        return get_task(task).instruction
+
+    def init_state(self, task: str, episode: int) -> Any:
+        return episode  # LiberoEnv.reset(init_state=i): the suite's i-th fixed state
+
+    def make_env(self, task: str, psi: SystemConfig, obs_mode: str, image_size: int):
+        from icwm.envs.libero.env import LiberoConfig, LiberoEnv
+
+        o = self.options
+        return LiberoEnv(
+            LiberoConfig(
+                task=task,
+                image_size=image_size,
+                render_size=max(o.render_size, image_size),
+                obs_mode=obs_mode,  # type: ignore[arg-type]
+                wrist_camera=o.wrist_camera and obs_mode == "rgb",
+                image_convention=o.image_convention,
+                psi=psi,
+                settle_steps=o.wait_steps,
+            )
+        )
+
+    def expert_for(self, env):
+        from icwm.envs.libero.experts import expert_for
+
+        return expert_for(env)
+
+    def frame(self, env, obs) -> np.ndarray:
+        """[H, W, 3] uint8 of the evaluation camera, for GIFs (keypoint runs too)."""
+        if isinstance(obs, dict) and "image" in obs:
+            return np.asarray(obs["image"])
+        return env.render_views([env.psi.camera], "rgb")[0]
