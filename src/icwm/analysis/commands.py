@@ -1,0 +1,37 @@
+"""``icwm analyze <name>``: one subcommand per analysis (a tyro Union of their configs).
+
+Each analysis lives in its own module and is imported only when its subcommand runs.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Annotated, Union
+
+import tyro
+
+from icwm.analysis.identifiability import IdentifiabilityConfig
+from icwm.analysis.probing import ProbingConfig
+
+# subcommand -> (config class, "module:function")
+ANALYSES = {
+    "identifiability": (IdentifiabilityConfig, "icwm.analysis.identifiability:identifiability"),
+    "probing": (ProbingConfig, "icwm.analysis.probing:probing"),
+}
+
+AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a typing.Union
+    Annotated[IdentifiabilityConfig, tyro.conf.subcommand("identifiability")],
+    Annotated[ProbingConfig, tyro.conf.subcommand("probing")],
+]
+
+
+def analyze(cfg: AnalysisConfig) -> None:
+    """Analyses of trained policies; each writes analysis_<name>.md (+ CSV / PNG) into
+    --out-dir, which ``icwm report`` gathers."""
+    for config_type, target in ANALYSES.values():
+        if type(cfg) is config_type:
+            module_name, fn_name = target.split(":")
+            getattr(importlib.import_module(module_name), fn_name)(cfg)
+            return
+    valid = ", ".join(ANALYSES)
+    raise SystemExit(f"icwm analyze: unknown analysis config {type(cfg).__name__}; valid: {valid}")
