@@ -1,0 +1,113 @@
+"""LIBERO backend costs on this machine: render time per frame (128/224/256 px), control
+step time with the harness's observation (agentview + wrist at 256 -> 224), and the
+evaluation episodes per hour that follow; optionally the 14-viewpoint PNG grid.
+
+    python benchmarks/bench_libero.py                  # timings (needs the libero extra)
+    python benchmarks/bench_libero.py --grid docs/libero_viewpoints.png
+
+Timings on a shared CPU are noisy (other jobs compete for the cores): the figures are
+medians over a few repeats, per process (one core each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+
+def _median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench(task: str, repeats: int, steps: int) -> None:
+    from icwm.envs.libero.env import LiberoConfig, LiberoEnv
+    from icwm.envs.psi import CameraConfig
+
+    t0 = time.perf_counter()
+    env = LiberoEnv(LiberoConfig(task=task, image_size=224, render_size=256))
+    print(f"build scene ({task})            {time.perf_counter() - t0:7.2f} s")
+    t0 = time.perf_counter()
+    env.reset(init_state=0)
+    print(f"reset + 10 settle steps          {time.perf_counter() - t0:7.2f} s")
+    sim = env._sim
+    for size in (128, 224, 256):
+        sim.render(width=size, height=size, camera_name="agentview")  # warm the buffers
+        dt = _median_time(
+            lambda s=size: sim.render(width=s, height=s, camera_name="agentview"), repeats
+        )
+        print(f"render agentview {size:3d} px          {dt * 1000:7.1f} ms/frame")
+    rig = [CameraConfig(azimuth_deg=a) for a in (30, 60, 90, 120, 240, 270, 300, 330)]
+    dt = _median_time(lambda: env.render_views(rig), max(1, repeats // 3))
+    print(f"render_views, 8 views at 256->224 {dt * 1000 / len(rig):6.1f} ms/view")
+    noop = np.array([0, 0, 0, 0, 0, 0, -1.0])
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(noop)
+    rgb_step = (time.perf_counter() - t0) / steps
+    print(f"step, rgb obs (agentview+wrist)  {rgb_step * 1000:7.1f} ms")
+    env.close()
+    state_env = LiberoEnv(LiberoConfig(task=task, obs_mode="state"))
+    state_env.reset(init_state=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state_env.step(noop)
+    state_step = (time.perf_counter() - t0) / steps
+    print(f"step, no images (collection)     {state_step * 1000:7.1f} ms")
+    state_env.close()
+    reset_s = 10 * rgb_step
+    for label, n in (
+        ("expert-length episode (135 steps)", 135),
+        ("failed Object episode (280)", 280),
+    ):
+        per_ep = reset_s + n * rgb_step
+        print(f"eval {label:34s} {3600 / per_ep:6.1f} episodes/hour/process (policy time excluded)")
+
+
+def grid(task: str, out: str, size: int) -> None:
+    from PIL import Image, ImageDraw
+
+    from icwm.envs.libero.env import LiberoConfig, LiberoEnv
+    from icwm.envs.psi import AZIMUTH_SPLITS, HELDOUT_AZIMUTHS, CameraConfig
+
+    env = LiberoEnv(LiberoConfig(task=task, image_size=size, render_size=256, obs_mode="state"))
+    env.reset(init_state=0)
+    azimuths = AZIMUTH_SPLITS["all"]
+    views = env.render_views([CameraConfig(azimuth_deg=a) for a in azimuths])
+    cols = 7
+    rows = (len(azimuths) + cols - 1) // cols
+    canvas = Image.new("RGB", (cols * size, rows * (size + 16)), "white")
+    draw = ImageDraw.Draw(canvas)
+    for i, (az, img) in enumerate(zip(azimuths, views, strict=True)):
+        x, y = (i % cols) * size, (i // cols) * (size + 16)
+        canvas.paste(Image.fromarray(img), (x, y + 16))
+        tag = "held-out" if az in HELDOUT_AZIMUTHS else "train"
+        draw.text((x + 4, y + 2), f"az {az:g} ({tag})", fill="black")
+    canvas.save(out)
+    print(f"wrote {out}: {task} ({env.instruction}), init state 0, {len(azimuths)} azimuths")
+    env.close()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="libero_spatial:0")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--grid", default="", help="write the 14-viewpoint PNG grid here")
+    p.add_argument("--grid-size", type=int, default=160)
+    args = p.parse_args()
+    if args.grid:
+        grid(args.task, args.grid, args.grid_size)
+        return
+    bench(args.task, args.repeats, args.steps)
+
+
+if __name__ == "__main__":
+    main()
