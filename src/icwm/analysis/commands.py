@@ -10,6 +10,8 @@ from typing import Annotated, Union
 
 import tyro
 
+from icwm.analysis.context_size import ContextSizeConfig
+from icwm.analysis.emergent import EmergentConfig
 from icwm.analysis.identifiability import IdentifiabilityConfig
 from icwm.analysis.probing import ProbingConfig
 
@@ -17,11 +19,15 @@ from icwm.analysis.probing import ProbingConfig
 ANALYSES = {
     "identifiability": (IdentifiabilityConfig, "icwm.analysis.identifiability:identifiability"),
     "probing": (ProbingConfig, "icwm.analysis.probing:probing"),
+    "emergent": (EmergentConfig, "icwm.analysis.emergent:emergent"),
+    "context-size": (ContextSizeConfig, "icwm.analysis.context_size:context_size"),
 }
 
 AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a typing.Union
     Annotated[IdentifiabilityConfig, tyro.conf.subcommand("identifiability")],
     Annotated[ProbingConfig, tyro.conf.subcommand("probing")],
+    Annotated[EmergentConfig, tyro.conf.subcommand("emergent")],
+    Annotated[ContextSizeConfig, tyro.conf.subcommand("context-size")],
 ]
 
 
