@@ -13,6 +13,7 @@ import tyro
 from icwm.analysis.context_size import ContextSizeConfig
 from icwm.analysis.emergent import EmergentConfig
 from icwm.analysis.identifiability import IdentifiabilityConfig
+from icwm.analysis.perturbations import MorphologyConfig, SemanticConfig
 from icwm.analysis.probing import ProbingConfig
 
 # subcommand -> (config class, "module:function")
@@ -21,6 +22,8 @@ ANALYSES = {
     "probing": (ProbingConfig, "icwm.analysis.probing:probing"),
     "emergent": (EmergentConfig, "icwm.analysis.emergent:emergent"),
     "context-size": (ContextSizeConfig, "icwm.analysis.context_size:context_size"),
+    "semantic": (SemanticConfig, "icwm.analysis.perturbations:semantic"),
+    "morphology": (MorphologyConfig, "icwm.analysis.perturbations:morphology"),
 }
 
 AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a typing.Union
@@ -28,6 +31,8 @@ AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a t
     Annotated[ProbingConfig, tyro.conf.subcommand("probing")],
     Annotated[EmergentConfig, tyro.conf.subcommand("emergent")],
     Annotated[ContextSizeConfig, tyro.conf.subcommand("context-size")],
+    Annotated[SemanticConfig, tyro.conf.subcommand("semantic")],
+    Annotated[MorphologyConfig, tyro.conf.subcommand("morphology")],
 ]
 
 
