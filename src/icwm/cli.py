@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data import-hdf5": ("icwm.data.commands:import_hdf5", "read robomimic/LIBERO HDF5 demos"),
     "data validate": ("icwm.data.commands:validate", "check a dataset, name the first problem"),
     "data info": ("icwm.data.commands:info", "episodes, steps, views, tasks, size"),
+    "libero collect": ("icwm.envs.libero.data:collect", "LIBERO scripted-expert demos -> HDF5"),
+    "libero replay": ("icwm.envs.libero.data:replay", "replay LIBERO HDF5 demos, render views"),
     "tokenizer fit": ("icwm.tokenizers.commands:fit", "fit a FAST (or binning) tokenizer"),
     "tokenizer stats": ("icwm.tokenizers.commands:stats", "tokens/chunk, error, failures"),
     "train": ("icwm.train.commands:train", "train mv / exp / icwm"),
