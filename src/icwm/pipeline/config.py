@@ -1,0 +1,177 @@
+"""The quickstart pipeline's config: one frozen value per stage group, and the presets.
+
+``PipelineConfig()`` *is* the ``cpu`` preset (what ``icwm quickstart`` runs with no flags);
+``PRESETS`` adds ``tiny`` (CI), ``cpu-large`` (an hour or two) and ``gpu`` (the paper's
+scale of data; a correct config, not runnable on this machine). Every field that changes a
+result is part of its stage's hash (see ``icwm.pipeline.stages``); fields that only change
+how fast it runs (workers, out) are not.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from icwm.models.config import ModelConfig
+
+VARIANTS = ("mv", "exp", "icwm")
+ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataStage:
+    """Expert demos (``data collect``), their multi-view replay (``data render``) and,
+    when training reads probe clips, the per-view probe pools (``data probe``)."""
+
+    tasks: str = "reach"  # suite, task or comma list (icwm.envs.tasks)
+    episodes: int = 150  # expert demos per task (seeds 0..episodes-1)
+    azimuths: str = "train"  # views rendered for training (the paper's 8)
+    image_size: int = 64  # RGB side; the model and the evaluation use the same
+    train_probes: int = 100  # clips per training view when train.context_source="probes"
+    workers: int = 0  # render / probe processes; 0: one per core (not hashed)
+
+
+@dataclasses.dataclass(frozen=True)
+class TokenizerStage:
+    """FAST on the demos' action chunks (``tokenizer fit``)."""
+
+    kind: Literal["fast", "binning"] = "fast"
+    vocab_size: int = 512
+    scale: float = 10.0
+    normalize: Literal["quantile", "unit"] = "quantile"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainStage:
+    """mv, exp and icwm: the same backbone, data, steps and batch (only the variant and so
+    the context differ)."""
+
+    # variant and image_size are set per run by the pipeline (from the run and DataStage).
+    model: ModelConfig = ModelConfig(
+        obs_mode="rgb", clip_layout="fused", d_model=128, n_layer=2, n_head=4
+    )
+    variants: tuple[str, ...] = VARIANTS
+    context_source: Literal["segments", "probes"] = "segments"  # the paper: segments
+    steps: int = 1200
+    batch_size: int = 64
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    seed: int = 0
+    mixed_precision: Literal["no", "bf16", "fp16"] = "no"
+    num_workers: int = 0  # DataLoader processes (not hashed)
+    ckpt_every: int = 200  # (not hashed) a killed run resumes from the last one
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalStage:
+    """Closed-loop evaluation of every model on seen + unseen azimuths, then the ICWM
+    context ablations."""
+
+    azimuths: str = "all"  # the 8 seen + 6 unseen
+    episodes: int = 6  # per task and viewpoint (fixed initial states 0..episodes-1)
+    ablations: tuple[str, ...] = ABLATIONS
+    ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
+    n_probes: int = 20
+    max_steps: int = 0  # 0: the task family's limit
+    seed: int = 7
+    workers: int = 2  # processes (not hashed)
+    gif_episodes: int = 0  # GIFs per task x viewpoint (not hashed)
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """The cross-view experiment end to end (``icwm quickstart``, ``icwm run --preset``)."""
+
+    out: str = "runs/quickstart"  # dataset/, tokenizer/, checkpoints/, results/, report.md
+    data: DataStage = DataStage()
+    tokenizer: TokenizerStage = TokenizerStage()
+    train: TrainStage = TrainStage()
+    eval: EvalStage = EvalStage()
+    preset: str = "cpu"  # the name shown in the report
+    force: bool = False  # rerun every stage even if it is marked done
+
+    def __post_init__(self) -> None:
+        bad = [v for v in self.train.variants if v not in VARIANTS]
+        if bad or not self.train.variants:
+            raise ValueError(f"train.variants {self.train.variants}: choose from {VARIANTS}")
+        bad = [a for a in self.eval.ablations if a not in ABLATIONS]
+        if bad:
+            raise ValueError(f"unknown ablations {bad}; valid: {', '.join(ABLATIONS)}")
+        if self.eval.ablations and "icwm" not in self.train.variants:
+            raise ValueError("the context ablations evaluate icwm: add it to train.variants")
+        if self.train.model.backbone == "small" and self.train.model.obs_mode != "rgb":
+            raise ValueError("the quickstart uses RGB images (train.model.obs_mode='rgb')")
+        if self.train.model.use_proprio:
+            raise ValueError("no proprio: with it one image reveals the azimuth (MISSION.md)")
+
+    def model_for(self, variant: str) -> ModelConfig:
+        """The shared backbone as ``variant``, at the rendered image size."""
+        return dataclasses.replace(
+            self.train.model, variant=variant, image_size=self.data.image_size
+        )
+
+
+_TINY_MODEL = ModelConfig(
+    obs_mode="rgb",
+    clip_layout="fused",
+    d_model=32,
+    n_layer=1,
+    n_head=2,
+    conv_channels=(8, 8),
+    spatial_keypoints=4,
+    n_context=2,
+)
+
+PRESETS: dict[str, PipelineConfig] = {
+    # CI: every stage on a handful of episodes; asserts structure, not success.
+    "tiny": PipelineConfig(
+        out="runs/quickstart-tiny",
+        data=DataStage(tasks="reach_red_block", episodes=8, workers=1),
+        tokenizer=TokenizerStage(vocab_size=64),
+        train=TrainStage(model=_TINY_MODEL, steps=6, batch_size=8, warmup_steps=2, ckpt_every=3),
+        eval=EvalStage(episodes=1, max_steps=10, n_probes=3, workers=1),
+        preset="tiny",
+    ),
+    # icwm quickstart: the defaults above (reach, 64 px, 2-layer fused model).
+    "cpu": PipelineConfig(),
+    # An hour or two: more demos, longer training, 20 episodes per task x viewpoint, and
+    # the ablations on the seen views too.
+    "cpu-large": PipelineConfig(
+        out="runs/quickstart-large",
+        data=DataStage(tasks="reach", episodes=400),
+        train=TrainStage(
+            model=dataclasses.replace(PipelineConfig().train.model, n_layer=4),
+            steps=4000,
+            batch_size=64,
+        ),
+        eval=EvalStage(episodes=20, ablation_azimuths="all"),
+        preset="cpu-large",
+    ),
+    # The paper's scale of data: all 11 tasks, 200 demos each, 96 px, 50 episodes per task
+    # x viewpoint (550 per viewpoint), a 6-layer small backbone; a GPU job.
+    "gpu": PipelineConfig(
+        out="runs/quickstart-gpu",
+        data=DataStage(tasks="all", episodes=200, image_size=96),
+        tokenizer=TokenizerStage(vocab_size=1024),
+        train=TrainStage(
+            model=ModelConfig(
+                obs_mode="rgb",
+                clip_layout="fused",
+                d_model=256,
+                n_layer=6,
+                n_head=8,
+                conv_channels=(32, 64, 64),
+                spatial_keypoints=32,
+            ),
+            steps=30_000,
+            batch_size=256,
+            lr=5e-4,
+            warmup_steps=1000,
+            mixed_precision="bf16",
+            num_workers=8,
+            ckpt_every=2000,
+        ),
+        eval=EvalStage(episodes=50, ablation_azimuths="all", workers=16),
+        preset="gpu",
+    ),
+}

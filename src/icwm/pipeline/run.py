@@ -1,0 +1,71 @@
+"""``run_pipeline(cfg)``: the cross-view experiment end to end, stage by stage.
+
+demos -> multi-view render (-> probe pools) -> FAST tokenizer -> train mv / exp / icwm ->
+evaluate each on the seen + unseen azimuths -> ICWM context ablations -> report.md.
+Every stage is cached under ``<out>/stages`` (see ``icwm.pipeline.stages``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.stages import StageRunner, config_hash, write_json_atomic
+from icwm.pipeline.steps import Layout, plan, result_files
+
+
+def _final_tables(summary, suites: list[str]) -> str:
+    from icwm.eval import tables
+
+    parts = []
+    for suite in suites:
+        parts += [f"## {suite}", "", tables.main_table(summary, suite), ""]
+    for title, table in tables.comparison_tables(summary, "ablation"):
+        parts += [f"### {title}", "", table, ""]
+    return "\n".join(parts)
+
+
+def write_report(cfg: PipelineConfig, runner: StageRunner, lay: Layout, show: bool) -> Path:
+    """report.md (+ results.csv, figures/) in the output folder, with the quickstart's
+    section (preset, reading of the numbers, time per stage); ``show`` prints the final
+    tables to the terminal."""
+    from icwm.eval.aggregate import summarize
+    from icwm.eval.report import build_report
+    from icwm.eval.results import iter_records
+    from icwm.pipeline.summary import parameter_count, reading, write_section
+
+    files = [p for p in result_files(cfg, lay) if p.exists()]
+    summary = summarize(iter_records(files))
+    params = parameter_count(lay.run_dir(cfg.train.variants[-1]))
+    write_section(cfg, summary, runner.timings, lay.root / "analysis_quickstart.md", params)
+    title = f"icwm quickstart ({cfg.preset} preset)"
+    path = build_report([str(p) for p in files], lay.root, title=title)
+    if show:
+        print("\n" + _final_tables(summary, summary.suites()))
+        for suite in summary.suites():
+            print("\n".join(reading(summary, suite)))
+    return path
+
+
+def run_pipeline(cfg: PipelineConfig) -> Path:
+    """Run (or resume) every stage of ``cfg`` and write the report; returns report.md."""
+    lay = Layout(Path(cfg.out))
+    lay.root.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(lay.root / "config.json", dataclasses.asdict(cfg))
+    runner = StageRunner(lay.root, force=cfg.force)
+    stages = plan(cfg, lay)
+    print(f"quickstart ({cfg.preset}): {len(stages) + 1} stages into {lay.root}")
+    for stage in stages:
+        runner.run(stage.name, stage.digest, stage.work, stage.clear)
+
+    # The report is cheap and prints the final tables: it always runs.
+    digest = config_hash("report", [s.digest for s in stages])
+    runner.run("report", digest, lambda: write_report(cfg, runner, lay, show=True), cache=False)
+    # Once more, quietly, so the time table in report.md has the report stage too.
+    report_path = write_report(cfg, runner, lay, show=False)
+    times = {t.name: dataclasses.asdict(t) for t in runner.timings}
+    write_json_atomic(lay.root / "stage_times.json", times)
+    print("\n" + "\n".join(f"{t.name:>24}  {t.wall_s:8.1f} s" for t in runner.timings))
+    print(f"report: {report_path}")
+    return report_path

@@ -1,0 +1,119 @@
+"""The quickstart's own report section: what the preset ran, what each stage cost, and
+a reading of the measured numbers (computed from the results, never written in advance).
+
+It is written as ``analysis_quickstart.md`` next to ``report.md``, which the eval report
+appends as a section (``icwm.eval.report``'s ``analysis_*.md`` hook).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from icwm.eval.aggregate import Condition, Summary
+from icwm.eval.stats import Rate
+from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.stages import StageTiming, timing_table
+
+EXP_MUST_LEARN = 0.70  # below this on seen views the oracle did not learn: no comparison
+
+
+def parameter_count(run_dir: Path) -> int | None:
+    try:
+        from icwm.train.checkpoint import load_model
+
+        model, _, _ = load_model(run_dir)
+    except Exception:  # noqa: BLE001 - a missing count must not lose the report
+        return None
+    return sum(p.numel() for p in model.parameters())
+
+
+def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
+    d, t, e, m = cfg.data, cfg.train, cfg.eval, cfg.train.model
+    size = f"{params / 1e6:.2f}M parameters" if params else "parameters unknown"
+    return [
+        f"- preset `{cfg.preset}`; output `{cfg.out}`",
+        f"- tasks `{d.tasks}`: {d.episodes} expert demos per task, replayed and rendered "
+        f"from the `{d.azimuths}` azimuths as {d.image_size} px RGB (third-person camera, "
+        "no proprio)",
+        f"- model: small backbone, conv {m.conv_channels} + {m.spatial_keypoints} "
+        f"spatial-softmax keypoints, {m.clip_layout} clip tokens, d_model {m.d_model}, "
+        f"{m.n_layer} layers ({size}); icwm reads N={m.n_context} clips of {m.clip_steps} "
+        f"steps from `{t.context_source}`",
+        f"- training: {', '.join(t.variants)} each {t.steps} steps x batch {t.batch_size}, "
+        f"lr {t.lr:g}, FAST vocab {cfg.tokenizer.vocab_size}",
+        f"- evaluation: {e.episodes} episodes per task x viewpoint on `{e.azimuths}`; "
+        f"{e.n_probes} random probes per episode; ablations "
+        f"{', '.join(e.ablations) or 'none'} on `{e.ablation_azimuths}`",
+    ]
+
+
+def _rate(summary: Summary, suite: str, model: str, split: str, ablation: str = "none") -> Rate:
+    return summary.split(Condition(suite, model, ablation), split).rate
+
+
+def reading(summary: Summary, suite: str) -> list[str]:
+    """Plain statements about the measured rates (95% Wilson intervals decide)."""
+    out = []
+    models = {c.model for c in summary.conditions if c.suite == suite}
+    if "exp" in models:
+        r = _rate(summary, suite, "exp", "seen")
+        if r.trials and r.rate >= EXP_MUST_LEARN:
+            out.append(f"- The oracle EXP learned: {r.pct_ci()} % on seen azimuths.")
+        elif r.trials:
+            out.append(
+                f"- **The oracle EXP reached only {r.pct_ci()} % on seen azimuths (< "
+                f"{100 * EXP_MUST_LEARN:.0f} %): it did not learn within this budget, so the "
+                "comparison below means little.**"
+            )
+    if {"icwm", "mv"} <= models:
+        icwm, mv = (_rate(summary, suite, m, "unseen") for m in ("icwm", "mv"))
+        if icwm.trials and mv.trials:
+            if icwm.low > mv.high:
+                verdict = "ICWM beats MV on unseen azimuths (the 95% intervals do not overlap)"
+            elif icwm.rate > mv.rate:
+                verdict = (
+                    "ICWM is above MV on unseen azimuths, but the 95% intervals overlap: "
+                    "not a clear win at this number of episodes"
+                )
+            else:
+                verdict = "**ICWM does not beat MV on unseen azimuths**"
+            out.append(f"- {verdict}: ICWM {icwm.pct_ci()} % vs MV {mv.pct_ci()} %.")
+    full = _rate(summary, suite, "icwm", "unseen")
+    for ablation, label in (("false_context", "false context"), ("no_context", "no context")):
+        r = _rate(summary, suite, "icwm", "unseen", ablation)
+        if r.trials and full.trials:
+            side = "below" if r.high < full.low else "not clearly below"
+            out.append(
+                f"- ICWM with {label} on unseen azimuths: {r.pct_ci()} %, {side} full "
+                f"context ({full.pct_ci()} %)."
+            )
+    return out
+
+
+def write_section(
+    cfg: PipelineConfig,
+    summary: Summary,
+    timings: list[StageTiming],
+    path: Path,
+    params: int | None,
+) -> Path:
+    lines = ["## Quickstart run", "", "### What this preset ran", ""]
+    lines += preset_lines(cfg, params)
+    lines += ["", "### Reading of the numbers", ""]
+    for suite in summary.suites():
+        lines += reading(summary, suite) or ["- (not enough conditions to compare)"]
+    lines += [
+        "",
+        "### Time per stage",
+        "",
+        f"On {os.cpu_count()} CPU cores. `CPU s` is user + system time of the process and "
+        "its workers; on a shared machine (load average well above the core count) wall "
+        "time overstates what the run costs alone, and CPU s / cores is closer to it. "
+        "`reused` stages were finished by an earlier run and show that run's times.",
+        "",
+        timing_table(timings),
+    ]
+    from icwm.eval.report import write_text_atomic
+
+    return write_text_atomic(path, "\n".join(lines) + "\n")

@@ -1,0 +1,25 @@
+"""``icwm quickstart`` and ``icwm run --preset NAME``: the cross-view experiment in one
+command (see ``icwm.pipeline``; presets tiny, cpu, cpu-large, gpu).
+
+icwm quickstart                        # the cpu preset into runs/quickstart
+icwm run --preset tiny --out /tmp/qs   # CI-sized
+icwm quickstart --eval.episodes 10     # any stage setting can be overridden
+"""
+
+from __future__ import annotations
+
+from icwm.pipeline.config import PRESETS, PipelineConfig
+from icwm.pipeline.run import run_pipeline
+
+__all__ = ["PRESETS", "PipelineConfig", "quickstart", "run"]
+
+
+def quickstart(cfg: PipelineConfig) -> None:
+    """Demos -> multi-view render -> FAST -> train mv/exp/icwm -> evaluate on the 8 seen and
+    6 unseen azimuths -> context ablations -> report.md. Finished stages are reused."""
+    run_pipeline(cfg)
+
+
+def run(cfg: PipelineConfig) -> None:
+    """The quickstart pipeline with a named preset: --preset tiny | cpu | cpu-large | gpu."""
+    run_pipeline(cfg)

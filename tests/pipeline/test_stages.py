@@ -1,0 +1,113 @@
+"""StageRunner and the stage plan: skip when done, clear and rerun on a changed hash,
+resume (without clearing) after an interruption; hashes chain downstream."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import tyro
+
+from icwm import cli
+from icwm.pipeline.config import PRESETS, PipelineConfig
+from icwm.pipeline.stages import StageRunner
+from icwm.pipeline.steps import Layout, plan
+
+
+class Recorder:
+    def __init__(self):
+        self.calls: list[str] = []
+
+    def work(self, tag: str, fail: bool = False):
+        def fn():
+            self.calls.append(f"work {tag}")
+            if fail:
+                raise KeyboardInterrupt  # as if the user pressed Ctrl-C mid-stage
+
+        return fn
+
+    def clear(self, tag: str):
+        return lambda: self.calls.append(f"clear {tag}")
+
+
+def test_done_stage_is_skipped_and_changed_hash_clears_then_reruns(tmp_path):
+    rec = Recorder()
+    quiet = StageRunner(tmp_path, log=lambda _: None)
+    quiet.run("a", "h1", rec.work("a"), rec.clear("a"))
+    assert json.loads((tmp_path / "stages" / "a.json").read_text())["status"] == "done"
+    quiet.run("a", "h1", rec.work("a"), rec.clear("a"))
+    assert rec.calls == ["work a"] and quiet.timings[-1].skipped
+    quiet.run("a", "h2", rec.work("a"), rec.clear("a"))
+    assert rec.calls == ["work a", "clear a", "work a"] and not quiet.timings[-1].skipped
+    forced = StageRunner(tmp_path, force=True, log=lambda _: None)
+    forced.run("a", "h2", rec.work("a"), rec.clear("a"))
+    assert rec.calls[-2:] == ["clear a", "work a"]
+
+
+def test_interrupted_stage_resumes_without_clearing(tmp_path):
+    rec = Recorder()
+    runner = StageRunner(tmp_path, log=lambda _: None)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run("a", "h1", rec.work("a", fail=True), rec.clear("a"))
+    assert json.loads((tmp_path / "stages" / "a.json").read_text())["status"] == "running"
+    runner.run("a", "h1", rec.work("a"), rec.clear("a"))
+    assert rec.calls == ["work a", "work a"]  # the layers below resume; nothing cleared
+
+
+def test_uncached_stage_always_runs(tmp_path):
+    rec = Recorder()
+    runner = StageRunner(tmp_path, log=lambda _: None)
+    runner.run("r", "h", rec.work("r"), cache=False)
+    runner.run("r", "h", rec.work("r"), cache=False)
+    assert rec.calls == ["work r", "work r"]
+
+
+def _digests(cfg: PipelineConfig, tmp_path) -> dict[str, str]:
+    return {s.name: s.digest for s in plan(cfg, Layout(tmp_path))}
+
+
+def test_a_changed_setting_reruns_its_stage_and_those_after_it(tmp_path):
+    base = PRESETS["tiny"]
+    before = _digests(base, tmp_path)
+    tok = dataclasses.replace(base, tokenizer=dataclasses.replace(base.tokenizer, vocab_size=99))
+    after = _digests(tok, tmp_path)
+    changed = {k for k in before if before[k] != after[k]}
+    assert {"collect", "render"}.isdisjoint(changed)
+    assert {"tokenizer", "train_mv", "train_icwm", "eval_exp", "ablation_no_context"} <= changed
+    # Only the eval side: training is reused.
+    ev = dataclasses.replace(base, eval=dataclasses.replace(base.eval, episodes=3))
+    changed = {k for k, v in _digests(ev, tmp_path).items() if before[k] != v}
+    assert changed == {k for k in before if k.startswith(("eval_", "ablation_"))}
+    # Speed-only settings do not invalidate anything.
+    fast = dataclasses.replace(base, eval=dataclasses.replace(base.eval, workers=7))
+    assert _digests(fast, tmp_path) == before
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_builds_valid_stage_configs(name, tmp_path):
+    cfg = PRESETS[name]
+    stages = plan(cfg, Layout(tmp_path))  # builds every Collect/Render/Fit/Train/EvalConfig
+    names = [s.name for s in stages]
+    assert names[:2] == ["collect", "render"]
+    assert [f"train_{v}" for v in ("mv", "exp", "icwm")] == [n for n in names if "train" in n]
+    assert len(set(s.digest for s in stages)) == len(stages)
+    assert not cfg.train.model.use_proprio and cfg.train.model.obs_mode == "rgb"
+
+
+def test_presets_are_registered_and_quickstart_defaults_to_cpu():
+    for command in ("quickstart", "run"):
+        _, config_type, presets = cli.load_command(command)
+        assert set(presets) == {"tiny", "cpu", "cpu-large", "gpu"}
+    assert config_type() == PRESETS["cpu"]
+    cfg = tyro.cli(config_type, args=["--eval.episodes", "3"], default=PRESETS["tiny"])
+    assert cfg.eval.episodes == 3 and cfg.data == PRESETS["tiny"].data
+    gpu = PRESETS["gpu"]
+    assert gpu.data.tasks == "all" and gpu.eval.episodes * 11 >= 500  # per viewpoint
+
+
+def test_invalid_settings_name_the_valid_choices():
+    with pytest.raises(ValueError, match="choose from"):
+        PipelineConfig(train=dataclasses.replace(PipelineConfig().train, variants=("bc",)))
+    with pytest.raises(ValueError, match="valid: no_actions"):
+        PipelineConfig(eval=dataclasses.replace(PipelineConfig().eval, ablations=("nope",)))
