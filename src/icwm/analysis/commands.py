@@ -10,6 +10,7 @@ from typing import Annotated, Union
 
 import tyro
 
+from icwm.analysis.config_change import ConfigChangeConfig
 from icwm.analysis.context_size import ContextSizeConfig
 from icwm.analysis.emergent import EmergentConfig
 from icwm.analysis.identifiability import IdentifiabilityConfig
@@ -24,6 +25,7 @@ ANALYSES = {
     "context-size": (ContextSizeConfig, "icwm.analysis.context_size:context_size"),
     "semantic": (SemanticConfig, "icwm.analysis.perturbations:semantic"),
     "morphology": (MorphologyConfig, "icwm.analysis.perturbations:morphology"),
+    "config-change": (ConfigChangeConfig, "icwm.analysis.config_change:config_change"),
 }
 
 AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a typing.Union
@@ -33,6 +35,7 @@ AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a t
     Annotated[ContextSizeConfig, tyro.conf.subcommand("context-size")],
     Annotated[SemanticConfig, tyro.conf.subcommand("semantic")],
     Annotated[MorphologyConfig, tyro.conf.subcommand("morphology")],
+    Annotated[ConfigChangeConfig, tyro.conf.subcommand("config-change")],
 ]
 
 
