@@ -148,8 +148,9 @@ def test_fused_per_clip_context_is_a_set_and_padding_clips_are_ignored():
     assert torch.allclose(model(shuffled)[0], base, atol=1e-5)
     padded = dict(b)
     rng = np.random.default_rng(9)
-    padded["context_start"] = np.concatenate([b["context_start"], rng.normal(size=(4, 1, 4, 2))], 1)
-    padded["context_end"] = np.concatenate([b["context_end"], rng.normal(size=(4, 1, 4, 2))], 1)
+    extra = (4, 1, ENV.n_keypoints, 2)
+    padded["context_start"] = np.concatenate([b["context_start"], rng.normal(size=extra)], 1)
+    padded["context_end"] = np.concatenate([b["context_end"], rng.normal(size=extra)], 1)
     padded["context_actions"] = np.concatenate(
         [b["context_actions"], rng.normal(size=(4, 1, 5, 7)).astype(np.float32)], 1
     )
@@ -253,7 +254,7 @@ def test_bad_config_and_bad_input_raise_clear_errors():
         ModelConfig(n_context=20, max_context=16)
     model, b = make(), batch()
     with pytest.raises(ValueError, match="query_obs has shape"):
-        model.loss({**b, "query_obs": np.zeros((4, 5, 2), np.float32)})
+        model.loss({**b, "query_obs": np.zeros((4, ENV.n_keypoints + 1, 2), np.float32)})
     with pytest.raises(ValueError, match="clip_steps"):
         model.loss({**b, "context_actions": b["context_actions"][:, :, :2]})
     with pytest.raises(ValueError, match="action_tokens must be ids"):
@@ -275,3 +276,44 @@ def test_tiny_overfit_drives_the_loss_down():
     model.eval()
     ids = model.generate(b)
     assert ids == [TOKENIZER.encode(a) for a in b["actions"]]
+
+
+def _ray(camera, pixel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of synthetic.project: camera centre and direction of the ray through a pixel."""
+    import math
+
+    eye = np.array(camera.position())
+    forward = np.array(camera.lookat) - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    t = math.tan(math.radians(camera.fovy_deg) / 2.0)
+    return eye, forward + pixel[0] * t * right - pixel[1] * t * up
+
+
+def test_synthetic_reach_is_well_posed_keypoints_and_camera_fix_the_expert_action():
+    """Given the camera, the keypoints determine the scene (targets on the table, the ee above
+    its shadow), so the expert's label is a function of the inputs; without those cues a
+    free 3-D point is ambiguous along its ray and no model can fit the labels."""
+    from icwm.models.synthetic import COLORS, expert_chunk
+
+    env = SyntheticReach(n_context=0, chunk=3)
+    b = env.batch(16, (45.0, 300.0), np.random.default_rng(3))
+    for kp, (az, _), text, actions in zip(
+        b["query_obs"], b["camera"], b["instruction"], b["actions"], strict=True
+    ):
+        camera = env.camera(az)
+
+        def on_table(pixel, camera=camera):
+            eye, ray = _ray(camera, pixel)
+            return eye - eye[2] / ray[2] * ray
+
+        shadow = on_table(kp[1])
+        eye, ray = _ray(camera, kp[0])
+        s = (shadow[:2] - eye[:2]) @ ray[:2] / (ray[:2] @ ray[:2])  # ray point above the shadow
+        ee = eye + s * ray
+        goal = on_table(kp[2 + COLORS.index(text.split()[2])])
+        np.testing.assert_allclose(expert_chunk(ee, goal, 3), actions, atol=1e-3)
+    legacy = SyntheticReach(table_targets=False, shadow_keypoint=False)
+    assert legacy.n_keypoints == env.n_keypoints - 1

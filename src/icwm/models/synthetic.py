@@ -6,6 +6,17 @@ camera at azimuth psi (``icwm.envs.psi.CameraConfig``). There is no base keypoin
 proprio, so one observation does not reveal the azimuth: a context-free policy (MV) can
 only guess the base-frame direction to the target, while EXP reads the angle and ICWM must
 infer it from clips of random displacement steps (their before/after projections).
+
+The scene is made *well posed*: given the camera, the keypoints determine the 3-D scene, so
+the expert's action is a function of (keypoints, instruction, psi). One pixel is a ray, so
+a free 3-D point is ambiguous in depth; hence the targets lie on the table (z = 0) and the
+end-effector also shows its *shadow*, the vertical projection onto the table (the ray
+through the shadow meets the table once, the ee lies on the vertical above it). Without
+these cues (``table_targets=False, shadow_keypoint=False``: targets and ee anywhere in the
+box) even an MLP given the fixed camera stalls at cosine ~0.82 to the expert's direction
+(MSE 0.115 regressing it), and a transformer's token NLL sits on that floor. Positions are
+drawn in a disc around the orbit centre, so their distribution does not hint at the
+azimuth either (a square box is 90-degree symmetric, not rotation invariant).
 """
 
 from __future__ import annotations
@@ -20,8 +31,8 @@ from icwm.types import ACTION_DIM
 
 COLORS = ("red", "green", "blue")
 STEP_M = 0.05  # metres moved by a unit action
-WORKSPACE_LO = np.array([-0.25, -0.25, 0.0])
-WORKSPACE_HI = np.array([0.25, 0.25, 0.25])
+WORKSPACE_RADIUS = 0.25  # metres, positions in a disc around the orbit centre
+WORKSPACE_HEIGHT = 0.25  # the ee's z in [0, WORKSPACE_HEIGHT]
 
 
 def project(points: np.ndarray, camera: CameraConfig) -> np.ndarray:
@@ -57,22 +68,34 @@ class SyntheticReach:
     chunk: int = 5
     elevation_deg: float = 35.0
     success_m: float = 0.02
+    table_targets: bool = True  # targets on the table (z = 0), not anywhere in the box
+    shadow_keypoint: bool = True  # also show the ee's vertical projection onto the table
 
     @property
     def n_keypoints(self) -> int:
-        return 1 + len(COLORS)  # end-effector first, then the targets
+        # end-effector first, (its shadow), then the targets
+        return 1 + int(self.shadow_keypoint) + len(COLORS)
 
     def camera(self, azimuth: float) -> CameraConfig:
         return CameraConfig(azimuth_deg=float(azimuth) % 360.0, elevation_deg=self.elevation_deg)
 
     def scenes(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> end-effectors [n, 3], targets [n, 3, 3], index of the instructed target [n]."""
-        points = rng.uniform(WORKSPACE_LO, WORKSPACE_HI, size=(n, 1 + len(COLORS), 3))
+        m = 1 + len(COLORS)
+        radius = WORKSPACE_RADIUS * np.sqrt(rng.uniform(size=(n, m)))  # uniform in the disc
+        angle = rng.uniform(0.0, 2 * np.pi, size=(n, m))
+        z = rng.uniform(0.0, WORKSPACE_HEIGHT, size=(n, m))
+        if self.table_targets:
+            z[:, 1:] = 0.0
+        points = np.stack([radius * np.cos(angle), radius * np.sin(angle), z], axis=-1)
         return points[:, 0], points[:, 1:], rng.integers(len(COLORS), size=n)
 
     def observe(self, ee: np.ndarray, targets: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
         """ee [n, 3], targets [n, 3, 3], azimuths [n] -> keypoints [n, K, 2]."""
-        points = np.concatenate([ee[:, None], targets], axis=1)
+        parts = [ee[:, None]]
+        if self.shadow_keypoint:
+            parts.append((ee * np.array([1.0, 1.0, 0.0]))[:, None])
+        points = np.concatenate([*parts, targets], axis=1)
         out = np.empty((*points.shape[:2], 2), dtype=np.float32)
         for az in np.unique(azimuths):
             rows = azimuths == az
