@@ -81,7 +81,7 @@ class PickPlaceExpert:
         self.rot_goal = axis_rotation([0.0, 0.0, 1.0], dyaw) @ self.rot0
         zmin, ztop = pts[:, 2].min(), pts[:, 2].max()
         if self.is_bowl:  # fingers straddle the wall, closing radially
-            radius = 0.5 * (xy @ close_axis[:2]).ptp() - 0.012
+            radius = 0.5 * np.ptp(xy @ close_axis[:2]) - 0.012
             self.grasp_offset = close_axis * radius
             self.grasp_offset[2] = ztop - 0.02 - centre[2]
         else:
