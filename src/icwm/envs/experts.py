@@ -129,11 +129,14 @@ class PickPlaceExpert(_Expert):
 
 
 class PushExpert(_Expert):
-    """Closed fingers behind the object, pushed along the line to the zone centre; if the
-    object drifts off the line, lift, go back behind it and start again."""
+    """Closed fingers behind the object, pushed along the line to the zone centre (the
+    line is re-planned from the object's current pose every step). If the object drifts
+    off the line, stalls or gets ahead of the gripper: lift straight up, travel above
+    everything to behind the object on the new line, descend and push again."""
 
     PUSH_Z = 0.022
     SAFE_Z = 0.1
+    PUSH_SPEED = 0.3  # per-axis cap while pushing: fast pushes tip the block over
 
     def reset(self) -> None:
         super().reset()
@@ -156,14 +159,25 @@ class PushExpert(_Expert):
         lateral = abs(rel[0] * d[1] - rel[1] * d[0])
         behind = -(rel @ d)
         self.timer += 1
-        if self.phase == 0:  # go above the pre-push point
+        if self.phase == 3:  # retreat straight up (never sweep sideways near the table)
+            if tcp[2] > self.SAFE_Z - 0.015:
+                self.phase = 0
+            else:
+                return self._move(np.array([tcp[0], tcp[1], self.SAFE_Z]), 1.0, yaw)
+        if self.phase == 0:  # above the pre-push point, at a height that clears everything
             goal = np.array([pre[0], pre[1], self.SAFE_Z])
             if np.linalg.norm(goal[:2] - tcp[:2]) < 0.01:
-                self.phase = 1
+                self.phase, self.timer = 1, 0
             return self._move(goal, 1.0, yaw)
         if self.phase == 1:  # descend behind the object
-            if self._near(pre, 0.01):
+            # Landed on something (the block pushed onto the plate, say): push from here.
+            if self._near(pre, 0.01) or self.timer > 15:
                 self.phase, self.timer = 2, 1
+                self.last_obj = obj[:2].copy()
+            # Come down vertically: off the pre point's column, go back above it first.
+            if np.linalg.norm(pre[:2] - tcp[:2]) > 0.02 and tcp[2] < self.SAFE_Z - 0.02:
+                self.phase = 3
+                return self._move(np.array([tcp[0], tcp[1], self.SAFE_Z]), 1.0, yaw)
             return self._move(pre, 1.0, yaw)
         # push: aim a little past the object's centre along d, correct the lateral drift;
         # if the object stops moving (wedged under a finger), back off and start again.
@@ -173,13 +187,12 @@ class PushExpert(_Expert):
         else:
             stalled = False
         if lateral > 0.02 or behind < 0.0 or stalled:
-            self.phase = 0
-            goal = np.array([tcp[0], tcp[1], self.SAFE_Z])
-            return self._move(goal, 1.0, yaw)
+            self.phase = 3
+            return self._move(np.array([tcp[0], tcp[1], self.SAFE_Z]), 1.0, yaw)
         target = obj[:2] - d * (back - 0.035)
         goal = np.array([*target, self.PUSH_Z])
         a = self._move(goal, 1.0, yaw)
-        a[:3] = np.clip(a[:3], -0.35, 0.35)  # push slowly: the object should not tumble
+        a[:3] = np.clip(a[:3], -self.PUSH_SPEED, self.PUSH_SPEED)
         return a
 
 

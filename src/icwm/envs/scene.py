@@ -263,9 +263,12 @@ def scene_xml(
           contype="0" conaffinity="0"/>
     <geom name="table_visual" type="box" size="0.65 0.55 0.02" pos="0.05 0 -0.02"
           material="table" contype="0" conaffinity="0"/>
-    <!-- The table top collides as a plane: fewer contact points than box-on-box. -->
+    <!-- The table top collides as a plane: fewer contact points than box-on-box. Its
+         priority makes its friction the contact's (MuJoCo otherwise takes the larger of
+         the two, the objects' 1.0): at 1.0 a block pushed by a finger spanning its face
+         is on the verge of tipping over its front edge (tips when mu > w/h = 1). -->
     <geom name="table" type="plane" size="0.65 0.55 0.01" pos="0.05 0 0" rgba="0 0 0 0"
-          contype="1" conaffinity="3" friction="0.5 0.01 0.001"/>
+          contype="1" conaffinity="3" friction="0.5 0.01 0.001" condim="4" priority="1"/>
     {_robot_xml(morphology)}
     {objects}
     {extra}
