@@ -9,6 +9,7 @@ so it stays a function of (seed, step) and resumes exactly.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 import warnings
@@ -127,7 +128,19 @@ def fit(
     AcceleratorState._reset_state()
     # find_unused_parameters: an MV model never touches its clip encoder.
     ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
-    accelerator = Accelerator(mixed_precision=cfg.mixed_precision, kwargs_handlers=[ddp])
+    # cpu=True without CUDA: otherwise accelerate ignores torchrun's WORLD_SIZE on a CPU
+    # machine and starts independent processes that all write the same run directory.
+    accelerator = Accelerator(
+        mixed_precision=cfg.mixed_precision,
+        cpu=not torch.cuda.is_available(),
+        kwargs_handlers=[ddp],
+    )
+    launched = int(os.environ.get("WORLD_SIZE", "1"))
+    if launched != accelerator.num_processes:
+        raise RuntimeError(
+            f"launched with WORLD_SIZE={launched} but accelerate set up "
+            f"{accelerator.num_processes} process(es); check the launcher configuration"
+        )
     resume_from = _prepare_run_dir(cfg, accelerator)
     run_dir = Path(cfg.out)
 

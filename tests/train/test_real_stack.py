@@ -1,0 +1,58 @@
+"""run_training and load_model over the real DemoDataset, tokenizer and SmallICWM."""
+
+import dataclasses
+import functools
+import json
+
+import pytest
+import torch
+from tiny_real import tiny_config
+
+from icwm.data.dataset import DemoDataset, collate
+from icwm.train.checkpoint import load_model
+from icwm.train.commands import run_training
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("variant", ["mv", "exp", "icwm"])
+def test_run_training_then_load_model_generates(tmp_path, variant):
+    run_dir = run_training(tiny_config(tmp_path, variant))
+    model, tokenizer, cfg = load_model(run_dir)
+    assert cfg.model.variant == variant and not model.training
+    assert cfg.data.n_context == (2 if variant == "icwm" else 0)  # data follows the model
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["model"]["instruction_vocab"] == list(cfg.model.instruction_vocab)
+    assert "red" in cfg.model.instruction_vocab
+    batch = collate([DemoDataset(cfg.data)[i] for i in range(2)])
+    ids = model.generate(batch, max_new_tokens=8)
+    assert len(ids) == 2 and all(0 <= i < tokenizer.vocab_size for row in ids for i in row)
+
+
+def test_real_stack_resumes_exactly(tmp_path, monkeypatch):
+    from icwm.train import loop
+
+    straight, _, _ = load_model(run_training(tiny_config(tmp_path, out=str(tmp_path / "a"))))
+
+    cfg = tiny_config(tmp_path, out=str(tmp_path / "b"), resume=True)
+    # Interrupt after 4 of 6 steps (last checkpoint: 3), as a kill would.
+    with monkeypatch.context() as m:
+        m.setattr(loop, "fit", functools.partial(loop.fit, stop_after=4))
+        run_training(cfg)
+    assert (tmp_path / "b" / "checkpoints" / "latest").read_text().strip() == "step_00000003"
+    resumed, _, _ = load_model(run_training(cfg))
+    for (k, a), b in zip(straight.state_dict().items(), resumed.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7, msg=k)
+
+
+def test_mismatched_tokenizer_horizon_is_named(tmp_path):
+    cfg = tiny_config(tmp_path)
+    bad = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, chunk=4))
+    with pytest.raises(ValueError, match="chunks of 5 steps but model.chunk=4"):
+        run_training(bad)
