@@ -56,3 +56,20 @@ def test_mismatched_tokenizer_horizon_is_named(tmp_path):
     bad = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, chunk=4))
     with pytest.raises(ValueError, match="chunks of 5 steps but model.chunk=4"):
         run_training(bad)
+
+
+def test_icwm_train_command_line(tmp_path, capsys):
+    from icwm import cli
+
+    cfg = tiny_config(tmp_path)
+    args = ["train", "--preset", "cpu-small", "--data.path", cfg.data.path]
+    args += ["--data.views", "stored", "--tokenizer", cfg.tokenizer, "--out", cfg.out]
+    args += ["--model.n-keypoints", "3", "--model.n-layer", "1", "--model.d-model", "32"]
+    args += ["--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]
+    cli.main(args)
+    assert "run directory" in capsys.readouterr().out
+    _, _, saved = load_model(cfg.out)
+    assert saved.steps == 2 and saved.lr == 1e-3 and saved.model.n_layer == 1  # preset + flags
+    with pytest.raises(FileExistsError, match="--resume"):
+        cli.main(args)
+    cli.main([*args, "--resume"])  # already complete: resumes at step 2 and stops

@@ -57,7 +57,14 @@ def test_run_dir_has_config_tensorboard_and_checkpoints(tmp_path):
     run = tmp_path / "run"
     saved = json.loads((run / "config.json").read_text())
     assert saved["steps"] == 8 and saved["model"]["variant"] == cfg.model.variant
-    assert list((run / "tb").glob("events.out.tfevents.*"))
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tb"))
+    events.Reload()
+    for tag in ("loss", "lr", "grad_norm", "samples_per_s"):
+        assert [e.step for e in events.Scalars(f"train/{tag}")] == [2, 4, 6, 8], tag
+    lrs = [e.value for e in events.Scalars("train/lr")]
+    assert lrs[0] > lrs[1] > lrs[2] > lrs[3]  # warmup is over by step 2, cosine decays
     ckpts = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert ckpts == ["latest", "step_00000008"]  # older ones pruned, no temp dirs left
     state = json.loads((run / "checkpoints" / "step_00000008" / "trainer_state.json").read_text())
