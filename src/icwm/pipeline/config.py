@@ -52,13 +52,16 @@ class TrainStage:
     )
     variants: tuple[str, ...] = VARIANTS
     context_source: Literal["segments", "probes"] = "segments"  # the paper: segments
-    steps: int = 1200
+    steps: int = 800
     batch_size: int = 64
     lr: float = 1e-3
     warmup_steps: int = 100
     seed: int = 0
     mixed_precision: Literal["no", "bf16", "fp16"] = "no"
     num_workers: int = 0  # DataLoader processes (not hashed)
+    # torch threads while training; 0: torch's default. 1 is ~3x faster on a 2-core
+    # machine shared with other jobs (measured), the default is faster alone. (not hashed)
+    threads: int = 0
     ckpt_every: int = 200  # (not hashed) a killed run resumes from the last one
 
 
@@ -68,7 +71,7 @@ class EvalStage:
     context ablations."""
 
     azimuths: str = "all"  # the 8 seen + 6 unseen
-    episodes: int = 6  # per task and viewpoint (fixed initial states 0..episodes-1)
+    episodes: int = 4  # per task and viewpoint (fixed initial states 0..episodes-1)
     ablations: tuple[str, ...] = ABLATIONS
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
     n_probes: int = 20

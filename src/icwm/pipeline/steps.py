@@ -164,6 +164,21 @@ def evaluate(e_cfg: Any) -> Path:
         torch.set_num_threads(threads)
 
 
+def train(t_cfg: Any, threads: int) -> Path:
+    """run_training with ``threads`` torch threads (0: leave torch's default)."""
+    import torch
+
+    from icwm.train.commands import run_training
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        return run_training(t_cfg)
+    finally:
+        torch.set_num_threads(before)
+
+
 def _hashed(c: Any, *drop: str) -> dict[str, Any]:
     """A sub-config as a dict without the fields that do not change its result."""
     d = dataclasses.asdict(c)
@@ -183,7 +198,6 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     from icwm.data.commands import collect
     from icwm.data.rendering import probe, render
     from icwm.tokenizers.commands import fit
-    from icwm.train.commands import run_training
 
     stages: list[Stage] = []
     c_cfg = collect_config(cfg, lay)
@@ -204,33 +218,31 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     h_tok = config_hash("tokenizer", h_collect, _hashed(f_cfg, *_SPEED))
     stages.append(Stage("tokenizer", h_tok, lambda: fit(f_cfg), _rm(lay.tokenizer)))
 
-    h_train: dict[str, str] = {}
+    # Each model is evaluated right after it is trained, so a long run shows its first
+    # numbers early; the ablations (of icwm) come last.
     for v in cfg.train.variants:
         t_cfg = train_config(cfg, lay, v)
-        h_train[v] = config_hash("train", h_data, h_tok, _hashed(t_cfg, *_SPEED_TRAIN))
+        h_train = config_hash("train", h_data, h_tok, _hashed(t_cfg, *_SPEED_TRAIN))
         stages.append(
             Stage(
                 f"train_{v}",
-                h_train[v],
-                lambda t_cfg=t_cfg: run_training(t_cfg),
+                h_train,
+                lambda t_cfg=t_cfg: train(t_cfg, cfg.train.threads),
                 _rm(lay.run_dir(v)),
             )
         )
-
-    evals = [(v, "none") for v in cfg.train.variants]
-    evals += [("icwm", a) for a in cfg.eval.ablations]
-    for v, a in evals:
-        e_cfg = eval_config(cfg, lay, v, a)
-        digest = config_hash("eval", h_train[v], _hashed(e_cfg, *_SPEED_EVAL))
-        name = f"eval_{v}" if a == "none" else f"ablation_{a}"
-        stages.append(
-            Stage(
-                name,
-                digest,
-                lambda e_cfg=e_cfg: evaluate(e_cfg),
-                _rm(lay.results(v, a), lay.results(v, a).parent / "gifs" / f"{v}_{a}_random"),
+        evals = [(v, "none")] + [(v, a) for a in cfg.eval.ablations if v == "icwm"]
+        for _, ablation in evals:
+            e_cfg = eval_config(cfg, lay, v, ablation)
+            results = lay.results(v, ablation)
+            stages.append(
+                Stage(
+                    f"eval_{v}" if ablation == "none" else f"ablation_{ablation}",
+                    config_hash("eval", h_train, _hashed(e_cfg, *_SPEED_EVAL)),
+                    lambda e_cfg=e_cfg: evaluate(e_cfg),
+                    _rm(results, results.parent / "gifs" / f"{v}_{ablation}_random"),
+                )
             )
-        )
     return stages
 
 
