@@ -40,6 +40,7 @@ class ContextSizeConfig:
     out_dir: str = "runs/analysis"
     sizes: tuple[int, ...] = (0, 1, 3, 5, 8)
     latency_steps: int = 20
+    latency_threads: int = 1  # torch threads while timing (fewer = less noise on shared cores)
     eval: EvalSettings = EvalSettings()
 
     def __post_init__(self) -> None:
@@ -47,8 +48,12 @@ class ContextSizeConfig:
             raise ValueError("sizes must be non-empty and >= 0, latency_steps >= 1")
 
 
-def step_latency_ms(policy, ev: EvalSettings, steps: int, warmup: int = 3) -> float:
+def step_latency_ms(
+    policy, ev: EvalSettings, steps: int, warmup: int = 3, threads: int = 1
+) -> float:
     """Median ms per predict_action on one probed scene (first task, first azimuth)."""
+    import torch
+
     from icwm.envs.tabletop import TabletopConfig, TabletopEnv
     from icwm.envs.tasks import resolve_tasks
 
@@ -60,13 +65,17 @@ def step_latency_ms(policy, ev: EvalSettings, steps: int, warmup: int = 3) -> fl
     rng = np.random.default_rng(0)
     if policy.uses_context:
         policy.set_context(policy.probe(env, n_probes=ev.n_probes, rng=rng))
-    times = []
-    for i in range(warmup + steps):
-        t0 = time.perf_counter()
-        policy.predict_action(obs, env.instruction)
-        if i >= warmup:
-            times.append(1000 * (time.perf_counter() - t0))
-    env.close()
+    times, before = [], torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for i in range(warmup + steps):
+            t0 = time.perf_counter()
+            policy.predict_action(obs, env.instruction)
+            if i >= warmup:
+                times.append(1000 * (time.perf_counter() - t0))
+    finally:
+        torch.set_num_threads(before)
+        env.close()
     return statistics.median(times)
 
 
@@ -98,14 +107,16 @@ def context_size(cfg: ContextSizeConfig) -> Path:
     rows, csv_rows, rates, latencies = [], [], [], []
     if cfg.mv:
         recs = evaluate(eval_config(ev, cfg.mv, out, "mv"))
-        ms = step_latency_ms(load_policy(cfg.mv), ev, cfg.latency_steps)
+        ms = step_latency_ms(load_policy(cfg.mv), ev, cfg.latency_steps,
+                             threads=cfg.latency_threads)  # fmt: skip
         r = success(recs)
         rows.append(["MV", "-", r.pct_ci(), f"{ms:.1f}", "1.00"])
         csv_rows.append(["mv", 0, r.successes, r.trials, f"{ms:.3f}"])
         mv_ms = ms
     for n in cfg.sizes:
         recs = evaluate(eval_config(ev, cfg.icwm, out, f"icwm@N{n}", n_context=n))
-        ms = step_latency_ms(load_policy(cfg.icwm, n_context=n), ev, cfg.latency_steps)
+        policy = load_policy(cfg.icwm, n_context=n)
+        ms = step_latency_ms(policy, ev, cfg.latency_steps, threads=cfg.latency_threads)
         r = success(recs)
         ratio = f"{ms / mv_ms:.2f}" if cfg.mv else "-"
         rows.append([f"ICWM N={n}", str(n), r.pct_ci(), f"{ms:.1f}", ratio])
@@ -117,10 +128,14 @@ def context_size(cfg: ContextSizeConfig) -> Path:
         "## Analysis: context size",
         "",
         provenance({"ICWM": cfg.icwm, "MV": cfg.mv}, ev,
-                   f"latency: median of {cfg.latency_steps} steps in one process "
-                   f"({os.cpu_count()} cores, shared), the pool encoded once"),
+                   f"latency: median of {cfg.latency_steps} steps in one process, "
+                   f"{cfg.latency_threads} torch thread(s), {os.cpu_count()} cores shared "
+                   f"(load average {os.getloadavg()[0]:.1f} at the end), pool encoded once"),
         "",
         md_table(["condition", "N", "success % [95% CI]", "ms / step", "x MV"], rows),
+        "",
+        "ms / step decodes until the end id, so rows also differ by how many ids the model "
+        "emits per chunk; `icwm bench latency` times fixed-length decoding.",
         "",
         "![success and latency against N](context_size.png)",
     ]  # fmt: skip

@@ -193,7 +193,7 @@ def identifiability(cfg: IdentifiabilityConfig) -> Path:
         md_table(header, rows),
         "",
         f"![t-SNE of Psi(T) on held-out viewpoints](identifiability_tsne.png) (perplexity "
-        f"{perp:g})",
+        f"{perp:.1f})",
     ]  # fmt: skip
     return write_outputs(out, "identifiability", "\n".join(md),
                          {"probe": csv_text(["azimuth", "probe_error_deg", "silhouette"],
