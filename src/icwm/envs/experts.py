@@ -77,6 +77,14 @@ class PickPlaceExpert(_Expert):
     """Above the object -> down -> close -> lift -> over the receptacle -> lower -> open."""
 
     LIFT_Z = 0.16
+    # Per-axis cap while holding the object over the table: at full expert speed the
+    # start of the carry can shear it out of the pads (20 % of episodes, 70 % arm).
+    CARRY_SPEED = 0.35
+
+    def _carry(self, goal: np.ndarray) -> np.ndarray:
+        a = self._move(goal, 1.0)
+        a[:3] = np.clip(a[:3], -self.CARRY_SPEED, self.CARRY_SPEED)
+        return a
 
     def act(self, obs_or_env=None) -> np.ndarray:
         o, rec = _spec(self.spec.obj), _spec(self.spec.target)
@@ -114,12 +122,12 @@ class PickPlaceExpert(_Expert):
         if self.phase == 4:  # carry
             if np.linalg.norm(over[:2] - self.env.tcp_pos()[:2]) < 0.008:
                 self.phase, self.timer = 5, 0
-            return self._move(over, 1.0)
+            return self._carry(over)
         if self.phase == 5:  # lower
             place = np.array([rec_pos[0], rec_pos[1], top + 0.004])
             if self._near(place, 0.008) or self.timer > 30:
                 self.phase, self.timer = 6, 0
-            return self._move(place, 1.0)
+            return self._carry(place)
         if self.phase == 6:  # release
             if self.timer > 6:
                 self.phase, self.timer = 7, 0
