@@ -114,3 +114,11 @@ def test_bf16_and_fp32_runs_share_a_process(tmp_path):
     for k in fp32:
         torch.testing.assert_close(bf16[k], fp32[k], rtol=0, atol=1e-2)
         assert torch.equal(again[k], fp32[k])
+
+
+def test_resume_with_a_refitted_tokenizer_is_refused(tmp_path):
+    cfg = toy_config(tmp_path, steps=4, resume=True)
+    fit_toy(cfg)
+    (tmp_path / "tok" / "tokenizer.json").write_text('{"kind": "toy", "vocab_size": 17}')
+    with pytest.raises(CheckpointError, match="tokenizer in .* differs"):
+        fit_toy(cfg)

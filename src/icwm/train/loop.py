@@ -8,6 +8,7 @@ so it stays a function of (seed, step) and resumes exactly.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -58,11 +59,24 @@ def _check_resume(cfg: TrainConfig, ckpt: Path) -> None:
             f"cannot resume from {ckpt}: the run's config differs in {fatal} "
             f"(checkpoint: {[_get(saved, d) for d in fatal]}, now: {[_get(cfg, d) for d in fatal]})"
         )
+    if _dir_digest(Path(cfg.tokenizer)) != _dir_digest(ckpt / "tokenizer"):
+        raise ckpt_io.CheckpointError(
+            f"cannot resume from {ckpt}: the tokenizer in {cfg.tokenizer} differs from the "
+            "one this run was trained with (its copy is in the checkpoint's tokenizer/)"
+        )
     if diff:
         warnings.warn(
             f"resuming {ckpt} with changed {diff}: the result will not match an uninterrupted run",
             stacklevel=2,
         )
+
+
+def _dir_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(path.rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(path).as_posix().encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()
 
 
 def _get(cfg: Any, dotted: str) -> Any:
