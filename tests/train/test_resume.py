@@ -71,6 +71,7 @@ def test_run_dir_has_config_tensorboard_and_checkpoints(tmp_path):
     assert state["step"] == 8 and state["samples_seen"] == 64 and state["epoch"] == 1
 
 
+@pytest.mark.slow  # ~5 s idle, 20 s on the shared cores (a fresh interpreter imports torch)
 def test_killed_process_resumes_to_the_same_weights(tmp_path):
     """SIGKILL a real training process after its first checkpoint, resume here."""
     import os
