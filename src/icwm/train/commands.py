@@ -84,7 +84,9 @@ PRESETS: dict[str, TrainConfig] = {
         model=ModelConfig(
             variant="icwm", obs_mode="keypoints", clip_layout="fused", d_model=128, n_layer=4
         ),
-        data=DatasetConfig(path="data/reach", obs_mode="keypoints"),
+        # in_memory: keypoints are small, and reading 2N+1 frames per sample from zarr
+        # otherwise costs more than the model step (measured: ~30 ms/sample, shared cores).
+        data=DatasetConfig(path="data/reach", obs_mode="keypoints", in_memory=True),
         tokenizer="data/tokenizer",
         out="runs/cpu-small-icwm",
         steps=1_500,
