@@ -212,6 +212,29 @@ def test_rgb_and_separate_layout_run_and_cache_matches():
     assert torch.allclose(logits, cached, atol=1e-5)
 
 
+@pytest.mark.parametrize("layout", ["fused", "separate"])
+def test_keypoint_tokens_one_token_per_keypoint_with_fourier_features(layout):
+    cfg = dataclasses.replace(
+        TINY, clip_layout=layout, keypoint_tokens=True, keypoint_frequencies=3
+    )
+    model, b = make(cfg), batch()
+    k = ENV.n_keypoints
+    assert cfg.image_tokens == k and model.query_len == k + cfg.max_instruction_words + 1
+    assert model.tokens_per_clip == (2 * k + 1 if layout == "separate" else 1)
+    features, tokens = model.obs_encoder(torch.as_tensor(b["query_obs"]))
+    assert features.shape == (4, 2 * k * 7) and tokens.shape == (4, k, cfg.d_model)
+    # a keypoint's token depends on that keypoint only (plus its index embedding)
+    moved = torch.as_tensor(b["query_obs"]).clone()
+    moved[:, 1] += 0.3
+    _, tokens2 = model.obs_encoder(moved)
+    changed = (tokens2 - tokens).abs().amax(dim=(0, 2)) > 1e-6
+    assert changed.tolist() == [i == 1 for i in range(k)]
+    logits, _ = model(b)
+    query_only = {key: v for key, v in b.items() if not key.startswith("context")}
+    cached, _ = model(query_only, context_cache=model.encode_context(b))
+    assert torch.allclose(logits, cached, atol=1e-5)
+
+
 def test_ablations_change_only_what_they_name():
     b = batch()
     for name in ABLATIONS[:-1]:

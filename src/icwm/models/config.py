@@ -106,6 +106,12 @@ class ModelConfig:
     spatial_keypoints: int = 16  # learned spatial-softmax keypoints per image (rgb)
     tokens_per_image: int = 1
     keypoint_hidden: int = 128  # MLP width of the keypoints-mode encoder
+    # keypoints: Fourier features sin/cos(2^k pi x), k < keypoint_frequencies, of every
+    # coordinate beside the raw value (0: raw coordinates only)
+    keypoint_frequencies: int = 0
+    # keypoints: one token per keypoint (an MLP of its coordinates plus a learned embedding
+    # of its index) instead of ``tokens_per_image`` tokens from one MLP over all K points
+    keypoint_tokens: bool = False
 
     # Instruction.
     instruction_vocab: tuple[str, ...] = DEFAULT_INSTRUCTION_VOCAB
@@ -162,6 +168,13 @@ class ModelConfig:
             raise ValueError(
                 f"image_size={self.image_size} too small for {len(self.conv_channels)} conv layers"
             )
+
+    @property
+    def image_tokens(self) -> int:
+        """Transformer tokens per observation."""
+        if self.obs_mode == "keypoints" and self.keypoint_tokens:
+            return self.n_keypoints
+        return self.tokens_per_image
 
     @property
     def context_size(self) -> int:

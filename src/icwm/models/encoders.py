@@ -7,6 +7,8 @@ only on the image, which is what makes the per-clip context cache possible.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -58,10 +60,27 @@ class KeypointEncoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.out_dim = 2 * cfg.n_keypoints
+        self.n_frequencies, self.n_keypoints = cfg.keypoint_frequencies, cfg.n_keypoints
+        self.out_dim = 2 * cfg.n_keypoints * (1 + 2 * self.n_frequencies)
+        self.register_buffer(
+            "frequencies", math.pi * 2.0 ** torch.arange(self.n_frequencies), persistent=False
+        )
 
     def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
-        return keypoints.float().flatten(1)
+        x = keypoints.float().flatten(1)
+        if not self.n_frequencies:
+            return x
+        phase = (x[..., None] * self.frequencies).flatten(1)
+        return torch.cat([x, phase.sin(), phase.cos()], dim=1)
+
+    def per_point(self, features: torch.Tensor) -> torch.Tensor:
+        """features [M, F] -> each keypoint's own features [M, K, F / K]."""
+        m, k = len(features), self.n_keypoints
+        x, rest = features[:, : 2 * k], features[:, 2 * k :].view(m, 2, 2 * k, -1)
+        parts = [x.view(m, k, 2)]
+        if self.n_frequencies:  # [M, sin/cos, 2K, F] -> [M, K, 2 * 2 * F]
+            parts.append(rest.view(m, 2, k, 2, -1).permute(0, 2, 1, 3, 4).flatten(2))
+        return torch.cat(parts, dim=-1)
 
 
 class ObsEncoder(nn.Module):
@@ -76,10 +95,15 @@ class ObsEncoder(nn.Module):
         self.cfg = cfg
         self.backbone = RGBEncoder(cfg) if cfg.obs_mode == "rgb" else KeypointEncoder(cfg)
         self.feature_dim = self.backbone.out_dim
+        self.per_keypoint = cfg.obs_mode == "keypoints" and cfg.keypoint_tokens
+        n_in, n_out = self.feature_dim, cfg.image_tokens * cfg.d_model
+        if self.per_keypoint:  # one token per keypoint from its own features
+            n_in, n_out = self.feature_dim // cfg.n_keypoints, cfg.d_model
+            self.keypoint_index = nn.Parameter(0.02 * torch.randn(cfg.n_keypoints, cfg.d_model))
         self.to_tokens = nn.Sequential(
-            nn.Linear(self.feature_dim, cfg.keypoint_hidden),
+            nn.Linear(n_in, cfg.keypoint_hidden),
             nn.GELU(),
-            nn.Linear(cfg.keypoint_hidden, cfg.tokens_per_image * cfg.d_model),
+            nn.Linear(cfg.keypoint_hidden, n_out),
         )
 
     def check(self, obs: torch.Tensor, what: str) -> None:
@@ -96,9 +120,10 @@ class ObsEncoder(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         features = self.backbone(obs)
-        tokens = self.to_tokens(features).view(
-            len(obs), self.cfg.tokens_per_image, self.cfg.d_model
-        )
+        if self.per_keypoint:
+            tokens = self.to_tokens(self.backbone.per_point(features)) + self.keypoint_index
+            return features, tokens
+        tokens = self.to_tokens(features).view(len(obs), self.cfg.image_tokens, self.cfg.d_model)
         return features, tokens
 
 

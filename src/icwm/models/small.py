@@ -47,13 +47,13 @@ class SmallICWM(ActionModel):
             self.tokens_per_clip = cfg.clip_tokens
         else:
             self.clip_action = ActionEmbedding(cfg)
-            self.tokens_per_clip = 2 * cfg.tokens_per_image + 1
+            self.tokens_per_clip = 2 * cfg.image_tokens + 1
         self.clip_slot = nn.Embedding(self.tokens_per_clip, d)  # position inside one clip
         self.words = WordTokenizer(cfg.instruction_vocab)
         self.instruction = InstructionEmbedding(len(self.words), d, cfg.number_frequencies)
         self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.use_proprio else None
         self.type_embedding = nn.Embedding(8, d)
-        self.query_len = cfg.tokens_per_image + cfg.max_instruction_words + int(cfg.use_proprio) + 1
+        self.query_len = cfg.image_tokens + cfg.max_instruction_words + int(cfg.use_proprio) + 1
         self.tail_position = nn.Embedding(self.query_len + cfg.max_action_tokens, d)
         self.action_embedding = nn.Embedding(self.action_vocab + 1, d)
         self.decoder = Decoder(d, cfg.n_layer, cfg.n_head, cfg.dropout)
@@ -97,7 +97,7 @@ class SmallICWM(ActionModel):
             types = torch.full((self.tokens_per_clip,), CLIP, device=device)
         else:
             clip = torch.cat([t_start, self.clip_action(actions.flatten(0, 1)), t_end], dim=1)
-            tpi = cfg.tokens_per_image
+            tpi = cfg.image_tokens
             types = torch.tensor(
                 [CLIP_START] * tpi + [CLIP_ACTION] + [CLIP_END] * tpi, device=device
             )

@@ -49,14 +49,18 @@ def project(points: np.ndarray, camera: CameraConfig) -> np.ndarray:
     return np.stack([(rel @ right) * scale, -(rel @ up) * scale], axis=-1).astype(np.float32)
 
 
-def expert_chunk(ee: np.ndarray, target: np.ndarray, steps: int) -> np.ndarray:
-    """The expert's next ``steps`` actions [steps, 7]: straight to the target, norm <= 1."""
+def expert_chunk(ee: np.ndarray, target: np.ndarray, steps: int, clip: str = "norm") -> np.ndarray:
+    """The expert's next ``steps`` actions [steps, 7] toward the target: ``norm``: straight,
+    speed <= 1 (as the env's); ``box``: each axis clipped to [-1, 1] on its own."""
     out = np.zeros((steps, ACTION_DIM), dtype=np.float32)
     out[:, 6] = -1.0  # gripper open
     pos = ee.copy()
     for t in range(steps):
         delta = (target - pos) / STEP_M
-        out[t, :3] = delta / max(1.0, float(np.linalg.norm(delta)))  # speed <= 1, as the env's
+        if clip == "box":
+            out[t, :3] = np.clip(delta, -1.0, 1.0)
+        else:
+            out[t, :3] = delta / max(1.0, float(np.linalg.norm(delta)))
         pos = pos + out[t, :3] * STEP_M
     return out
 
@@ -70,30 +74,35 @@ class SyntheticReach:
     success_m: float = 0.02
     table_targets: bool = True  # targets on the table (z = 0), not anywhere in the box
     shadow_keypoint: bool = True  # also show the ee's vertical projection onto the table
+    planar: bool = False  # ee, targets and every motion in the table plane (z = 0)
+    n_targets: int = 3  # coloured targets; the instruction names one (1: no selection)
+    expert_clip: str = "norm"  # expert_chunk's clip: "norm" or "box" (per axis)
 
     @property
     def n_keypoints(self) -> int:
         # end-effector first, (its shadow), then the targets
-        return 1 + int(self.shadow_keypoint) + len(COLORS)
+        return 1 + int(self.shadow_keypoint and not self.planar) + self.n_targets
 
     def camera(self, azimuth: float) -> CameraConfig:
         return CameraConfig(azimuth_deg=float(azimuth) % 360.0, elevation_deg=self.elevation_deg)
 
     def scenes(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """-> end-effectors [n, 3], targets [n, 3, 3], index of the instructed target [n]."""
-        m = 1 + len(COLORS)
+        """-> end-effectors [n, 3], targets [n, n_targets, 3], instructed target index [n]."""
+        m = 1 + self.n_targets
         radius = WORKSPACE_RADIUS * np.sqrt(rng.uniform(size=(n, m)))  # uniform in the disc
         angle = rng.uniform(0.0, 2 * np.pi, size=(n, m))
         z = rng.uniform(0.0, WORKSPACE_HEIGHT, size=(n, m))
         if self.table_targets:
             z[:, 1:] = 0.0
+        if self.planar:
+            z[:] = 0.0
         points = np.stack([radius * np.cos(angle), radius * np.sin(angle), z], axis=-1)
-        return points[:, 0], points[:, 1:], rng.integers(len(COLORS), size=n)
+        return points[:, 0], points[:, 1:], rng.integers(self.n_targets, size=n)
 
     def observe(self, ee: np.ndarray, targets: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
-        """ee [n, 3], targets [n, 3, 3], azimuths [n] -> keypoints [n, K, 2]."""
+        """ee [n, 3], targets [n, n_targets, 3], azimuths [n] -> keypoints [n, K, 2]."""
         parts = [ee[:, None]]
-        if self.shadow_keypoint:
+        if self.shadow_keypoint and not self.planar:
             parts.append((ee * np.array([1.0, 1.0, 0.0]))[:, None])
         points = np.concatenate([*parts, targets], axis=1)
         out = np.empty((*points.shape[:2], 2), dtype=np.float32)
@@ -111,6 +120,8 @@ class SyntheticReach:
         ee, targets, _ = self.scenes(b * n, rng)
         actions = np.zeros((b * n, self.clip_steps, ACTION_DIM), dtype=np.float32)
         actions[:, :, :3] = rng.uniform(-1.0, 1.0, size=(b * n, 1, 3))
+        if self.planar:
+            actions[:, :, 2] = 0.0
         actions[:, :, 6] = -1.0
         end = ee + actions[:, :, :3].sum(1) * STEP_M
         az = np.repeat(azimuths, n)
@@ -139,7 +150,10 @@ class SyntheticReach:
             "instruction": [f"reach the {COLORS[i]} block" for i in k],
             "camera": np.stack([az, np.full(batch_size, self.elevation_deg)], 1).astype(np.float32),
             "actions": np.stack(
-                [expert_chunk(e, g, self.chunk) for e, g in zip(ee, goal, strict=True)]
+                [
+                    expert_chunk(e, g, self.chunk, self.expert_clip)
+                    for e, g in zip(ee, goal, strict=True)
+                ]
             ),
         }
 
