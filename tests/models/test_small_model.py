@@ -233,6 +233,7 @@ def test_keypoint_tokens_one_token_per_keypoint_with_fourier_features(layout):
     query_only = {key: v for key, v in b.items() if not key.startswith("context")}
     cached, _ = model(query_only, context_cache=model.encode_context(b))
     assert torch.allclose(logits, cached, atol=1e-5)
+    assert len(model.generate(apply_context_ablation(b, "no_context"), max_new_tokens=2)) == 4
 
 
 def test_ablations_change_only_what_they_name():

@@ -76,10 +76,11 @@ class KeypointEncoder(nn.Module):
     def per_point(self, features: torch.Tensor) -> torch.Tensor:
         """features [M, F] -> each keypoint's own features [M, K, F / K]."""
         m, k = len(features), self.n_keypoints
-        x, rest = features[:, : 2 * k], features[:, 2 * k :].view(m, 2, 2 * k, -1)
-        parts = [x.view(m, k, 2)]
-        if self.n_frequencies:  # [M, sin/cos, 2K, F] -> [M, K, 2 * 2 * F]
-            parts.append(rest.view(m, 2, k, 2, -1).permute(0, 2, 1, 3, 4).flatten(2))
+        f = self.n_frequencies
+        parts = [features[:, : 2 * k].reshape(m, k, 2)]
+        if f:  # [M, sin/cos, K, 2, F] -> [M, K, 2 * 2 * F] (explicit sizes: M may be 0)
+            rest = features[:, 2 * k :].reshape(m, 2, k, 2, f)
+            parts.append(rest.permute(0, 2, 1, 3, 4).reshape(m, k, 4 * f))
         return torch.cat(parts, dim=-1)
 
 
