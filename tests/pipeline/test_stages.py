@@ -111,3 +111,31 @@ def test_invalid_settings_name_the_valid_choices():
         PipelineConfig(train=dataclasses.replace(PipelineConfig().train, variants=("bc",)))
     with pytest.raises(ValueError, match="valid: no_actions"):
         PipelineConfig(eval=dataclasses.replace(PipelineConfig().eval, ablations=("nope",)))
+
+
+def test_cpu_tokenizer_ignores_the_rotation_noise_of_reach_demos(tmp_path):
+    """Reach demos: a near-constant xyz move, +-0.002 rotation noise, gripper fixed. The
+    cpu preset's tokenizer must not spend tokens on that noise (FAST's quantile
+    normalisation stretched it to [-1, 1]: ~7 tokens per chunk, the first run's EXP 0%)."""
+    import numpy as np
+
+    from icwm.tokenizers import load_tokenizer
+    from icwm.tokenizers.chunks import sliding_chunks
+    from icwm.tokenizers.commands import FitConfig, fit, measure
+
+    rng = np.random.default_rng(0)
+    seqs = []
+    for _ in range(200):
+        move = rng.uniform(-0.6, 0.6, 3)
+        a = np.zeros((int(rng.integers(5, 9)), 7))
+        a[:, :3] = move + rng.normal(0, 0.003, (len(a), 3))
+        a[:, 3:5] = rng.normal(0, 0.002, (len(a), 2))
+        a[:, 6] = -1.0
+        seqs.append(a)
+    np.savez(tmp_path / "a.npz", **{f"s{i}": s for i, s in enumerate(seqs)})
+    t = PRESETS["cpu"].tokenizer
+    fit(FitConfig(out=tmp_path / "tok", actions=tmp_path / "a.npz", kind=t.kind,
+                  vocab_size=t.vocab_size, scale=t.scale, normalize=t.normalize))  # fmt: skip
+    stats = measure(load_tokenizer(tmp_path / "tok"), sliding_chunks(seqs, 5))
+    assert stats["tokens mean"] <= 3 and stats["abs err max"] < 0.15
+    assert stats["clipped values %"] == 0 and stats["decode failures"] == 0

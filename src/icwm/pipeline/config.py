@@ -33,12 +33,20 @@ class DataStage:
 
 @dataclasses.dataclass(frozen=True)
 class TokenizerStage:
-    """FAST on the demos' action chunks (``tokenizer fit``)."""
+    """FAST on the demos' action chunks (``tokenizer fit``).
+
+    unit, not FAST's quantile normalisation: the reach demos' rotation dims are +-0.002
+    noise that quantiles stretch to [-1, 1], so every chunk carried ~7 mostly-noise tokens
+    (vocab 512: 7.3 per chunk; unit: the noise rounds to 0). Scale 3 and a 64-id BPE give
+    about one token per chunk (max abs reconstruction error 0.09 of the [-1, 1] range, which
+    closed-loop replanning absorbs); measured on the cpu preset's demos, 2026-12-13:
+    held-out token NLL 1.66 vs 3.75 (quantile, 512) and 1.85 (unit, 64, scale 10).
+    """
 
     kind: Literal["fast", "binning"] = "fast"
-    vocab_size: int = 512
-    scale: float = 10.0
-    normalize: Literal["quantile", "unit"] = "quantile"
+    vocab_size: int = 64
+    scale: float = 3.0
+    normalize: Literal["quantile", "unit"] = "unit"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,7 +138,6 @@ PRESETS: dict[str, PipelineConfig] = {
     "tiny": PipelineConfig(
         out="runs/quickstart-tiny",
         data=DataStage(tasks="reach_red_block", episodes=8, workers=1),
-        tokenizer=TokenizerStage(vocab_size=64),
         train=TrainStage(model=_TINY_MODEL, steps=6, batch_size=8, warmup_steps=2, ckpt_every=3),
         eval=EvalStage(episodes=1, max_steps=10, n_probes=3, workers=1),
         preset="tiny",
@@ -155,7 +162,8 @@ PRESETS: dict[str, PipelineConfig] = {
     "gpu": PipelineConfig(
         out="runs/quickstart-gpu",
         data=DataStage(tasks="all", episodes=200, image_size=96),
-        tokenizer=TokenizerStage(vocab_size=1024),
+        # all tasks move the gripper and rotate: FAST's own scale, a larger vocabulary
+        tokenizer=TokenizerStage(vocab_size=1024, scale=10.0),
         train=TrainStage(
             model=ModelConfig(
                 obs_mode="rgb",
