@@ -6,6 +6,7 @@ A backend is any class with these methods; ``EvalConfig.backend`` names it as
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 import numpy as np
@@ -13,30 +14,39 @@ import numpy as np
 from icwm.envs.psi import SystemConfig
 
 
-class TabletopBackend:
-    def tasks(self, suite: str) -> tuple[str, ...]:
-        from icwm.envs.tasks import resolve_tasks
+class TaskSuiteBackend:
+    """What every backend shares: tasks come from a module with ``resolve_tasks``,
+    ``init_states`` and ``get_task`` (``icwm.envs.tasks``, ``icwm.envs.libero.suites``);
+    subclasses name that module and build the env and the expert."""
 
-        return resolve_tasks(suite)
+    task_module = "icwm.envs.tasks"
+
+    def _tasks(self):
+        return importlib.import_module(self.task_module)
+
+    def tasks(self, suite: str) -> tuple[str, ...]:
+        return self._tasks().resolve_tasks(suite)
 
     def n_init_states(self, task: str) -> int:
-        from icwm.envs.tasks import init_states
-
-        return len(init_states(task))
+        return len(self._tasks().init_states(task))
 
     def max_steps(self, task: str) -> int:
-        from icwm.envs.tasks import get_task
-
-        return get_task(task).max_steps
+        return self._tasks().get_task(task).max_steps
 
     def instruction(self, task: str) -> str:
-        from icwm.envs.tasks import get_task
-
-        return get_task(task).instruction
+        return self._tasks().get_task(task).instruction
 
     def init_state(self, task: str, episode: int) -> Any:
-        return episode  # TabletopEnv.reset(init_state=i) picks the task's i-th fixed layout
+        return episode  # env.reset(init_state=i) picks the task's i-th fixed initial state
 
+    def frame(self, env, obs) -> np.ndarray:
+        """[H, W, 3] uint8 of the evaluation camera, for GIFs (keypoint runs too)."""
+        if isinstance(obs, dict) and "image" in obs:
+            return np.asarray(obs["image"])
+        return env.render_views([env.psi.camera], "rgb")[0]
+
+
+class TabletopBackend(TaskSuiteBackend):
     def make_env(self, task: str, psi: SystemConfig, obs_mode: str, image_size: int):
         from icwm.envs.tabletop import TabletopConfig, TabletopEnv
 
@@ -48,9 +58,3 @@ class TabletopBackend:
         from icwm.envs.experts import expert_for
 
         return expert_for(env)
-
-    def frame(self, env, obs) -> np.ndarray:
-        """[H, W, 3] uint8 of the evaluation camera, for GIFs (keypoint runs too)."""
-        if isinstance(obs, dict) and "image" in obs:
-            return np.asarray(obs["image"])
-        return env.render_views([env.psi.camera], "rgb")[0]

@@ -19,11 +19,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Any
-
-import numpy as np
 
 from icwm.envs.psi import SystemConfig
+from icwm.eval.backend import TaskSuiteBackend
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,34 +42,13 @@ class LiberoOptions:
         )
 
 
-class LiberoBackend:
-    """Same methods as ``icwm.eval.backend.TabletopBackend``; tasks are ``suite:index``."""
+class LiberoBackend(TaskSuiteBackend):
+    """The tabletop backend's interface over LIBERO; tasks are ``suite:index``."""
+
+    task_module = "icwm.envs.libero.suites"
 
     def __init__(self, options: LiberoOptions | None = None) -> None:
         self.options = options or LiberoOptions.from_env()
-
-    def tasks(self, suite: str) -> tuple[str, ...]:
-        from icwm.envs.libero.suites import resolve_tasks
-
-        return resolve_tasks(suite)
-
-    def n_init_states(self, task: str) -> int:
-        from icwm.envs.libero.suites import init_states
-
-        return len(init_states(task))
-
-    def max_steps(self, task: str) -> int:
-        from icwm.envs.libero.suites import get_task
-
-        return get_task(task).max_steps
-
-    def instruction(self, task: str) -> str:
-        from icwm.envs.libero.suites import get_task
-
-        return get_task(task).instruction
-
-    def init_state(self, task: str, episode: int) -> Any:
-        return episode  # LiberoEnv.reset(init_state=i): the suite's i-th fixed state
 
     def make_env(self, task: str, psi: SystemConfig, obs_mode: str, image_size: int):
         from icwm.envs.libero.env import LiberoConfig, LiberoEnv
@@ -94,9 +71,3 @@ class LiberoBackend:
         from icwm.envs.libero.experts import expert_for
 
         return expert_for(env)
-
-    def frame(self, env, obs) -> np.ndarray:
-        """[H, W, 3] uint8 of the evaluation camera, for GIFs (keypoint runs too)."""
-        if isinstance(obs, dict) and "image" in obs:
-            return np.asarray(obs["image"])
-        return env.render_views([env.psi.camera], "rgb")[0]
