@@ -47,12 +47,24 @@ class RGBEncoder(nn.Module):
             in_channels = out_channels
         layers.append(nn.Conv2d(in_channels, cfg.spatial_keypoints, 1))
         self.stem = nn.Sequential(*layers)
+        # PyTorch's default conv init shrinks the signal at every layer (std 0.003 after
+        # this stem on real frames), which leaves every spatial softmax uniform: all
+        # keypoints sat at the image centre for every image and stayed there through
+        # training, so the policy was blind. He init keeps the signal's scale, and a
+        # learned per-keypoint temperature (starting sharp) lets attention peak.
+        for module in self.stem:
+            if isinstance(module, nn.Conv2d):
+                nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
+                nn.init.zeros_(module.bias)
+        self.log_temperature = nn.Parameter(
+            torch.full((cfg.spatial_keypoints, 1, 1), math.log(10.0))
+        )
         self.softmax = SpatialSoftmax()
         self.out_dim = 2 * cfg.spatial_keypoints
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = images.float() / 255.0 - 0.5
-        return self.softmax(self.stem(x)).flatten(1)
+        return self.softmax(self.stem(x) * self.log_temperature.exp()).flatten(1)
 
 
 class KeypointEncoder(nn.Module):
