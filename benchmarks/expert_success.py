@@ -33,23 +33,16 @@ def run_task(args: tuple[str, float, float, list[int]]) -> tuple[str, list[bool]
     """(task, link_scale, spacer_m, seeds) -> (task, success per seed, steps per seed)."""
     task, link_scale, spacer, seeds = args
     from icwm.envs import make_env
-    from icwm.envs.experts import expert_for
+    from icwm.envs.experts import run_expert_episode
     from icwm.envs.psi import Morphology, SystemConfig
 
     psi = SystemConfig(morphology=Morphology(link_scale=link_scale, spacer_m=spacer))
     env = make_env(task=task, obs_mode="keypoints", psi=psi)
-    expert = expert_for(env)
     wins, steps = [], []
     for seed in seeds:
-        env.reset(seed=seed)
-        expert.reset()
-        info = {"success": False}
-        for _ in range(env.max_steps):
-            _, _, terminated, truncated, info = env.step(expert.act(env))
-            if terminated or truncated:
-                break
-        wins.append(bool(info["success"]))
-        steps.append(env.steps)
+        won, n = run_expert_episode(env, seed)
+        wins.append(won)
+        steps.append(n)
     env.close()
     return task, wins, steps
 

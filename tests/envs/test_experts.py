@@ -2,23 +2,13 @@ import numpy as np
 import pytest
 
 from icwm.envs import make_env
-from icwm.envs.experts import expert_for
+from icwm.envs.experts import expert_for, run_expert_episode
 from icwm.envs.tasks import SUITES
 
 
 def _success_rate(task: str, seeds: range) -> float:
     env = make_env(task=task, obs_mode="keypoints")
-    expert = expert_for(env)
-    wins = []
-    for seed in seeds:
-        env.reset(seed=seed)
-        expert.reset()
-        info = {"success": False}
-        for _ in range(env.max_steps):
-            _, _, terminated, truncated, info = env.step(expert.act(env))
-            if terminated or truncated:
-                break
-        wins.append(info["success"])
+    wins = [run_expert_episode(env, seed)[0] for seed in seeds]
     return float(np.mean(wins))
 
 

@@ -210,3 +210,16 @@ EXPERTS = {"reach": ReachExpert, "push": PushExpert, "pick_place": PickPlaceExpe
 def expert_for(env) -> _Expert:
     """The scripted expert for ``env``'s task family (privileged state)."""
     return EXPERTS[env.spec.family](env)
+
+
+def run_expert_episode(env, seed: int) -> tuple[bool, int]:
+    """One scripted-expert episode from ``reset(seed)`` -> (success, control steps taken)."""
+    env.reset(seed=seed)
+    expert = expert_for(env)
+    expert.reset()
+    info = {"success": False}
+    for _ in range(env.max_steps):
+        _, _, terminated, truncated, info = env.step(expert.act(env))
+        if terminated or truncated:
+            break
+    return bool(info["success"]), env.steps
