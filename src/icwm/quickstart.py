@@ -21,5 +21,5 @@ def quickstart(cfg: PipelineConfig) -> None:
 
 
 def run(cfg: PipelineConfig) -> None:
-    """The quickstart pipeline with a named preset: --preset tiny | cpu | cpu-large | gpu."""
+    """The quickstart pipeline with a named preset: tiny | cpu | cpu-large | gpu | keypoints."""
     run_pipeline(cfg)

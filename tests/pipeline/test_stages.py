@@ -92,13 +92,19 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     assert names[:2] == ["collect", "render"]
     assert [f"train_{v}" for v in ("mv", "exp", "icwm")] == [n for n in names if "train" in n]
     assert len(set(s.digest for s in stages)) == len(stages)
-    assert not cfg.train.model.use_proprio and cfg.train.model.obs_mode == "rgb"
+    assert not cfg.train.model.use_proprio
+    # RGB except the keypoints check of the model issue; the data follow the model's mode.
+    assert cfg.train.model.obs_mode == ("keypoints" if name == "keypoints" else "rgb")
+    from icwm.pipeline.steps import render_config, train_config
+
+    assert render_config(cfg, Layout(tmp_path)).modes == cfg.train.model.obs_mode
+    assert train_config(cfg, Layout(tmp_path), "icwm").data.obs_mode == cfg.train.model.obs_mode
 
 
 def test_presets_are_registered_and_quickstart_defaults_to_cpu():
     for command in ("quickstart", "run"):
         _, config_type, presets = cli.load_command(command)
-        assert set(presets) == {"tiny", "cpu", "cpu-large", "gpu"}
+        assert set(presets) == {"tiny", "cpu", "cpu-large", "gpu", "keypoints"}
     assert config_type() == PRESETS["cpu"]
     cfg = tyro.cli(config_type, args=["--eval.episodes", "3"], default=PRESETS["tiny"])
     assert cfg.eval.episodes == 3 and cfg.data == PRESETS["tiny"].data

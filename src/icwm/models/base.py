@@ -49,6 +49,9 @@ class ActionModel(nn.Module, abc.ABC):
     """pi(action tokens | context clips, query observation, instruction)."""
 
     variant: str  # "mv" | "exp" | "icwm"
+    # Whether encode_context reads one shared clip pool [1, P, ...] plus context_index [B, N]
+    # (icwm.train.batches.SharedContextPool).
+    reads_context_pool: bool = False
 
     @abc.abstractmethod
     def loss(self, batch: dict[str, Any]) -> torch.Tensor:

@@ -32,6 +32,8 @@ CLIP, CLIP_START, CLIP_ACTION, CLIP_END, QUERY, INSTRUCTION, PROPRIO, ACTION = r
 
 
 class SmallICWM(ActionModel):
+    reads_context_pool = True  # encode_context accepts a shared pool + context_index
+
     def __init__(self, cfg: ModelConfig, tokenizer: Any):
         super().__init__()
         if cfg.backbone != "small":
@@ -67,8 +69,14 @@ class SmallICWM(ActionModel):
         Reads context_start [B, N, ...obs], context_actions [B, N, Kc, 7], context_end and
         context_mask [B, N] (optional, default all valid). N may be 0, and may exceed
         ``max_context`` (no parameter depends on N): a whole probe pool can be encoded once
-        and ``ContextCache.select`` draws from it.
+        and ``ContextCache.select`` draws from it. With ``context_index`` [B, n] the clip
+        tensors are one shared pool [1, P, ...] and row b reads clips ``context_index[b]``
+        (``icwm.train.batches.SharedContextPool``: each pool clip is encoded once).
         """
+        if batch.get("context_index") is not None:
+            index = as_tensor(batch["context_index"], self.device).long()
+            pool = {k: v for k, v in batch.items() if k != "context_index"}
+            return self.run_context(self.encode_context(pool).expand(len(index)).select(index))
         cfg, device = self.cfg, self.device
         start = as_tensor(batch["context_start"], device)
         actions = as_tensor(batch["context_actions"], device).float()

@@ -1,10 +1,11 @@
 """The quickstart pipeline's config: one frozen value per stage group, and the presets.
 
 ``PipelineConfig()`` *is* the ``cpu`` preset (what ``icwm quickstart`` runs with no flags);
-``PRESETS`` adds ``tiny`` (CI), ``cpu-large`` (an hour or two) and ``gpu`` (the paper's
-scale of data; a correct config, not runnable on this machine). Every field that changes a
-result is part of its stage's hash (see ``icwm.pipeline.stages``); fields that only change
-how fast it runs (workers, out) are not.
+``PRESETS`` adds ``tiny`` (CI), ``cpu-large`` (an hour or two), ``gpu`` (the paper's
+scale of data; a correct config, not runnable on this machine) and ``keypoints`` (perfect
+keypoints instead of images: the fast, decisive check that the context is used). Every
+field that changes a result is part of its stage's hash (see ``icwm.pipeline.stages``);
+fields that only change how fast it runs (workers, out) are not.
 """
 
 from __future__ import annotations
@@ -60,6 +61,10 @@ class TrainStage:
     )
     variants: tuple[str, ...] = VARIANTS
     context_source: Literal["segments", "probes"] = "segments"  # the paper: segments
+    # icwm: a batch's rows of one view share this many clips, each encoded once (0: every
+    # row its own N, as the paper). Measured at batch 64, N=5, 64 px on this CPU: an icwm
+    # step cost 6.5x an exp step with 0; see icwm.train.batches.SharedContextPool.
+    context_pool_per_view: int = 8
     steps: int = 800
     batch_size: int = 64
     lr: float = 1e-3
@@ -110,8 +115,6 @@ class PipelineConfig:
             raise ValueError(f"unknown ablations {bad}; valid: {', '.join(ABLATIONS)}")
         if self.eval.ablations and "icwm" not in self.train.variants:
             raise ValueError("the context ablations evaluate icwm: add it to train.variants")
-        if self.train.model.backbone == "small" and self.train.model.obs_mode != "rgb":
-            raise ValueError("the quickstart uses RGB images (train.model.obs_mode='rgb')")
         if self.train.model.use_proprio:
             raise ValueError("no proprio: with it one image reveals the azimuth (MISSION.md)")
 
@@ -179,10 +182,40 @@ PRESETS: dict[str, PipelineConfig] = {
             lr=5e-4,
             warmup_steps=1000,
             mixed_precision="bf16",
+            context_pool_per_view=0,  # the paper's own N clips per row
             num_workers=8,
             ckpt_every=2000,
         ),
         eval=EvalStage(episodes=50, ablation_azimuths="all", workers=16),
         preset="gpu",
+    ),
+    # Perfect keypoints (the TCP and the 8 objects projected into the camera; no robot-base
+    # point, no proprio), so one observation does not reveal the azimuth: MV must fail, EXP
+    # must succeed and ICWM must read the azimuth from its clips. One token per keypoint with
+    # Fourier features, the setting that left the no-information plateau quickest in the
+    # synthetic trials (icwm.models.synthetic); the slow test tests/pipeline/
+    # test_keypoints_learning.py runs this preset.
+    "keypoints": PipelineConfig(
+        out="runs/keypoints",
+        data=DataStage(tasks="reach", episodes=150),
+        train=TrainStage(
+            model=ModelConfig(
+                obs_mode="keypoints",
+                clip_layout="fused",
+                d_model=64,
+                n_layer=2,
+                n_head=4,
+                keypoint_hidden=64,
+                keypoint_tokens=True,
+                keypoint_frequencies=4,
+            ),
+            steps=700,
+            batch_size=256,
+            lr=2e-3,
+            context_pool_per_view=0,  # keypoints are cheap: every row its own clips
+            threads=1,
+        ),
+        eval=EvalStage(episodes=5, ablations=("no_context", "false_context")),
+        preset="keypoints",
     ),
 }

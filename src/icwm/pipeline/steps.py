@@ -88,7 +88,7 @@ def render_config(cfg: PipelineConfig, lay: Layout):
         path=str(lay.dataset),
         azimuths=cfg.data.azimuths,
         image_size=cfg.data.image_size,
-        modes="rgb",
+        modes=cfg.train.model.obs_mode,
         workers=cfg.data.workers,
     )
 
@@ -102,7 +102,7 @@ def probe_config(cfg: PipelineConfig, lay: Layout):
         n_probes=cfg.data.train_probes,
         clip_steps=cfg.train.model.clip_steps,
         image_size=cfg.data.image_size,
-        modes="rgb",
+        modes=cfg.train.model.obs_mode,
         workers=cfg.data.workers,
     )
 
@@ -123,13 +123,14 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str):
 
     t = cfg.train
     data = DatasetConfig(
-        path=str(lay.dataset), views=cfg.data.azimuths, obs_mode="rgb",
+        path=str(lay.dataset), views=cfg.data.azimuths, obs_mode=t.model.obs_mode,
         context_source=t.context_source, in_memory=True, seed=t.seed,
     )  # fmt: skip
     return TrainConfig(
         model=cfg.model_for(variant), data=data, tokenizer=str(lay.tokenizer),
         out=str(lay.run_dir(variant)), steps=t.steps, batch_size=t.batch_size, lr=t.lr,
         warmup_steps=t.warmup_steps, seed=t.seed, mixed_precision=t.mixed_precision,
+        context_pool_per_view=t.context_pool_per_view if variant == "icwm" else 0,
         num_workers=t.num_workers, ckpt_every=min(t.ckpt_every, t.steps),
         log_every=max(1, min(10, t.steps)), resume=True,
     ).aligned()  # fmt: skip

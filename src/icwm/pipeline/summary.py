@@ -31,13 +31,17 @@ def parameter_count(run_dir: Path) -> int | None:
 def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
     d, t, e, m = cfg.data, cfg.train, cfg.eval, cfg.train.model
     size = f"{params / 1e6:.2f}M parameters" if params else "parameters unknown"
+    if m.obs_mode == "rgb":
+        seen = f"as {d.image_size} px RGB (third-person camera, no proprio)"
+        encoder = f"conv {m.conv_channels} + {m.spatial_keypoints} spatial-softmax keypoints"
+    else:
+        seen = "as perfect keypoints (TCP + objects projected into the camera, no proprio)"
+        encoder = f"keypoint MLP ({m.keypoint_frequencies} Fourier frequencies)"
     return [
         f"- preset `{cfg.preset}`; output `{cfg.out}`",
         f"- tasks `{d.tasks}`: {d.episodes} expert demos per task, replayed and rendered "
-        f"from the `{d.azimuths}` azimuths as {d.image_size} px RGB (third-person camera, "
-        "no proprio)",
-        f"- model: small backbone, conv {m.conv_channels} + {m.spatial_keypoints} "
-        f"spatial-softmax keypoints, {m.clip_layout} clip tokens, d_model {m.d_model}, "
+        f"from the `{d.azimuths}` azimuths {seen}",
+        f"- model: small backbone, {encoder}, {m.clip_layout} clip tokens, d_model {m.d_model}, "
         f"{m.n_layer} layers ({size}); icwm reads N={m.n_context} clips of {m.clip_steps} "
         f"steps from `{t.context_source}`",
         f"- training: {', '.join(t.variants)} each {t.steps} steps x batch {t.batch_size}, "

@@ -161,3 +161,46 @@ class ActionTokenCollate:
         batch = self.collate(samples)
         batch["action_tokens"] = pad_token_ids(ids)
         return batch
+
+
+class SharedContextPool:
+    """samples -> ``collate(samples)`` with the context clips shared within each view.
+
+    A sample's context costs 2N images, which makes ICWM training ~6x slower per step than
+    MV on this CPU (measured, N=5, 64 px). The clips of a batch's rows that share a view
+    (``psi_key``) are interchangeable: any of them is a valid context for any row of that
+    view. So the first ``per_view`` clips drawn for a view's rows become that view's pool,
+    each pool clip is encoded once, and row j of the view reads pool clips (j + r) mod P,
+    r < N (distinct clips, a different combination per row; no RNG, so an exact resume
+    sees the same batch). The model gets ``context_start`` / ``context_actions`` /
+    ``context_end`` / ``context_mask`` as one pool [1, P, ...] and ``context_index`` [B, N]
+    into it (``SmallICWM.encode_context``). Across steps every clip is still drawn.
+    """
+
+    def __init__(self, collate: Callable[[list[dict]], dict], per_view: int):
+        if per_view < 1:
+            raise ValueError(f"per_view must be >= 1, got {per_view}")
+        self.collate, self.per_view = collate, per_view
+
+    def __call__(self, samples: list[dict[str, Any]]) -> dict[str, Any]:
+        batch = self.collate(samples)
+        n = batch["context_actions"].shape[1]
+        if n == 0:
+            return batch
+        if self.per_view < n:
+            raise ValueError(f"per_view={self.per_view} is below the {n} clips a row reads")
+        pool_rows: list[tuple[int, int]] = []  # (row, clip) of every pool clip
+        index = torch.empty(len(batch["psi_key"]), n, dtype=torch.long)
+        for key in dict.fromkeys(batch["psi_key"]):
+            rows = [b for b, k in enumerate(batch["psi_key"]) if k == key]
+            clips = [(b, c) for b in rows for c in range(n)][: self.per_view]
+            offset = len(pool_rows)
+            pool_rows += clips
+            for j, b in enumerate(rows):
+                index[b] = offset + (j + torch.arange(n)) % len(clips)
+        rows_t = torch.tensor([b for b, _ in pool_rows])
+        clips_t = torch.tensor([c for _, c in pool_rows])
+        for name in ("context_start", "context_actions", "context_end", "context_mask"):
+            batch[name] = batch[name][rows_t, clips_t][None]
+        batch["context_index"] = index
+        return batch

@@ -38,6 +38,10 @@ def run_training(cfg: TrainConfig) -> Path:
     # from the data deterministically, so a resumed run rebuilds the same model.
     instructions = sorted(set(dataset.instructions.values()))
     cfg = dataclasses.replace(cfg, model=with_instruction_vocab(cfg.model, instructions))
+    if cfg.model.obs_mode == "keypoints":
+        # K is a property of the data (the tabletop has 9: the TCP and 8 objects).
+        k = int(dataset[0]["query_obs"].shape[0])
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_keypoints=k))
     set_seed(cfg.seed)  # python, numpy, torch (and cuda): model init is seeded
     model = build_model(cfg.model, tokenizer)
     return fit(cfg, model, dataset, collate, tokenizer)

@@ -37,6 +37,10 @@ class TrainConfig:
     keep_checkpoints: int = 2  # newest checkpoints kept on disk (older ones are deleted)
     seed: int = 0
     mixed_precision: Literal["no", "bf16", "fp16"] = "no"
+    # icwm only: rows of a batch that share a view share a pool of this many clips, each
+    # encoded once (icwm.train.batches.SharedContextPool); 0: every row its own N clips, as
+    # the paper. 8 with N=5 cuts the images per batch of 64 from 704 to at most 192.
+    context_pool_per_view: int = 0
     # Continue from <out>/checkpoints/latest if there is one (else start fresh). Without it a
     # run directory that already holds checkpoints is refused rather than overwritten.
     resume: bool = False
@@ -51,6 +55,11 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.warmup_steps < 0 or self.num_workers < 0 or self.grad_clip < 0:
             raise ValueError("warmup_steps, num_workers and grad_clip must be >= 0")
+        if self.context_pool_per_view and self.context_pool_per_view < self.model.context_size:
+            raise ValueError(
+                f"context_pool_per_view={self.context_pool_per_view} must be 0 or at least "
+                f"the {self.model.context_size} clips a sample reads"
+            )
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:

@@ -22,7 +22,13 @@ import torch
 from torch import nn
 
 from icwm.train import checkpoint as ckpt_io
-from icwm.train.batches import ActionTokenCollate, SeededItems, StepBatchSampler, global_batch
+from icwm.train.batches import (
+    ActionTokenCollate,
+    SeededItems,
+    SharedContextPool,
+    StepBatchSampler,
+    global_batch,
+)
 from icwm.train.config import (
     RESUMABLE_CHANGES,
     TrainConfig,
@@ -177,6 +183,13 @@ def fit(
         start_step, samples_seen = state["step"], state["samples_seen"]
         accelerator.print(f"resumed from {resume_from} at step {start_step}")
 
+    if cfg.context_pool_per_view and model.variant == "icwm":
+        if not model.reads_context_pool:
+            raise ValueError(
+                f"context_pool_per_view needs a backbone that reads a shared clip pool; "
+                f"{type(model).__name__} does not (set --context-pool-per-view 0)"
+            )
+        collate = SharedContextPool(collate, cfg.context_pool_per_view)
     sampler = StepBatchSampler(
         len(dataset),
         cfg.batch_size,
