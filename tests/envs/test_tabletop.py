@@ -102,6 +102,24 @@ def test_reset_layouts_and_init_states():
         env.reset(init_state=50)
 
 
+def test_start_spread_moves_only_the_start_tcp():
+    home = TabletopEnv(TabletopConfig(task="reach_red_block", obs_mode="keypoints"))
+    spread = TabletopEnv(
+        TabletopConfig(task="reach_red_block", obs_mode="keypoints", start_spread_m=0.1)
+    )
+    offsets = []
+    for seed in range(6):
+        a, _ = home.reset(seed=seed)
+        b, _ = spread.reset(seed=seed)
+        np.testing.assert_allclose(a["keypoints"][1:], b["keypoints"][1:], atol=1e-3)  # objects
+        offsets.append(spread.tcp_pos() - home.tcp_pos())
+    offsets = np.array(offsets)
+    assert np.abs(offsets[:, :2]).max() <= 0.1 + 0.01 and np.abs(offsets[:, 2]).max() <= 0.045
+    assert np.linalg.norm(offsets[:, :2], axis=1).mean() > 0.03  # really spread
+    with pytest.raises(ValueError, match="start_spread_m"):
+        TabletopConfig(task="reach_red_block", start_spread_m=0.5)
+
+
 def test_actions_move_the_tcp_in_the_base_frame():
     env = make_env(task="reach_red_block", obs_mode="keypoints")
     env.reset(seed=0)

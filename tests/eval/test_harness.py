@@ -1,5 +1,6 @@
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from icwm.eval.config import EvalConfig
@@ -108,3 +109,32 @@ def test_worker_processes_and_a_dying_worker(tmp_path, fakes, monkeypatch):
             assert "worker process died" in r.error and not r.success
         else:
             assert r.success == fakes.expert_alone("far", r.episode)
+
+
+@pytest.mark.parametrize(("execute_steps", "calls"), [(0, 3), (2, 6), (1, 12)])
+def test_execute_steps_replans_after_that_many_actions_of_each_chunk(fakes, execute_steps, calls):
+    from icwm.envs.psi import SystemConfig
+    from icwm.eval.rollout import EpisodeSpec, RolloutOptions, run_episode
+
+    class Backwards:  # moves away from the target: never succeeds, runs max_steps
+        reads_context = False
+
+        def __init__(self):
+            self.calls = 0
+
+        def reset(self):
+            pass
+
+        def set_context(self, pool):
+            pass
+
+        def predict_action(self, obs, instruction):
+            self.calls += 1
+            return np.tile(np.array([-1, 0, 0, 0, 0, 0, -1], np.float32), (4, 1))
+
+    env = fakes.FakeBackend().make_env("far", SystemConfig(), "keypoints", 64)
+    spec = EpisodeSpec("fake", "far", SystemConfig().to_dict(), 0, 0, max_steps=12)
+    policy = Backwards()
+    out = run_episode(env, policy, spec, "reach", 0, RolloutOptions(execute_steps=execute_steps))
+    assert out.error is None and out.steps == 12 and not out.success
+    assert policy.calls == calls

@@ -37,6 +37,9 @@ class CollectConfig:
     table_texture: str = "default"
     max_steps: int | None = None  # None: the task's default
     clean: bool = True  # OpenVLA cleaning: drop failed episodes and no-op steps
+    # Start the TCP up to this far from home (TabletopConfig.start_spread_m): longer demos
+    # that cover the states a drifting policy visits. 0: the evaluation's home pose.
+    start_spread_m: float = 0.0
 
 
 def episode_id(task: str, seed: int, morphology: Morphology) -> str:
@@ -90,6 +93,7 @@ def collect(cfg: CollectConfig) -> CleaningCounts:
         distractors=cfg.distractors,
         table_texture=cfg.table_texture,
         max_steps=cfg.max_steps,
+        start_spread_m=cfg.start_spread_m,
     )
     for task, seed in tqdm(todo, desc="collect", unit="ep"):
         if task not in envs:
@@ -101,6 +105,7 @@ def collect(cfg: CollectConfig) -> CleaningCounts:
                 max_steps=cfg.max_steps,
                 distractors=cfg.distractors,
                 table_texture=cfg.table_texture,
+                start_spread_m=cfg.start_spread_m,
             )
             envs[task] = TabletopEnv(tcfg)
         env = envs[task]

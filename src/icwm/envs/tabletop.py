@@ -72,9 +72,17 @@ class TabletopConfig:
     table_texture: str = "default"
     control_hz: int = 20
     controller: ControllerConfig = ControllerConfig()
+    # Demonstrations only: start the TCP up to this far from the layout's home in x and y
+    # (z up to a third of it), drawn after the layout. Reach demos from home are ~5 steps
+    # of nearly straight lines, so a policy that drifts leaves the data at once; spread
+    # starts give longer demos through the states a policy drifts into. 0: the home pose
+    # (the fixed initial states used for evaluation).
+    start_spread_m: float = 0.0
 
     def __post_init__(self) -> None:
         get_task(self.task)
+        if not 0.0 <= self.start_spread_m <= 0.2:
+            raise ValueError(f"start_spread_m must be in [0, 0.2], got {self.start_spread_m}")
         if not 64 <= self.image_size <= 224:
             raise ValueError(f"image_size must be in [64, 224], got {self.image_size}")
         if self.obs_mode not in OBS_MODES:
@@ -187,7 +195,11 @@ class TabletopEnv:
                 mid = self._mocap[name]
                 d.mocap_pos[mid] = [xy[0], xy[1], m.body_pos[self._bodies[name], 2]]
                 d.mocap_quat[mid] = quat
-        q = self._home_joints(layout.home_tcp)
+        home = layout.home_tcp
+        if self.cfg.start_spread_m > 0:
+            spread = self.cfg.start_spread_m * np.array([1.0, 1.0, 1.0 / 3.0])
+            home = home + self._rng.uniform(-spread, spread)
+        q = self._home_joints(home)
         d.qpos[self._qadr] = q
         self.controller.reset(q)
         d.qpos[self._finger_adr] = self.controller.ctrl()[6]

@@ -24,6 +24,8 @@ class EvalConfig:
     seed: int = 7  # policy-side randomness (probing targets, clip sampling)
     max_steps: int = 0  # 0: the task family's limit
     wait_steps: int = 0  # no-op steps after reset before the policy acts
+    # Actions of each predicted chunk executed before replanning; 0: the whole chunk.
+    execute_steps: int = 0
     ablation: str = "none"  # none | no_actions | no_images | no_context | false_context
     strategy: str = "random"  # probing strategy: random | xy | z | r
     n_probes: int = 20  # probing actions per episode (the pool the context is drawn from)
@@ -52,6 +54,10 @@ class EvalConfig:
             raise ValueError(
                 f"need episodes >= 1 and first_episode >= 0, got {self.episodes}, "
                 f"{self.first_episode}"
+            )
+        if self.execute_steps < 0:
+            raise ValueError(
+                f"execute_steps must be >= 0 (0: whole chunk), got {self.execute_steps}"
             )
         if self.n_probes < 1:
             raise ValueError(f"n_probes must be >= 1, got {self.n_probes}")

@@ -109,7 +109,9 @@ class _Worker:
         self.policy = policy if policy is not None else build_policy(cfg, self.backend)
         self.env_key: tuple | None = None
         self.env = None
-        self.opts = RolloutOptions(cfg.ablation, cfg.strategy, cfg.n_probes, cfg.wait_steps)
+        self.opts = RolloutOptions(
+            cfg.ablation, cfg.strategy, cfg.n_probes, cfg.wait_steps, cfg.execute_steps
+        )
 
     def _env(self, spec: EpisodeSpec):
         key = (spec.task, spec.system.key)

@@ -52,6 +52,7 @@ class RolloutOptions:
     strategy: str = "random"  # probing strategy: random | xy | z | r
     n_probes: int = 20
     wait_steps: int = 0  # no-op steps after reset (LIBERO lets objects settle for 10)
+    execute_steps: int = 0  # actions of each chunk executed before replanning; 0: all
 
 
 @dataclasses.dataclass
@@ -128,7 +129,9 @@ def run_episode(
             chunk = np.asarray(policy.predict_action(obs, instruction), dtype=np.float32)
             if chunk.ndim != 2 or chunk.shape[-1] != 7 or len(chunk) == 0:
                 raise ValueError(f"policy returned actions of shape {chunk.shape}, want [T, 7]")
-            for action in chunk:  # execute the whole chunk, then replan
+            if opts.execute_steps:  # receding horizon: the chunk's first actions only
+                chunk = chunk[: opts.execute_steps]
+            for action in chunk:  # execute the chunk, then replan
                 obs = _obs(env.step(np.clip(action, -1.0, 1.0)))
                 steps += 1
                 if frame_fn is not None:

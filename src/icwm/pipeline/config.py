@@ -28,6 +28,7 @@ class DataStage:
     episodes: int = 150  # expert demos per task (seeds 0..episodes-1)
     azimuths: str = "train"  # views rendered for training (the paper's 8)
     image_size: int = 64  # RGB side; the model and the evaluation use the same
+    start_spread_m: float = 0.0  # demos start the TCP up to this far from home (collect)
     train_probes: int = 100  # clips per training view when train.context_source="probes"
     workers: int = 0  # render / probe processes; 0: one per core (not hashed)
 
@@ -89,6 +90,7 @@ class EvalStage:
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
     n_probes: int = 20
     max_steps: int = 0  # 0: the task family's limit
+    execute_steps: int = 0  # actions of each chunk executed before replanning; 0: all
     seed: int = 7
     workers: int = 2  # processes (not hashed)
     gif_episodes: int = 0  # GIFs per task x viewpoint (not hashed)

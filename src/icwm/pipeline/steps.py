@@ -78,7 +78,10 @@ def _clear_views(dataset: Path) -> Callable[[], None]:
 def collect_config(cfg: PipelineConfig, lay: Layout):
     from icwm.data.commands import CollectConfig
 
-    return CollectConfig(out=str(lay.dataset), tasks=cfg.data.tasks, episodes=cfg.data.episodes)
+    d = cfg.data
+    return CollectConfig(
+        out=str(lay.dataset), tasks=d.tasks, episodes=d.episodes, start_spread_m=d.start_spread_m
+    )
 
 
 def render_config(cfg: PipelineConfig, lay: Layout):
@@ -144,6 +147,7 @@ def eval_config(cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = 
         checkpoint=str(lay.run_dir(variant)), suite=cfg.data.tasks,
         azimuths=e.azimuths if ablation == "none" else e.ablation_azimuths,
         episodes=e.episodes, seed=e.seed, max_steps=e.max_steps, ablation=ablation,
+        execute_steps=e.execute_steps,
         n_probes=e.n_probes, label=variant, out=str(lay.results(variant, ablation)),
         workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
     )  # fmt: skip
