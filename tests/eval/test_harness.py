@@ -138,3 +138,17 @@ def test_execute_steps_replans_after_that_many_actions_of_each_chunk(fakes, exec
     out = run_episode(env, policy, spec, "reach", 0, RolloutOptions(execute_steps=execute_steps))
     assert out.error is None and out.steps == 12 and not out.success
     assert policy.calls == calls
+
+
+def test_camera_distance_and_fov_reach_every_episode(fakes, tmp_path):
+    from icwm.eval.harness import RunInfo, episode_specs
+
+    cfg = _cfg(tmp_path, camera_distance=1.1, fovy_deg=30.0, elevation_deg=40.0, episodes=2)
+    info = RunInfo(model="expert", variant="expert", n_context=0, obs_mode="keypoints",
+                   image_size=64, camera={})  # fmt: skip
+    specs = episode_specs(cfg, info, fakes.FakeBackend())
+    assert len(specs) == 2 * 2 * 2
+    cams = {(s.system.camera.distance, s.system.camera.fovy_deg, s.system.camera.elevation_deg)
+            for s in specs}  # fmt: skip
+    assert cams == {(1.1, 30.0, 40.0)}
+    assert {s.system.camera.azimuth_deg for s in specs} == {30.0, 45.0}

@@ -19,6 +19,8 @@ class EvalConfig:
     suite: str = "reach"  # suite name, task name, or a comma list (icwm.envs.tasks)
     azimuths: str = "all"  # train | heldout | all | comma list of degrees like "45,135"
     elevation_deg: float | None = None  # None: the checkpoint's (or the default) elevation
+    camera_distance: float | None = None  # None: the default orbit radius (metres)
+    fovy_deg: float | None = None  # None: the default field of view
     episodes: int = 10  # per task and viewpoint, from the task's fixed initial states
     first_episode: int = 0  # index of the first initial state (to split a run)
     seed: int = 7  # policy-side randomness (probing targets, clip sampling)

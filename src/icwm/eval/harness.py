@@ -76,8 +76,13 @@ def episode_specs(cfg: EvalConfig, info: RunInfo, backend) -> list[EpisodeSpec]:
     camera = dict(info.camera)
     if "lookat" in camera:
         camera["lookat"] = tuple(camera["lookat"])
-    if cfg.elevation_deg is not None:
-        camera["elevation_deg"] = cfg.elevation_deg
+    for field, value in (
+        ("elevation_deg", cfg.elevation_deg),
+        ("distance", cfg.camera_distance),
+        ("fovy_deg", cfg.fovy_deg),
+    ):
+        if value is not None:
+            camera[field] = value
     base = SystemConfig(camera=CameraConfig(**camera))
     specs = []
     for task in backend.tasks(cfg.suite):

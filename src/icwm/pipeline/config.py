@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from icwm.envs.psi import CameraConfig
 from icwm.models.config import ModelConfig
 
 VARIANTS = ("mv", "exp", "icwm")
@@ -29,6 +30,9 @@ class DataStage:
     azimuths: str = "train"  # views rendered for training (the paper's 8)
     image_size: int = 64  # RGB side; the model and the evaluation use the same
     start_spread_m: float = 0.0  # demos start the TCP up to this far from home (collect)
+    # The third-person camera's orbit radius and field of view (training and evaluation).
+    camera_distance: float = CameraConfig.distance
+    fovy_deg: float = CameraConfig.fovy_deg
     train_probes: int = 100  # clips per training view when train.context_source="probes"
     workers: int = 0  # render / probe processes; 0: one per core (not hashed)
 

@@ -91,6 +91,8 @@ def render_config(cfg: PipelineConfig, lay: Layout):
         path=str(lay.dataset),
         azimuths=cfg.data.azimuths,
         image_size=cfg.data.image_size,
+        distance=cfg.data.camera_distance,
+        fovy_deg=cfg.data.fovy_deg,
         modes=cfg.train.model.obs_mode,
         workers=cfg.data.workers,
     )
@@ -105,6 +107,8 @@ def probe_config(cfg: PipelineConfig, lay: Layout):
         n_probes=cfg.data.train_probes,
         clip_steps=cfg.train.model.clip_steps,
         image_size=cfg.data.image_size,
+        distance=cfg.data.camera_distance,
+        fovy_deg=cfg.data.fovy_deg,
         modes=cfg.train.model.obs_mode,
         workers=cfg.data.workers,
     )
@@ -147,7 +151,8 @@ def eval_config(cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = 
         checkpoint=str(lay.run_dir(variant)), suite=cfg.data.tasks,
         azimuths=e.azimuths if ablation == "none" else e.ablation_azimuths,
         episodes=e.episodes, seed=e.seed, max_steps=e.max_steps, ablation=ablation,
-        execute_steps=e.execute_steps,
+        execute_steps=e.execute_steps, camera_distance=cfg.data.camera_distance,
+        fovy_deg=cfg.data.fovy_deg,
         n_probes=e.n_probes, label=variant, out=str(lay.results(variant, ablation)),
         workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
     )  # fmt: skip
