@@ -171,3 +171,15 @@ def test_frame_reader_fast_path_matches_zarr_and_names_bad_chunks(small_store):
     (chunks / "6" / "0" / "0" / "0").write_bytes(bytes(raw))
     with pytest.raises(DatasetError, match="frame 6 chunk is corrupted"):
         reader.frame(eid, key, 6)
+
+
+def test_frame_reader_reads_keypoints_of_one_frame_episodes(store_factory, tmp_path):
+    # A 1-frame keypoints array has frame-sized chunks too; the reader once looked for it
+    # under images/ and reported the frame missing.
+    store, rig = store_factory(tmp_path / "one", lengths=(1, 4))
+    reader = FrameReader(store, "keypoints", store.episode_ids())
+    for eid in store.episode_ids():
+        for v, psi in enumerate(rig):
+            ref = store.view_array(eid, psi.key, "keypoints")[...]
+            assert reader.frame(eid, psi.key, 0)[0, 0] == v
+            np.testing.assert_array_equal(reader.frame(eid, psi.key, 0), ref[0])

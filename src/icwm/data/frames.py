@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from icwm.data.store import DatasetError, EpisodeStore
+from icwm.data.store import OBS_ARRAYS, DatasetError, EpisodeStore
 
 
 class FrameFile:
@@ -89,7 +89,10 @@ class FrameReader:
             if arr is None:
                 arr = self.store.view_array(episode_id, key, self.obs_mode)
                 if FrameFile.supports(arr):
-                    arr = FrameFile(self.store.view_dir(episode_id, key) / "images", arr)
+                    # the array's own directory: a 1-frame keypoints array also has
+                    # frame-sized chunks (reading "images" there was a bug)
+                    name = OBS_ARRAYS[self.obs_mode]
+                    arr = FrameFile(self.store.view_dir(episode_id, key) / name, arr)
                 self._open[(episode_id, key)] = arr
         return arr
 
