@@ -40,6 +40,7 @@ class CollectConfig:
     # Start the TCP up to this far from home (TabletopConfig.start_spread_m): longer demos
     # that cover the states a drifting policy visits. 0: the evaluation's home pose.
     start_spread_m: float = 0.0
+    layout: str = "box"  # object placement region: box | disc (TabletopConfig.layout)
 
 
 def episode_id(task: str, seed: int, morphology: Morphology) -> str:
@@ -94,6 +95,7 @@ def collect(cfg: CollectConfig) -> CleaningCounts:
         table_texture=cfg.table_texture,
         max_steps=cfg.max_steps,
         start_spread_m=cfg.start_spread_m,
+        layout=cfg.layout,
     )
     for task, seed in tqdm(todo, desc="collect", unit="ep"):
         if task not in envs:
@@ -106,6 +108,7 @@ def collect(cfg: CollectConfig) -> CleaningCounts:
                 distractors=cfg.distractors,
                 table_texture=cfg.table_texture,
                 start_spread_m=cfg.start_spread_m,
+                layout=cfg.layout,
             )
             envs[task] = TabletopEnv(tcfg)
         env = envs[task]

@@ -44,6 +44,7 @@ from icwm.envs.scene import (
     scene_xml,
 )
 from icwm.envs.tasks import (
+    LAYOUTS,
     get_task,
     init_states,
     place_success,
@@ -78,9 +79,12 @@ class TabletopConfig:
     # starts give longer demos through the states a policy drifts into. 0: the home pose
     # (the fixed initial states used for evaluation).
     start_spread_m: float = 0.0
+    layout: str = "box"  # where objects are placed: box (default) | disc (icwm.envs.tasks)
 
     def __post_init__(self) -> None:
         get_task(self.task)
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {self.layout!r}; valid: {', '.join(LAYOUTS)}")
         if not 0.0 <= self.start_spread_m <= 0.2:
             raise ValueError(f"start_spread_m must be in [0, 0.2], got {self.start_spread_m}")
         if not 64 <= self.image_size <= 224:
@@ -181,7 +185,7 @@ class TabletopEnv:
             seed = seeds[init_state]
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        layout = sample_layout(self.spec, self._rng, self.cfg.distractors)
+        layout = sample_layout(self.spec, self._rng, self.cfg.distractors, self.cfg.layout)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         for name, xy in layout.xy.items():

@@ -26,6 +26,14 @@ N_INIT_STATES = 50
 LAYOUT_LO, LAYOUT_HI = np.array([-0.14, -0.26]), np.array([0.14, 0.26])
 LAYOUT_RADIUS = (0.2, 0.46)
 HOME_TCP = np.array([-0.02, 0.0, 0.18])  # start TCP (world), jittered per layout
+# "disc" layouts: objects uniform in a disc around the home TCP. The default box is longer
+# in y than in x and cut by the distance to the base, so the projected layout alone tells
+# the camera azimuth (an MLP on one frame's object keypoints: 90 % over 8 views, measured);
+# in a disc the layout's distribution is the same from every azimuth.
+# Blocks and cylinders (what reach / push / pick act on) within 0.14 m, the larger static
+# objects within 0.24 m (reach never needs to reach them).
+DISC_RADIUS = {"free": 0.14, "static": 0.24}
+LAYOUTS = ("box", "disc")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,9 +145,26 @@ class Layout:
     home_tcp: np.ndarray
 
 
-def sample_layout(task: TaskSpec, rng: np.random.Generator, n_distractors: int = 0) -> Layout:
-    """Non-overlapping positions for all objects (rejection sampling). Push tasks keep the
-    block at least 12 cm from its zone so there is something to push."""
+def _candidates(shape: str, rng: np.random.Generator, margin: float, radius: float) -> np.ndarray:
+    """64 candidate object centres [64, 2] (world xy) for ``shape`` ("box" or "disc")."""
+    if shape == "box":
+        c = rng.uniform(LAYOUT_LO + margin, LAYOUT_HI - margin, (64, 2))
+        r_base = np.linalg.norm(c - BASE_POS[:2], axis=1)
+        good = (r_base >= LAYOUT_RADIUS[0]) & (r_base <= LAYOUT_RADIUS[1])
+        return np.where(good[:, None], c, np.nan)
+    r = (radius - margin) * np.sqrt(rng.uniform(0, 1, 64))
+    theta = rng.uniform(-np.pi, np.pi, 64)
+    return HOME_TCP[:2] + np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
+
+
+def sample_layout(
+    task: TaskSpec, rng: np.random.Generator, n_distractors: int = 0, shape: str = "box"
+) -> Layout:
+    """Non-overlapping positions for all objects (rejection sampling) in the ``shape``
+    region (``LAYOUTS``). Push tasks keep the block at least 12 cm from its zone so there
+    is something to push."""
+    if shape not in LAYOUTS:
+        raise ValueError(f"unknown layout {shape!r}; valid: {', '.join(LAYOUTS)}")
     clearance = 0.02
     for _ in range(200):
         placed: list[tuple[np.ndarray, float]] = []
@@ -147,9 +172,9 @@ def sample_layout(task: TaskSpec, rng: np.random.Generator, n_distractors: int =
         ok = True
         for o in OBJECTS:
             # 64 candidates at once; keep the first that is reachable and free.
-            c = rng.uniform(LAYOUT_LO + o.footprint * 0.6, LAYOUT_HI - o.footprint * 0.6, (64, 2))
-            r_base = np.linalg.norm(c - BASE_POS[:2], axis=1)
-            good = (r_base >= LAYOUT_RADIUS[0]) & (r_base <= LAYOUT_RADIUS[1])
+            radius = DISC_RADIUS["free" if o.kind in ("block", "cylinder") else "static"]
+            c = _candidates(shape, rng, o.footprint * 0.6, radius)
+            good = ~np.isnan(c[:, 0])
             for q, r in placed:
                 good &= np.linalg.norm(c - q, axis=1) > r + o.footprint + clearance
             if not good.any():

@@ -47,14 +47,24 @@ class TaskSuiteBackend:
 
 
 class TabletopBackend(TaskSuiteBackend):
+    layout = "box"  # TabletopConfig.layout
+
     def make_env(self, task: str, psi: SystemConfig, obs_mode: str, image_size: int):
         from icwm.envs.tabletop import TabletopConfig, TabletopEnv
 
         return TabletopEnv(
-            TabletopConfig(task=task, image_size=image_size, obs_mode=obs_mode, psi=psi)
+            TabletopConfig(
+                task=task, image_size=image_size, obs_mode=obs_mode, psi=psi, layout=self.layout
+            )
         )
 
     def expert_for(self, env):
         from icwm.envs.experts import expert_for
 
         return expert_for(env)
+
+
+class TabletopDiscBackend(TabletopBackend):
+    """The tabletop with objects in a disc around the home TCP (``layout="disc"``)."""
+
+    layout = "disc"

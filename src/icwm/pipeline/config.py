@@ -30,6 +30,7 @@ class DataStage:
     azimuths: str = "train"  # views rendered for training (the paper's 8)
     image_size: int = 64  # RGB side; the model and the evaluation use the same
     start_spread_m: float = 0.0  # demos start the TCP up to this far from home (collect)
+    layout: Literal["box", "disc"] = "box"  # object placement (demos and evaluation)
     # The third-person camera's orbit radius and field of view (training and evaluation).
     camera_distance: float = CameraConfig.distance
     fovy_deg: float = CameraConfig.fovy_deg

@@ -80,8 +80,9 @@ def collect_config(cfg: PipelineConfig, lay: Layout):
 
     d = cfg.data
     return CollectConfig(
-        out=str(lay.dataset), tasks=d.tasks, episodes=d.episodes, start_spread_m=d.start_spread_m
-    )
+        out=str(lay.dataset), tasks=d.tasks, episodes=d.episodes,
+        start_spread_m=d.start_spread_m, layout=d.layout,
+    )  # fmt: skip
 
 
 def render_config(cfg: PipelineConfig, lay: Layout):
@@ -143,6 +144,12 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str):
     ).aligned()  # fmt: skip
 
 
+EVAL_BACKENDS = {
+    "box": "icwm.eval.backend:TabletopBackend",
+    "disc": "icwm.eval.backend:TabletopDiscBackend",
+}
+
+
 def eval_config(cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = "none"):
     from icwm.eval.config import EvalConfig
 
@@ -155,6 +162,7 @@ def eval_config(cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = 
         fovy_deg=cfg.data.fovy_deg,
         n_probes=e.n_probes, label=variant, out=str(lay.results(variant, ablation)),
         workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
+        backend=EVAL_BACKENDS[cfg.data.layout],
     )  # fmt: skip
 
 
