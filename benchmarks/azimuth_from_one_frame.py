@@ -22,25 +22,33 @@ from icwm.data.frames import FrameReader
 from icwm.data.store import EpisodeStore
 
 
-def first_frames(path: str, every: int) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """(keypoints [M, K*2], view index [M], number of views) of every ``every``-th episode."""
+def first_frames(path: str, every: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """(keypoints [M, K*2], view index [M], episode index [M], number of views) of every
+    ``every``-th episode."""
     store = EpisodeStore(path)
     episodes = store.episode_ids()[::every]
     keys = sorted(store.view_keys(episodes[0]))
     reader = FrameReader(store, "keypoints", episodes)
-    x, y = [], []
-    for e in episodes:
+    x, y, ep = [], [], []
+    for i, e in enumerate(episodes):
         for v, k in enumerate(keys):
             if store.has_view(e, k):
                 x.append(reader.frame(e, k, 0).reshape(-1))
                 y.append(v)
-    return torch.tensor(np.array(x), dtype=torch.float32), torch.tensor(y), len(keys)
+                ep.append(i)
+    x_t = torch.tensor(np.array(x), dtype=torch.float32)
+    return x_t, torch.tensor(y), torch.tensor(ep), len(keys)
 
 
-def held_out_accuracy(x: torch.Tensor, y: torch.Tensor, n_classes: int, steps: int) -> float:
+def held_out_accuracy(
+    x: torch.Tensor, y: torch.Tensor, episode: torch.Tensor, n_classes: int, steps: int
+) -> float:
+    """Accuracy on the frames of held-out *episodes* (every 5th): a layout seen from other
+    views in training must not help (splitting frames at random let the MLP match a
+    layout across its views: 61 % vs 12 % by episode on the disc layout, measured)."""
     g = torch.Generator().manual_seed(0)
-    perm = torch.randperm(len(x), generator=g)
-    train, test = perm[: int(0.8 * len(x))], perm[int(0.8 * len(x)) :]
+    held = episode % 5 == 0
+    train, test = torch.nonzero(~held).flatten(), torch.nonzero(held).flatten()
     net = torch.nn.Sequential(
         torch.nn.Linear(x.shape[1], 128), torch.nn.GELU(),
         torch.nn.Linear(128, 128), torch.nn.GELU(), torch.nn.Linear(128, n_classes),
@@ -64,11 +72,11 @@ def main() -> None:
     a = p.parse_args()
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    x, y, n = first_frames(a.dataset, a.every)
+    x, y, episode, n = first_frames(a.dataset, a.every)
     print(f"{len(x)} first frames from {n} views (chance {1 / n:.3f})")
     for name, cols in (("all keypoints", slice(None)), ("objects only", slice(2, None)),
                        ("TCP only", slice(0, 2))):  # fmt: skip
-        acc = held_out_accuracy(x[:, cols], y, n, a.steps)
+        acc = held_out_accuracy(x[:, cols], y, episode, n, a.steps)
         print(f"{name:>14}: held-out azimuth accuracy {acc:.3f}")
 
 

@@ -235,7 +235,7 @@ def test_step_observation_matches_the_state(obs_mode):
 def test_disc_layout_places_objects_around_the_home_tcp_and_reach_still_works():
     from icwm.data.commands import run_expert
     from icwm.envs.scene import OBJECTS
-    from icwm.envs.tasks import DISC_RADIUS, HOME_TCP, get_task, sample_layout
+    from icwm.envs.tasks import DISC_CENTRE, DISC_RADIUS, get_task, sample_layout
 
     spec = get_task("reach_red_block")
     angles = []
@@ -243,10 +243,10 @@ def test_disc_layout_places_objects_around_the_home_tcp_and_reach_still_works():
         layout = sample_layout(spec, np.random.default_rng(seed), shape="disc")
         for o in OBJECTS:
             kind = "free" if o.kind in ("block", "cylinder") else "static"
-            r = np.linalg.norm(layout.xy[o.name] - HOME_TCP[:2])
+            r = np.linalg.norm(layout.xy[o.name] - DISC_CENTRE)
             assert r <= DISC_RADIUS[kind], (o.name, r)
             if kind == "free":
-                d = layout.xy[o.name] - HOME_TCP[:2]
+                d = layout.xy[o.name] - DISC_CENTRE
                 angles.append(np.arctan2(d[1], d[0]))
     # every direction around the TCP occurs (the box layout has no object behind the TCP)
     assert np.histogram(angles, bins=4, range=(-np.pi, np.pi))[0].min() >= 8

@@ -26,13 +26,15 @@ N_INIT_STATES = 50
 LAYOUT_LO, LAYOUT_HI = np.array([-0.14, -0.26]), np.array([0.14, 0.26])
 LAYOUT_RADIUS = (0.2, 0.46)
 HOME_TCP = np.array([-0.02, 0.0, 0.18])  # start TCP (world), jittered per layout
-# "disc" layouts: objects uniform in a disc around the home TCP. The default box is longer
+# "disc" layouts: objects uniform in a disc around the camera orbit's centre (the lookat,
+# world origin), with the home TCP above that centre. The default box is longer
 # in y than in x and cut by the distance to the base, so the projected layout alone tells
 # the camera azimuth (an MLP on one frame's object keypoints: 90 % over 8 views, measured);
 # in a disc the layout's distribution is the same from every azimuth.
 # Blocks and cylinders (what reach / push / pick act on) within 0.14 m, the larger static
 # objects within 0.24 m (reach never needs to reach them).
 DISC_RADIUS = {"free": 0.14, "static": 0.24}
+DISC_CENTRE = np.array([0.0, 0.0])  # = CameraConfig.lookat: every azimuth sees the same disc
 LAYOUTS = ("box", "disc")
 
 
@@ -154,7 +156,14 @@ def _candidates(shape: str, rng: np.random.Generator, margin: float, radius: flo
         return np.where(good[:, None], c, np.nan)
     r = (radius - margin) * np.sqrt(rng.uniform(0, 1, 64))
     theta = rng.uniform(-np.pi, np.pi, 64)
-    return HOME_TCP[:2] + np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
+    return DISC_CENTRE + np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
+
+
+def disc_offset(rng: np.random.Generator, radius: float) -> np.ndarray:
+    """A uniform point [2] of the disc of ``radius`` around 0 (a square would favour the
+    diagonals and so tell directions apart)."""
+    r, theta = radius * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
+    return np.array([r * np.cos(theta), r * np.sin(theta)])
 
 
 def sample_layout(
@@ -201,7 +210,11 @@ def sample_layout(
     for o in OBJECTS:
         if o.kind in ("bin", "zone", "plate"):
             yaw[o.name] = float(rng.uniform(-0.4, 0.4))
-    home = HOME_TCP + np.concatenate([rng.uniform(-0.03, 0.03, 2), rng.uniform(-0.02, 0.02, 1)])
+    if shape == "disc":
+        home = np.array([*DISC_CENTRE, HOME_TCP[2]])
+        home += np.array([*disc_offset(rng, 0.03), rng.uniform(-0.02, 0.02)])
+    else:
+        home = HOME_TCP + np.concatenate([rng.uniform(-0.03, 0.03, 2), rng.uniform(-0.02, 0.02, 1)])
     return Layout(xy=xy, yaw=yaw, home_tcp=home)
 
 
