@@ -2,11 +2,12 @@
 
 MV is a context-free baseline only if a single frame does not tell the viewpoint. This
 trains a small MLP to classify the rendered azimuth from the first frame's keypoints of
-each episode (all keypoints, objects only, TCP only) and prints the held-out accuracy
-against chance. Measured 2026-12-13 on the default ``box`` layout (runs/keypoints2, 8
-views): 0.956 with all keypoints, 0.902 from the objects alone, 0.175 from the TCP alone
-(chance 0.125) -- the box is longer in y than in x and cut by the distance to the base, so
-the layout's orientation in the image gives the azimuth away.
+each episode (all keypoints, objects only, TCP only) and prints the accuracy on held-out
+episodes against chance. Measured 2026-12-13, 8 training views, 1000 demos per reach task
+with an 8 cm start spread: default ``box`` layout (runs/keypoints2) 0.635 with all
+keypoints, 0.565 from the objects alone, 0.195 from the TCP alone (chance 0.125) -- the
+box is longer in y than in x and cut by the distance to the base, so the layout's
+orientation in the image gives the azimuth away; ``disc`` layout 0.162 / 0.200 / 0.127.
 
     python benchmarks/azimuth_from_one_frame.py --dataset runs/keypoints/dataset
 """

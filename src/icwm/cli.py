@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tokenizer fit": ("icwm.tokenizers.commands:fit", "fit a FAST (or binning) tokenizer"),
     "tokenizer stats": ("icwm.tokenizers.commands:stats", "tokens/chunk, error, failures"),
     "train": ("icwm.train.commands:train", "train mv / exp / icwm"),
+    "train encoder": ("icwm.models.pretrain:pretrain", "pretrain the RGB encoder on keypoints"),
     "bench latency": ("icwm.models.commands:bench_latency", "ms per inference step"),
     "eval": ("icwm.eval.commands:evaluate", "closed-loop evaluation across viewpoints"),
     "report": ("icwm.eval.commands:report", "tables (Wilson 95% CI) and figures"),

@@ -29,7 +29,7 @@ HOME_TCP = np.array([-0.02, 0.0, 0.18])  # start TCP (world), jittered per layou
 # "disc" layouts: objects uniform in a disc around the camera orbit's centre (the lookat,
 # world origin), with the home TCP above that centre. The default box is longer
 # in y than in x and cut by the distance to the base, so the projected layout alone tells
-# the camera azimuth (an MLP on one frame's object keypoints: 90 % over 8 views, measured);
+# the camera azimuth (an MLP on one frame's object keypoints: 57 % over 8 views, chance 12 %);
 # in a disc the layout's distribution is the same from every azimuth.
 # Blocks and cylinders (what reach / push / pick act on) within 0.14 m, the larger static
 # objects within 0.24 m (reach never needs to reach them).

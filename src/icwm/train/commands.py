@@ -44,6 +44,10 @@ def run_training(cfg: TrainConfig) -> Path:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_keypoints=k))
     set_seed(cfg.seed)  # python, numpy, torch (and cuda): model init is seeded
     model = build_model(cfg.model, tokenizer)
+    if cfg.encoder_init:  # a resumed run then restores its own weights over these
+        from icwm.models.pretrain import load_encoder_init
+
+        load_encoder_init(model, cfg.encoder_init)
     return fit(cfg, model, dataset, collate, tokenizer)
 
 

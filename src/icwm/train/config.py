@@ -41,6 +41,8 @@ class TrainConfig:
     # encoded once (icwm.train.batches.SharedContextPool); 0: every row its own N clips, as
     # the paper. 8 with N=5 cuts the images per batch of 64 from 704 to at most 192.
     context_pool_per_view: int = 0
+    # A pretrained RGB encoder (icwm train encoder) to start from; "": from scratch.
+    encoder_init: str = ""
     # Continue from <out>/checkpoints/latest if there is one (else start fresh). Without it a
     # run directory that already holds checkpoints is refused rather than overwritten.
     resume: bool = False

@@ -1,0 +1,71 @@
+"""Encoder pretraining on rendered keypoints: runs, saves atomically, loads into a model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from icwm.data.store import Episode, EpisodeStore
+from icwm.envs.psi import camera_rig
+from icwm.models import ModelConfig, build_model
+from icwm.models.pretrain import EncoderPretrainConfig, load_encoder_init, pretrain_encoder
+from icwm.models.synthetic import UniformTokenizer
+
+
+def make_store(root, azimuths=(30.0, 60.0), lengths=(4, 3), keypoints=True):
+    """8 px frames whose keypoint is the bright pixel's position."""
+    store = EpisodeStore(root, create=True)
+    rng = np.random.default_rng(0)
+    for e, length in enumerate(lengths):
+        ep = Episode(
+            episode_id=f"reach-s{e:05d}", states=np.zeros((length, 4)),
+            actions=np.zeros((length, 7), np.float32), proprio=np.zeros((length, 8), np.float32),
+            task="reach", instruction="reach", success=True, seed=e,
+        )  # fmt: skip
+        store.write_episode(ep)
+        for psi in camera_rig(azimuths):
+            img = np.zeros((length, 8, 8, 3), np.uint8)
+            pix = rng.integers(0, 8, (length, 2))
+            img[np.arange(length), pix[:, 1], pix[:, 0]] = 255
+            kp = (pix[:, None, :] / 3.5 - 1.0).astype(np.float32)
+            store.write_view(ep.episode_id, psi.to_dict(), psi.key, img, kp if keypoints else None)
+    return store, None
+
+
+def test_pretrained_encoder_is_saved_and_loads_into_a_matching_model(tmp_path):
+    store, _ = make_store(tmp_path / "ds")
+    cfg = EncoderPretrainConfig(
+        dataset=str(store.root), out=str(tmp_path / "enc"), views="stored", image_size=8,
+        conv_channels=(4, 4), spatial_keypoints=4, steps=3, batch_size=4,
+    )  # fmt: skip
+    out = pretrain_encoder(cfg)
+    assert (out / "encoder.safetensors").is_file() and (out / "encoder.json").is_file()
+    model_cfg = ModelConfig(
+        variant="exp", obs_mode="rgb", image_size=8, conv_channels=(4, 4), spatial_keypoints=4,
+        d_model=16, n_layer=1, n_head=2, chunk=2,
+    )  # fmt: skip
+    model = build_model(model_cfg, UniformTokenizer(chunk=2))
+    before = {k: v.clone() for k, v in model.obs_encoder.backbone.state_dict().items()}
+    load_encoder_init(model, out)
+    from safetensors.torch import load_file
+
+    saved = load_file(str(out / "encoder.safetensors"))
+    after = model.obs_encoder.backbone.state_dict()
+    assert all(torch.equal(after[k], saved[k]) for k in saved)
+    assert any(not torch.equal(after[k], before[k]) for k in saved)
+    other = build_model(
+        ModelConfig(**{**model_cfg.__dict__, "conv_channels": (4, 8)}), UniformTokenizer(chunk=2)
+    )
+    with pytest.raises(ValueError, match="pretrained with"):
+        load_encoder_init(other, out)
+
+
+def test_views_without_keypoints_are_refused(tmp_path):
+    from icwm.data.store import DatasetError
+
+    store, _ = make_store(tmp_path / "ds", azimuths=(90.0,), keypoints=False)
+    cfg = EncoderPretrainConfig(dataset=str(store.root), out=str(tmp_path / "e"), views="90",
+                                image_size=8, steps=1)  # fmt: skip
+    with pytest.raises(DatasetError, match="needs both"):
+        pretrain_encoder(cfg)
