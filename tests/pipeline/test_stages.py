@@ -145,3 +145,20 @@ def test_cpu_tokenizer_ignores_the_rotation_noise_of_reach_demos(tmp_path):
     stats = measure(load_tokenizer(tmp_path / "tok"), sliding_chunks(seqs, 5))
     assert stats["tokens mean"] <= 3 and stats["abs err max"] < 0.15
     assert stats["clipped values %"] == 0 and stats["decode failures"] == 0
+
+
+def test_encoder_pretraining_is_a_stage_the_trainings_depend_on(tmp_path):
+    from icwm.pipeline.steps import render_config, train_config
+
+    base = PRESETS["tiny"]
+    on = dataclasses.replace(base, train=dataclasses.replace(base.train, encoder_pretrain_steps=5))
+    names = [s.name for s in plan(on, Layout(tmp_path))]
+    assert names.index("render") < names.index("encoder") < names.index("train_mv")
+    assert "encoder" not in [s.name for s in plan(base, Layout(tmp_path))]
+    assert render_config(on, Layout(tmp_path)).modes == "both"
+    assert train_config(on, Layout(tmp_path), "exp").encoder_init == str(tmp_path / "encoder")
+    assert train_config(base, Layout(tmp_path), "exp").encoder_init == ""
+    longer = dataclasses.replace(on, train=dataclasses.replace(on.train, encoder_pretrain_steps=9))
+    d1, d2 = _digests(on, tmp_path), _digests(longer, tmp_path)
+    assert d1["collect"] == d2["collect"] and d1["encoder"] != d2["encoder"]
+    assert d1["train_mv"] != d2["train_mv"]

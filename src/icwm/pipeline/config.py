@@ -76,6 +76,9 @@ class TrainStage:
     lr: float = 1e-3
     warmup_steps: int = 100
     seed: int = 0
+    # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
+    # (icwm.models.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
+    encoder_pretrain_steps: int = 0
     mixed_precision: Literal["no", "bf16", "fp16"] = "no"
     num_workers: int = 0  # DataLoader processes (not hashed)
     # torch threads while training; 0: torch's default. 1 is ~3x faster on a 2-core
@@ -122,6 +125,8 @@ class PipelineConfig:
             raise ValueError(f"unknown ablations {bad}; valid: {', '.join(ABLATIONS)}")
         if self.eval.ablations and "icwm" not in self.train.variants:
             raise ValueError("the context ablations evaluate icwm: add it to train.variants")
+        if self.train.encoder_pretrain_steps and self.train.model.obs_mode != "rgb":
+            raise ValueError("train.encoder_pretrain_steps pretrains the RGB encoder: rgb only")
         if self.train.model.use_proprio:
             raise ValueError("no proprio: with it one image reveals the azimuth (MISSION.md)")
 

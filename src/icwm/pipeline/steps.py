@@ -32,6 +32,10 @@ class Layout:
     def tokenizer(self) -> Path:
         return self.root / "tokenizer"
 
+    @property
+    def encoder(self) -> Path:
+        return self.root / "encoder"
+
     def run_dir(self, variant: str) -> Path:
         return self.root / "checkpoints" / variant
 
@@ -94,9 +98,21 @@ def render_config(cfg: PipelineConfig, lay: Layout):
         image_size=cfg.data.image_size,
         distance=cfg.data.camera_distance,
         fovy_deg=cfg.data.fovy_deg,
-        modes=cfg.train.model.obs_mode,
+        modes="both" if cfg.train.encoder_pretrain_steps else cfg.train.model.obs_mode,
         workers=cfg.data.workers,
     )
+
+
+def encoder_config(cfg: PipelineConfig, lay: Layout):
+    from icwm.models.pretrain import EncoderPretrainConfig
+
+    m = cfg.train.model
+    return EncoderPretrainConfig(
+        dataset=str(lay.dataset), out=str(lay.encoder), views=cfg.data.azimuths,
+        conv_channels=m.conv_channels, spatial_keypoints=m.spatial_keypoints,
+        image_size=cfg.data.image_size, steps=cfg.train.encoder_pretrain_steps,
+        seed=cfg.train.seed,
+    )  # fmt: skip
 
 
 def probe_config(cfg: PipelineConfig, lay: Layout):
@@ -139,6 +155,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str):
         out=str(lay.run_dir(variant)), steps=t.steps, batch_size=t.batch_size, lr=t.lr,
         warmup_steps=t.warmup_steps, seed=t.seed, mixed_precision=t.mixed_precision,
         context_pool_per_view=t.context_pool_per_view if variant == "icwm" else 0,
+        encoder_init=str(lay.encoder) if t.encoder_pretrain_steps else "",
         num_workers=t.num_workers, ckpt_every=min(t.ckpt_every, t.steps),
         log_every=max(1, min(10, t.steps)), resume=True,
     ).aligned()  # fmt: skip
@@ -207,7 +224,7 @@ def _hashed(c: Any, *drop: str) -> dict[str, Any]:
 
 # Fields of the sub-configs that change speed or location, not results.
 _SPEED = ("workers", "num_workers", "out", "path", "dataset", "checkpoint", "tokenizer")
-_SPEED_TRAIN = (*_SPEED, "ckpt_every", "log_every", "resume")
+_SPEED_TRAIN = (*_SPEED, "ckpt_every", "log_every", "resume", "encoder_init")
 _SPEED_EVAL = (*_SPEED, "gif_episodes", "threads_per_worker")
 
 
@@ -235,6 +252,12 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     f_cfg = tokenizer_config(cfg, lay)
     h_tok = config_hash("tokenizer", h_collect, _hashed(f_cfg, *_SPEED))
     stages.append(Stage("tokenizer", h_tok, lambda: fit(f_cfg), _rm(lay.tokenizer)))
+    if cfg.train.encoder_pretrain_steps:
+        from icwm.models.pretrain import pretrain_encoder
+
+        enc_cfg = encoder_config(cfg, lay)
+        h_data = config_hash("encoder", h_data, _hashed(enc_cfg, *_SPEED))
+        stages.append(Stage("encoder", h_data, lambda: pretrain_encoder(enc_cfg), _rm(lay.encoder)))
 
     # Each model is evaluated right after it is trained, so a long run shows its first
     # numbers early; the ablations (of icwm) come last.
