@@ -97,7 +97,8 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     assert cfg.train.model.obs_mode == ("keypoints" if name == "keypoints" else "rgb")
     from icwm.pipeline.steps import render_config, train_config
 
-    assert render_config(cfg, Layout(tmp_path)).modes == cfg.train.model.obs_mode
+    modes = render_config(cfg, Layout(tmp_path)).modes
+    assert modes == ("both" if cfg.train.encoder_pretrain_steps else cfg.train.model.obs_mode)
     assert train_config(cfg, Layout(tmp_path), "icwm").data.obs_mode == cfg.train.model.obs_mode
 
 
@@ -150,8 +151,8 @@ def test_cpu_tokenizer_ignores_the_rotation_noise_of_reach_demos(tmp_path):
 def test_encoder_pretraining_is_a_stage_the_trainings_depend_on(tmp_path):
     from icwm.pipeline.steps import render_config, train_config
 
-    base = PRESETS["tiny"]
-    on = dataclasses.replace(base, train=dataclasses.replace(base.train, encoder_pretrain_steps=5))
+    on = PRESETS["tiny"]  # pretrains its encoder (5 steps)
+    base = dataclasses.replace(on, train=dataclasses.replace(on.train, encoder_pretrain_steps=0))
     names = [s.name for s in plan(on, Layout(tmp_path))]
     assert names.index("render") < names.index("encoder") < names.index("train_mv")
     assert "encoder" not in [s.name for s in plan(base, Layout(tmp_path))]

@@ -61,6 +61,13 @@ class SmallICWM(ActionModel):
         self.decoder = Decoder(d, cfg.n_layer, cfg.n_head, cfg.dropout)
         self.head = nn.Linear(d, self.action_vocab + 1, bias=False)
         self.apply(_init_weights)
+        # The observation-to-token MLP keeps PyTorch's default (fan-in) init: at std 0.02
+        # two stacked layers shrink the encoder's keypoints to tokens ~3x below the type
+        # embeddings they are added to. With it (and a pretrained encoder) RGB EXP left
+        # the marginal-token plateau after ~400 steps (2026-12-13, docs/quickstart.md).
+        for layer in self.obs_encoder.to_tokens:
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
 
     # ---- context --------------------------------------------------------------------
     def encode_context(self, batch: dict[str, Any]) -> ContextCache:

@@ -25,11 +25,15 @@ class DataStage:
     """Expert demos (``data collect``), their multi-view replay (``data render``) and,
     when training reads probe clips, the per-view probe pools (``data probe``)."""
 
-    tasks: str = "reach"  # suite, task or comma list (icwm.envs.tasks)
-    episodes: int = 150  # expert demos per task (seeds 0..episodes-1)
+    # One task: reaching the red block from 8 views is what the oracle EXP learns within
+    # a CPU budget (docs/quickstart.md); "reach" (4 tasks) needs the instruction too.
+    tasks: str = "reach_red_block"  # suite, task or comma list (icwm.envs.tasks)
+    episodes: int = 1000  # expert demos per task (seeds 0..episodes-1)
     azimuths: str = "train"  # views rendered for training (the paper's 8)
     image_size: int = 64  # RGB side; the model and the evaluation use the same
-    start_spread_m: float = 0.0  # demos start the TCP up to this far from home (collect)
+    # Demos start the TCP up to this far from home (collect): 150 demos from home were
+    # memorised (train loss down, held-out NLL up); 1000 spread ones were not.
+    start_spread_m: float = 0.08
     layout: Literal["box", "disc"] = "box"  # object placement (demos and evaluation)
     # The third-person camera's orbit radius and field of view (training and evaluation).
     camera_distance: float = CameraConfig.distance
@@ -78,7 +82,7 @@ class TrainStage:
     seed: int = 0
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
     # (icwm.models.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
-    encoder_pretrain_steps: int = 0
+    encoder_pretrain_steps: int = 800
     mixed_precision: Literal["no", "bf16", "fp16"] = "no"
     num_workers: int = 0  # DataLoader processes (not hashed)
     # torch threads while training; 0: torch's default. 1 is ~3x faster on a 2-core
@@ -93,7 +97,7 @@ class EvalStage:
     context ablations."""
 
     azimuths: str = "all"  # the 8 seen + 6 unseen
-    episodes: int = 4  # per task and viewpoint (fixed initial states 0..episodes-1)
+    episodes: int = 10  # per task and viewpoint (fixed initial states 0..episodes-1)
     ablations: tuple[str, ...] = ABLATIONS
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
     n_probes: int = 20
@@ -153,17 +157,25 @@ PRESETS: dict[str, PipelineConfig] = {
     "tiny": PipelineConfig(
         out="runs/quickstart-tiny",
         data=DataStage(tasks="reach_red_block", episodes=8, workers=1),
-        train=TrainStage(model=_TINY_MODEL, steps=6, batch_size=8, warmup_steps=2, ckpt_every=3),
+        train=TrainStage(
+            model=_TINY_MODEL,
+            steps=6,
+            batch_size=8,
+            warmup_steps=2,
+            ckpt_every=3,
+            encoder_pretrain_steps=5,
+        ),  # fmt: skip
         eval=EvalStage(episodes=1, max_steps=10, n_probes=3, workers=1),
         preset="tiny",
     ),
-    # icwm quickstart: the defaults above (reach, 64 px, 2-layer fused model).
+    # icwm quickstart: the defaults above (reach_red_block, 1000 spread demos, 64 px, an
+    # encoder pretrained on the rendered keypoints, 2-layer fused model).
     "cpu": PipelineConfig(),
     # An hour or two: more demos, longer training, 20 episodes per task x viewpoint, and
     # the ablations on the seen views too.
     "cpu-large": PipelineConfig(
         out="runs/quickstart-large",
-        data=DataStage(tasks="reach", episodes=400),
+        data=DataStage(tasks="reach", episodes=1000),
         train=TrainStage(
             model=dataclasses.replace(PipelineConfig().train.model, n_layer=4),
             steps=4000,
@@ -209,7 +221,9 @@ PRESETS: dict[str, PipelineConfig] = {
     # test_keypoints_learning.py runs this preset.
     "keypoints": PipelineConfig(
         out="runs/keypoints",
-        data=DataStage(tasks="reach", episodes=150),
+        # disc: on the default box layout one frame's keypoints reveal the azimuth
+        # (benchmarks/azimuth_from_one_frame.py), so MV would not be context-free.
+        data=DataStage(tasks="reach", episodes=1000, start_spread_m=0.08, layout="disc"),
         train=TrainStage(
             model=ModelConfig(
                 obs_mode="keypoints",
@@ -225,6 +239,7 @@ PRESETS: dict[str, PipelineConfig] = {
             batch_size=256,
             lr=2e-3,
             context_pool_per_view=0,  # keypoints are cheap: every row its own clips
+            encoder_pretrain_steps=0,  # no images
             threads=1,
         ),
         eval=EvalStage(episodes=5, ablations=("no_context", "false_context")),
