@@ -1,7 +1,9 @@
 """Evidence that the model learns to use its context, on the real tabletop (slow).
 
-``icwm run --preset keypoints`` end to end: MuJoCo expert demos of the 4 ``reach`` tasks,
-replayed as perfect keypoints from the 8 training azimuths (``data render``), FAST,
+``icwm run --preset keypoints`` end to end: MuJoCo expert demos of ``reach_red_block`` on
+the ``disc`` layout (on the default layout one frame's keypoints reveal the azimuth:
+``benchmarks/azimuth_from_one_frame.py``), replayed as perfect keypoints from the 8
+training azimuths (``data render``), FAST,
 ``run_training`` of MV, EXP and ICWM, closed-loop ``run_evaluation`` on all 14 azimuths and
 ICWM's ``no_context`` / ``false_context`` ablations. No robot-base keypoint and no proprio,
 so a single observation does not reveal the azimuth: MV can only guess the direction, EXP
@@ -34,7 +36,7 @@ from icwm.pipeline.steps import Layout
 INSIDE_RANGE = (45.0, 255.0, 285.0, 315.0)
 # The issue's margins. Measured runs of this pipeline (docs/quickstart.md) do not meet them
 # yet, hence the xfail: the margins leave room for the 80 episodes per model behind each
-# inside-range mean (4 azimuths x 4 tasks x 5 episodes: +-11 points at 95%).
+# inside-range mean (4 azimuths x 20 episodes: +-11 points at 95%).
 MARGIN_OVER_MV = 0.2
 MARGIN_ABLATION = 0.2
 

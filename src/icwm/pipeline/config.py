@@ -102,7 +102,9 @@ class EvalStage:
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
     n_probes: int = 20
     max_steps: int = 0  # 0: the task family's limit
-    execute_steps: int = 0  # actions of each chunk executed before replanning; 0: all
+    # Actions of each predicted chunk executed before replanning (0: all). 2 of 5: a
+    # pretrained-encoder EXP scored 29/40 on seen views vs 25/40 with the whole chunk.
+    execute_steps: int = 2
     seed: int = 7
     workers: int = 2  # processes (not hashed)
     gif_episodes: int = 0  # GIFs per task x viewpoint (not hashed)
@@ -223,7 +225,9 @@ PRESETS: dict[str, PipelineConfig] = {
         out="runs/keypoints",
         # disc: on the default box layout one frame's keypoints reveal the azimuth
         # (benchmarks/azimuth_from_one_frame.py), so MV would not be context-free.
-        data=DataStage(tasks="reach", episodes=1000, start_spread_m=0.08, layout="disc"),
+        # One task: with the 4 reach tasks even the oracle did not learn to pick the named
+        # object in 700 steps (held-out action cosine 0.31), with one it did (0.88).
+        data=DataStage(tasks="reach_red_block", episodes=1000, start_spread_m=0.08, layout="disc"),
         train=TrainStage(
             model=ModelConfig(
                 obs_mode="keypoints",
@@ -242,7 +246,7 @@ PRESETS: dict[str, PipelineConfig] = {
             encoder_pretrain_steps=0,  # no images
             threads=1,
         ),
-        eval=EvalStage(episodes=5, ablations=("no_context", "false_context")),
+        eval=EvalStage(episodes=20, ablations=("no_context", "false_context")),
         preset="keypoints",
     ),
 }
