@@ -42,8 +42,10 @@ def test_outputs_exist(tiny_run):
         assert f.is_file(), f
     assert (lay.root / "results.csv").is_file()
     assert sorted(p.name for p in (lay.root / "figures").glob("*.png"))
+    assert (lay.encoder / "encoder.safetensors").is_file()  # the tiny preset pretrains it
     markers = {p.stem for p in (lay.root / "stages").glob("*.json")}
-    assert {"collect", "render", "tokenizer", "report", "ablation_false_context"} <= markers
+    expected = {"collect", "render", "tokenizer", "encoder", "report", "ablation_false_context"}
+    assert expected <= markers
 
 
 def test_every_model_and_viewpoint_has_results(tiny_run):
@@ -102,6 +104,8 @@ def test_rerun_skips_finished_stages_and_prints_the_table(tiny_run, capsys):
     run_pipeline(cfg)
     out = capsys.readouterr().out
     skipped = re.findall(r"^\[(\w+)\] done earlier", out, re.M)
-    assert len(skipped) == len(before) + 6  # collect render tokenizer 3x train
+    # collect render tokenizer (encoder) 3x train
+    assert len(skipped) == len(before) + 6 + int(cfg.train.encoder_pretrain_steps > 0)
+    assert ("encoder" in skipped) == (cfg.train.encoder_pretrain_steps > 0)
     assert "| model |" in out and "Unseen avg" in out  # the final table, on the terminal
     assert {f: f.read_text() for f in before} == before  # no episode re-run or duplicated
