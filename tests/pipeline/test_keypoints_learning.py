@@ -52,9 +52,8 @@ def success_by_azimuth(path) -> dict[float, float]:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="not met yet (2026-12-13): on the tabletop one frame's keypoints reveal the "
-    "azimuth (benchmarks/azimuth_from_one_frame.py), so MV is not context-free and ICWM "
-    "ignores its clips; see docs/quickstart.md",
+    reason="not met yet (2026-12-13, runs/keypoints5): EXP 88 % seen, but ICWM ignores "
+    "its clips (full = false = no context, = MV); see docs/quickstart.md",
 )
 def test_exp_and_icwm_beat_mv_and_icwm_uses_its_context(tmp_path):
     cfg = dataclasses.replace(PRESETS["keypoints"], out=str(tmp_path / "run"))
