@@ -201,11 +201,12 @@ class TabletopEnv:
                 d.mocap_pos[mid] = [xy[0], xy[1], m.body_pos[self._bodies[name], 2]]
                 d.mocap_quat[mid] = quat
         home = layout.home_tcp
-        if self.cfg.start_spread_m > 0:  # offsets of the layout's shape (see disc_offset)
+        if self.cfg.start_spread_m > 0:
             spread = self.cfg.start_spread_m * np.array([1.0, 1.0, 1.0 / 3.0])
-            home = home + self._rng.uniform(-spread, spread)
-            if self.cfg.layout == "disc":
-                home[:2] = layout.home_tcp[:2] + disc_offset(self._rng, spread[0])
+            offset = self._rng.uniform(-spread, spread)
+            if self.cfg.layout == "disc":  # offsets of the layout's shape (see disc_offset)
+                offset[:2] = disc_offset(self._rng, spread[0])
+            home = home + offset
         q = self._home_joints(home)
         d.qpos[self._qadr] = q
         self.controller.reset(q)

@@ -65,6 +65,7 @@ class TabletopBackend(TaskSuiteBackend):
 
 
 class TabletopDiscBackend(TabletopBackend):
-    """The tabletop with objects in a disc around the home TCP (``layout="disc"``)."""
+    """The tabletop with objects in a disc around the camera orbit's centre, the home TCP
+    above it (``layout="disc"``)."""
 
     layout = "disc"

@@ -121,21 +121,18 @@ def pretrain_encoder(cfg: EncoderPretrainConfig) -> Path:
 
 def load_encoder_init(model: nn.Module, path: str | Path) -> None:
     """Copy a pretrained encoder (``pretrain_encoder``'s output) into ``model``'s RGB
-    encoder; the architectures must match (conv channels, keypoints, image size)."""
+    encoder; the architectures must match (conv channels, spatial keypoints)."""
     from safetensors.torch import load_file
 
     path = Path(path)
     meta = json.loads((path / META).read_text())["config"]
     cfg = model.cfg
-    mine = {"conv_channels": list(cfg.conv_channels), "spatial_keypoints": cfg.spatial_keypoints}
-    theirs = {
-        "conv_channels": list(meta["conv_channels"]),
-        "spatial_keypoints": meta["spatial_keypoints"],
-    }
+    theirs = (tuple(meta["conv_channels"]), meta["spatial_keypoints"])
+    mine = (tuple(cfg.conv_channels), cfg.spatial_keypoints)
     if cfg.obs_mode != "rgb" or mine != theirs:
         raise ValueError(
-            f"encoder {path} was pretrained with {theirs}; the model has obs_mode "
-            f"{cfg.obs_mode!r} and {mine}"
+            f"encoder {path} was pretrained with (conv_channels, spatial_keypoints) "
+            f"{theirs}; the model has obs_mode {cfg.obs_mode!r} and {mine}"
         )
     model.obs_encoder.backbone.load_state_dict(load_file(str(path / WEIGHTS)))
 

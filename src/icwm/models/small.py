@@ -82,8 +82,15 @@ class SmallICWM(ActionModel):
         """
         if batch.get("context_index") is not None:
             index = as_tensor(batch["context_index"], self.device).long()
-            pool = {k: v for k, v in batch.items() if k != "context_index"}
-            return self.run_context(self.encode_context(pool).expand(len(index)).select(index))
+            pool = self._clip_cache({k: v for k, v in batch.items() if k != "context_index"})
+            if pool.per_clip:  # a clip's keys/values are its own: run the pool once, gather
+                pool = self.run_context(pool)
+            # causal: select drops the prefix, so it is run once, on the selection
+            return self.run_context(pool.expand(len(index)).select(index))
+        return self.run_context(self._clip_cache(batch))
+
+    def _clip_cache(self, batch: dict[str, Any]) -> ContextCache:
+        """The clips' transformer inputs, prefix not run yet (``kv`` None)."""
         cfg, device = self.cfg, self.device
         start = as_tensor(batch["context_start"], device)
         actions = as_tensor(batch["context_actions"], device).float()
@@ -117,13 +124,12 @@ class SmallICWM(ActionModel):
                 [CLIP_START] * tpi + [CLIP_ACTION] + [CLIP_END] * tpi, device=device
             )
         clip = clip + self.type_embedding(types) + self.clip_slot.weight
-        cache = ContextCache(
+        return ContextCache(
             clip.view(b, n, self.tokens_per_clip, cfg.d_model),
             valid,
             None,
             cfg.context_attention == "per_clip",
         )
-        return self.run_context(cache)
 
     def run_context(self, cache: ContextCache) -> ContextCache:
         """Fill ``cache.kv`` (the transformer prefix) if it is missing."""

@@ -8,6 +8,7 @@ PipelineConfig into the ordered list of (name, hash, work, clear) stages.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import shutil
 from collections.abc import Callable
@@ -183,35 +184,36 @@ def eval_config(cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = 
     )  # fmt: skip
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run a block with ``n`` torch threads (0: leave torch's default), then restore."""
+    import torch
+
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def evaluate(e_cfg: Any) -> Path:
     """run_evaluation with torch limited to ``threads_per_worker`` threads here too (the
     harness sets it only in its worker processes): the small model's many tiny ops run
     ~30x slower with 2 threads than with 1 on a busy 2-core machine (measured)."""
-    import torch
-
     from icwm.eval.harness import run_evaluation
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(e_cfg.threads_per_worker)
-    try:
+    with torch_threads(e_cfg.threads_per_worker):
         return run_evaluation(e_cfg)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def train(t_cfg: Any, threads: int) -> Path:
     """run_training with ``threads`` torch threads (0: leave torch's default)."""
-    import torch
-
     from icwm.train.commands import run_training
 
-    before = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         return run_training(t_cfg)
-    finally:
-        torch.set_num_threads(before)
 
 
 def _hashed(c: Any, *drop: str) -> dict[str, Any]:
