@@ -144,3 +144,28 @@ def test_probe_pools_per_view_feed_the_dataset(tmp_path, capsys):
     pool = store.read_probes("random", s["psi_key"], "keypoints")
     for clip in s["context_start"].numpy():  # every context clip is from its own view's pool
         assert any(np.array_equal(clip, p) for p in pool.start_obs)
+
+
+def test_probe_pools_span_scenes_in_the_demos_layout(tmp_path):
+    """A pool is recorded over n_probes / probes_per_scene scenes (a pool of one scene shows
+    one object layout per view), laid out as the demos were (disc), from the home pose."""
+    from icwm.data.rendering import ProbeConfig, probe
+    from icwm.envs.tabletop import TabletopConfig, TabletopEnv
+
+    root = tmp_path / "ds"
+    collect(CollectConfig(out=str(root), tasks="reach_red_block", episodes=1, layout="disc",
+                          start_spread_m=0.08))  # fmt: skip
+    probe(ProbeConfig(path=str(root), azimuths="30", n_probes=5, probes_per_scene=2,
+                      modes="keypoints", workers=1))  # fmt: skip
+    psi = camera_rig("30")[0]
+    pool = EpisodeStore(root).read_probes("random", psi.key, "keypoints")
+    assert pool.actions.shape == (5, 5, 7)
+    objects = pool.start_obs[:, 1:]  # [5, n_objects, ...]: static within a scene
+    moved = np.abs(np.diff(objects, axis=0)).reshape(4, -1).max(axis=1)  # between clips
+    assert moved[0] < 1e-3 and moved[2] < 1e-3  # clips 0-1, 2-3: one scene each
+    assert moved[1] > 0.02 and moved[3] > 0.02  # scenes 0, 1, 2: new layouts
+    env = TabletopEnv(TabletopConfig(task="reach_red_block", obs_mode="keypoints", psi=psi,
+                                     layout="disc"))  # fmt: skip
+    for scene, first in enumerate((0, 2, 4)):  # each scene's first clip starts at its reset
+        start, _ = env.reset(seed=scene)
+        assert np.allclose(pool.start_obs[first], start["keypoints"], atol=1e-5)

@@ -68,6 +68,8 @@ def _env_for(env_meta: dict[str, Any], image_size: int, obs_mode: str, psi: Syst
             distractors=env_meta.get("distractors", 0),
             table_texture=env_meta.get("table_texture", "default"),
             max_steps=env_meta.get("max_steps"),
+            layout=env_meta.get("layout", "box"),
+            start_spread_m=env_meta.get("start_spread_m", 0.0),  # replay: unused
         )
         _ENVS[key] = TabletopEnv(cfg)
     return _ENVS[key]
@@ -149,12 +151,18 @@ def render(cfg: RenderConfig) -> int:
 
 @dataclasses.dataclass(frozen=True)
 class ProbeConfig:
-    """Record random-probing clip pools per camera configuration."""
+    """Record random-probing clip pools per camera configuration.
+
+    A pool spans several scenes (a pool from one scene shows one object layout per view,
+    which a model could memorise instead of the geometry), laid out as the dataset's demos
+    (``meta["env"]``: layout), each probed from the home pose as at evaluation.
+    """
 
     path: str
     azimuths: str = "train"
     strategy: Literal["random", "xy", "z", "r"] = "random"
-    n_probes: int = 20
+    n_probes: int = 20  # clips per configuration, over n_probes / probes_per_scene scenes
+    probes_per_scene: int = 20  # clips from one reset (seed + i) before the next scene
     clip_steps: int = 5
     task: str | None = None  # scene to probe in (default: the dataset's first task)
     seed: int = 0
@@ -168,23 +176,37 @@ class ProbeConfig:
     workers: int = 0
 
 
-def probe_view(root: str, psi_dict: dict[str, Any], cfg: ProbeConfig, task: str) -> int:
-    """Probe under one configuration and store its pool (all requested obs modes)."""
+def probe_view(
+    root: str, psi_dict: dict[str, Any], cfg: ProbeConfig, env_meta: dict[str, Any]
+) -> int:
+    """Probe under one configuration and store its pool (all requested obs modes).
+
+    env_meta: the scene's settings (task, layout, start spread...), as an episode's
+    ``meta["env"]``, so the probes see the scenes the demos were recorded in.
+    """
     from icwm.data.clips import clips_from_probe_results
     from icwm.envs.probing import run_probe
 
+    if cfg.probes_per_scene < 1:
+        raise ValueError(f"probes_per_scene must be >= 1, got {cfg.probes_per_scene}")
     psi = SystemConfig.from_dict(psi_dict)
-    env_meta = {"task": task}
+    counts = [cfg.probes_per_scene] * (cfg.n_probes // cfg.probes_per_scene)
+    if cfg.n_probes % cfg.probes_per_scene:
+        counts.append(cfg.n_probes % cfg.probes_per_scene)
     pools = {}
     for mode in MODES[cfg.modes]:  # same seeds per mode: the same motions, rendered twice
         env = _env_for(env_meta, cfg.image_size, mode, psi)
-        env.reset(seed=cfg.seed)
-        rng = np.random.default_rng([cfg.seed, 7])
-        results = run_probe(
-            env, n_probes=cfg.n_probes, strategy=cfg.strategy, rng=rng, clip_steps=cfg.clip_steps
-        )
+        results = []
+        for scene, n in enumerate(counts):
+            env.reset(seed=cfg.seed + scene)
+            rng = np.random.default_rng([cfg.seed, 7, scene])
+            results += run_probe(
+                env, n_probes=n, strategy=cfg.strategy, rng=rng, clip_steps=cfg.clip_steps
+            )
         pools[mode] = clips_from_probe_results(results, psi, mode)
-    EpisodeStore(root).write_probes(cfg.strategy, psi.key, pools, task=task, seed=cfg.seed)
+    EpisodeStore(root).write_probes(
+        cfg.strategy, psi.key, pools, task=env_meta["task"], seed=cfg.seed
+    )
     return cfg.n_probes
 
 
@@ -196,17 +218,22 @@ def probe(cfg: ProbeConfig) -> int:
     """Record a probe pool for every configuration that lacks one (resumes)."""
     store = EpisodeStore(cfg.path)
     remove_stale_tmp(store.root)
-    task = cfg.task
-    if task is None:
-        ids = store.episode_ids()
-        if not ids:
-            raise ValueError(f"{cfg.path} has no episodes: pass --task to choose the scene")
-        task = store.meta(ids[0])["task"]
+    ids = store.episode_ids()
+    if cfg.task is None and not ids:
+        raise ValueError(f"{cfg.path} has no episodes: pass --task to choose the scene")
+    # The demos' scene settings (layout, start spread), unless another task is asked for.
+    first = store.meta(ids[0]) if ids else {}
+    env_meta = dict(first.get("env") or {"task": first.get("task")})
+    env_meta.pop("morphology", None)  # the probed psi's morphology is cfg's
+    env_meta.pop("start_spread_m", None)  # probing starts from home, as at evaluation
+    if cfg.task is not None and cfg.task != env_meta.get("task"):
+        env_meta = {"task": cfg.task}
+    task = env_meta["task"]
     morph = Morphology(link_scale=cfg.link_scale, spacer_m=cfg.spacer_m)
     cams = _cameras(cfg.azimuths, cfg.elevation_deg, cfg.distance, cfg.fovy_deg)
     psis = [SystemConfig(camera=c, morphology=morph) for c in cams]
     have = set(store.probe_keys(cfg.strategy))
-    jobs = [(str(store.root), p.to_dict(), cfg, task) for p in psis if p.key not in have]
+    jobs = [(str(store.root), p.to_dict(), cfg, env_meta) for p in psis if p.key not in have]
     print(
         f"probe: {cfg.strategy} x {cfg.n_probes} in {task}; {len(psis) - len(jobs)} of "
         f"{len(psis)} pools already done"
