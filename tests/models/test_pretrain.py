@@ -69,3 +69,39 @@ def test_views_without_keypoints_are_refused(tmp_path):
                                 image_size=8, steps=1)  # fmt: skip
     with pytest.raises(DatasetError, match="needs both"):
         pretrain_encoder(cfg)
+
+
+def test_frozen_encoder_takes_its_features_in_place_of_images_and_gets_no_gradient(tmp_path):
+    """freeze_image_encoder: the conv stem gets no gradient, and feeding frame_features'
+    output gives exactly the loss that feeding the images does (what training relies on)."""
+    tok = UniformTokenizer(chunk=2)
+    cfg = ModelConfig(
+        variant="icwm", obs_mode="rgb", image_size=8, conv_channels=(4, 4), spatial_keypoints=4,
+        d_model=16, n_layer=1, n_head=2, chunk=2, n_context=2, freeze_image_encoder=True,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    model = build_model(cfg, tok)
+    rng = np.random.default_rng(0)
+    query = rng.integers(0, 255, (3, 8, 8, 3), dtype=np.uint8)
+    start = rng.integers(0, 255, (3, 2, 8, 8, 3), dtype=np.uint8)
+    end = rng.integers(0, 255, (3, 2, 8, 8, 3), dtype=np.uint8)
+    chw = lambda x: torch.from_numpy(np.moveaxis(x, -1, -3).copy())  # noqa: E731
+    common = {
+        "context_actions": torch.zeros(3, 2, cfg.clip_steps, 7), "instruction": ["reach"] * 3,
+        "camera": torch.zeros(3, 2), "actions": torch.zeros(3, 2, 7),
+    }  # fmt: skip
+    images = {**common, "query_obs": chw(query), "context_start": chw(start),
+              "context_end": chw(end)}  # fmt: skip
+    feats = model.obs_encoder.frame_features
+    features = {
+        **common, "query_obs": torch.from_numpy(feats(query)),
+        "context_start": torch.from_numpy(feats(start.reshape(6, 8, 8, 3)).reshape(3, 2, -1)),
+        "context_end": torch.from_numpy(feats(end.reshape(6, 8, 8, 3)).reshape(3, 2, -1)),
+    }  # fmt: skip
+    loss_images, loss_features = model.loss(images), model.loss(features)
+    torch.testing.assert_close(loss_images, loss_features)
+    loss_images.backward()
+    assert all(p.grad is None for p in model.obs_encoder.backbone.parameters())
+    assert model.obs_encoder.to_tokens[0].weight.grad is not None  # the rest trains
+    with pytest.raises(ValueError, match="obs_mode='rgb' only"):
+        ModelConfig(obs_mode="keypoints", freeze_image_encoder=True)

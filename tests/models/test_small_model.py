@@ -341,3 +341,24 @@ def test_synthetic_reach_is_well_posed_keypoints_and_camera_fix_the_expert_actio
         np.testing.assert_allclose(expert_chunk(ee, goal, 3), actions, atol=1e-3)
     legacy = SyntheticReach(table_targets=False, shadow_keypoint=False)
     assert legacy.n_keypoints == env.n_keypoints - 1
+
+
+def test_clip_bilinear_feeds_commanded_times_seen_motion():
+    """clip_bilinear: the clip encoder's input gains sum(a[:6]) (outer) (f(o_e) - f(o_s)):
+    an x command that moved feature 1 lights product (x, 1) only, a y command (y, 1)."""
+    from icwm.models.encoders import FusedClipEncoder
+
+    cfg = dataclasses.replace(TINY, clip_bilinear=True)
+    enc = FusedClipEncoder(cfg, feature_dim=4)
+    assert enc.mlp[0].in_features == 4 * 3 + cfg.clip_steps * 7 + 6 * 4
+    start, end = torch.zeros(2, 4), torch.tensor([[0.0, 1.0, 0.0, 0.0]] * 2)
+    actions = torch.zeros(2, cfg.clip_steps, 7)
+    actions[0, 0, 0], actions[1, 0, 1] = 1.0, 1.0  # x vs y commanded
+    captured = {}
+    enc.mlp[0].register_forward_hook(lambda m, i, o: captured.update(x=i[0]))
+    enc(start, actions, end)
+    products = captured["x"][:, -24:].view(2, 6, 4)
+    assert products[0, 0, 1] == 1.0 and products[0].abs().sum() == 1.0
+    assert products[1, 1, 1] == 1.0 and products[1].abs().sum() == 1.0
+    model = make(cfg)
+    assert model.encode_context(batch()).clip_tokens.shape[-1] == cfg.d_model

@@ -29,3 +29,13 @@ def test_paper_preset_matches_the_paper():
 def test_unknown_preset_names_valid_ones():
     with pytest.raises(SystemExit, match="cpu-medium, cpu-small, paper"):
         cli.main(["train", "--preset", "huge"])
+
+
+def test_a_frozen_image_encoder_needs_a_pretrained_one():
+    import dataclasses
+
+    base = PRESETS["cpu-small"]
+    frozen = dataclasses.replace(base.model, obs_mode="rgb", freeze_image_encoder=True)
+    with pytest.raises(ValueError, match="--encoder-init"):
+        dataclasses.replace(base, model=frozen, encoder_init="")
+    assert dataclasses.replace(base, model=frozen, encoder_init="runs/enc").encoder_init

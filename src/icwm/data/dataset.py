@@ -22,7 +22,7 @@ from icwm.data.clips import ClipSampler, ProbeClips, SegmentClips
 from icwm.data.frames import FrameReader
 from icwm.data.store import DatasetError, EpisodeStore
 from icwm.envs.psi import AZIMUTH_SPLITS, SystemConfig
-from icwm.types import SAMPLE_KEYS
+from icwm.types import SAMPLE_KEYS, ClipPool
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +115,7 @@ class DemoDataset(torch.utils.data.Dataset):
                 raise ValueError(f"DatasetConfig.{name} must be positive, got {getattr(cfg, name)}")
         self.cfg = cfg
         self.epoch = 0
+        self.obs_are_features = False  # encode_frames: frames replaced by encoder features
         store = EpisodeStore(cfg.path)
         episodes = store.episode_ids()
         if cfg.tasks is not None:
@@ -173,6 +174,23 @@ class DemoDataset(torch.utils.data.Dataset):
                 sources[k] = SegmentClips(k, psi, self.reader, eps, cfg.clip_steps)
         return ClipSampler(sources)
 
+    def encode_frames(self, encode: Any, memo: dict | None = None) -> None:
+        """Replace every frame by ``encode(frames [L, H, W, 3] uint8) -> [L, F] float32``,
+        once: what a frozen image encoder computes for a frame never changes, so training
+        need not run it 2N+1 times per sample and step. Samples then carry features [F]
+        (and context features [N, F]) where they carried images. ``memo``: see
+        ``FrameReader.map_loaded`` (results of the same ``encode`` on this store only)."""
+        if not self.cfg.in_memory:
+            raise ValueError("encode_frames needs DatasetConfig.in_memory=True (views in RAM)")
+        if self.obs_are_features:
+            raise ValueError("the frames are already encoded")
+        self.reader.map_loaded(encode, memo)
+        for source in self.sampler.sources.values() if self.sampler else ():
+            if isinstance(source, ProbeClips):
+                p = source.pool
+                source.pool = ClipPool(encode(p.start_obs), p.actions, encode(p.end_obs), p.psi)
+        self.obs_are_features = True
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
@@ -180,8 +198,8 @@ class DemoDataset(torch.utils.data.Dataset):
         return len(self.index)
 
     def _obs(self, x: np.ndarray) -> torch.Tensor:
-        """[..., H, W, 3] uint8 -> [..., 3, H, W]; keypoints unchanged (float32)."""
-        if self.cfg.obs_mode == "rgb":
+        """[..., H, W, 3] uint8 -> [..., 3, H, W]; keypoints and features unchanged."""
+        if self.cfg.obs_mode == "rgb" and not self.obs_are_features:
             return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, -3)))
         return torch.from_numpy(np.asarray(x, dtype=np.float32))
 

@@ -79,8 +79,25 @@ class FrameReader:
         """Read every frame of these views into RAM; returns the bytes held."""
         pairs = [(e, k) for k in keys for e in episode_ids if self.store.has_view(e, k)]
         for e, k in tqdm(pairs, desc="load views", unit="ep", leave=False):
-            self._ram[(e, k)] = self.store.view_array(e, k, self.obs_mode)[...]
+            arr = self._array(e, k)  # FrameFile where it can: zarr's [...] was ~8 ms a view
+            if isinstance(arr, FrameFile):
+                arr = np.stack([arr[t] for t in range(len(arr))])
+            self._ram[(e, k)] = np.asarray(arr[...])
+            self._open.pop((e, k), None)
         return sum(a.nbytes for a in self._ram.values())
+
+    def map_loaded(self, fn: Any, memo: dict | None = None) -> None:
+        """Replace every in-RAM view ``[L, ...obs]`` by ``fn(all frames)[its rows]`` (e.g.
+        features [L, F]); one call over every frame, so ``fn`` can batch across views.
+        ``memo`` {(episode, view): result} is read first and filled with what was computed."""
+        memo = {} if memo is None else memo
+        pairs = [p for p in self._ram if p not in memo]
+        if pairs:
+            lengths = [len(self._ram[p]) for p in pairs]
+            out = fn(np.concatenate([self._ram[p] for p in pairs]))
+            memo.update(zip(pairs, np.split(out, np.cumsum(lengths)[:-1]), strict=True))
+        for p in self._ram:
+            self._ram[p] = memo[p]
 
     def _array(self, episode_id: str, key: str) -> Any:
         arr = self._ram.get((episode_id, key))

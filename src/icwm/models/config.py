@@ -86,6 +86,12 @@ class ModelConfig:
     clip_steps: int = 5  # Kc actions per clip
     clip_tokens: int = 1  # tokens a fused clip emits
     clip_delta: bool = True  # fused: also feed enc(o_e) - enc(o_s)
+    # fused: also feed the outer product of the clip's summed action (6 motion dims) with
+    # enc(o_e) - enc(o_s). The image motion is close to linear in the commanded motion with
+    # a matrix set by the viewpoint (a least-squares fit of it named the training view of
+    # 5 random keypoint probes 100% of the time); the products make that matrix linear in
+    # the clip encoder's input instead of something its MLP has to discover.
+    clip_bilinear: bool = False
     # per_clip: a context token sees only its own clip, so each clip's key/values can be
     # cached once per pool clip and any resampled subset reused; causal: the plain prefix.
     context_attention: Literal["per_clip", "causal"] = "per_clip"
@@ -104,6 +110,10 @@ class ModelConfig:
     # Observation encoders.
     conv_channels: tuple[int, ...] = (16, 32, 32)
     spatial_keypoints: int = 16  # learned spatial-softmax keypoints per image (rgb)
+    # rgb: keep the conv stem and its spatial softmax fixed (no gradient, no backward
+    # pass), as a pretrained vision tower is often kept frozen; needs an encoder_init.
+    # The stem's backward pass was most of an RGB step's cost on the CPU.
+    freeze_image_encoder: bool = False
     tokens_per_image: int = 1
     keypoint_hidden: int = 128  # MLP width of the keypoints-mode encoder
     # keypoints: Fourier features sin/cos(2^k pi x), k < keypoint_frequencies, of every
@@ -164,6 +174,8 @@ class ModelConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.conv_channels or min(self.conv_channels) < 1:
             raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
+        if self.freeze_image_encoder and self.obs_mode != "rgb":
+            raise ValueError("freeze_image_encoder freezes the RGB conv stem: obs_mode='rgb' only")
         if self.obs_mode == "rgb" and self.image_size < 2 ** len(self.conv_channels):
             raise ValueError(
                 f"image_size={self.image_size} too small for {len(self.conv_channels)} conv layers"

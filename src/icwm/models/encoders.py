@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from icwm.models.config import ModelConfig
 from icwm.types import ACTION_DIM
+
+MOTION_DIM = 6  # an action's position and rotation deltas (the 7th is the gripper)
 
 
 class SpatialSoftmax(nn.Module):
@@ -108,6 +112,9 @@ class ObsEncoder(nn.Module):
         self.cfg = cfg
         self.backbone = RGBEncoder(cfg) if cfg.obs_mode == "rgb" else KeypointEncoder(cfg)
         self.feature_dim = self.backbone.out_dim
+        self.frozen = cfg.freeze_image_encoder
+        if self.frozen:
+            self.backbone.requires_grad_(False)
         self.per_keypoint = cfg.obs_mode == "keypoints" and cfg.keypoint_tokens
         n_in, n_out = self.feature_dim, cfg.image_tokens * cfg.d_model
         if self.per_keypoint:  # one token per keypoint from its own features
@@ -121,6 +128,8 @@ class ObsEncoder(nn.Module):
 
     def check(self, obs: torch.Tensor, what: str) -> None:
         cfg = self.cfg
+        if self.frozen and obs.is_floating_point() and obs.shape[-1:] == (self.feature_dim,):
+            return  # features precomputed by frame_features
         if cfg.obs_mode == "rgb":
             expected = (3, cfg.image_size, cfg.image_size)
         else:
@@ -131,8 +140,27 @@ class ObsEncoder(nn.Module):
                 f"{', '.join(map(str, expected))}] for obs_mode={cfg.obs_mode!r}"
             )
 
+    @torch.no_grad()
+    def frame_features(self, frames: np.ndarray, batch: int = 256) -> np.ndarray:
+        """Frozen encoder: frames [L, H, W, 3] uint8 -> features [L, F] float32 (numpy),
+        which ``forward`` then accepts in place of the images (training reads them once)."""
+        if not self.frozen:
+            raise ValueError("frame_features is for a frozen encoder (freeze_image_encoder)")
+        device = next(self.to_tokens.parameters()).device
+        out = np.zeros((len(frames), self.feature_dim), np.float32)
+        for i in tqdm(range(0, len(frames), batch), desc="encode frames", leave=False):
+            x = torch.from_numpy(np.ascontiguousarray(np.moveaxis(frames[i : i + batch], -1, -3)))
+            out[i : i + batch] = self.backbone(x.to(device)).float().cpu().numpy()
+        return out
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.backbone(obs)
+        """obs: images [M, 3, H, W] (uint8) or keypoints [M, K, 2]; a frozen encoder also
+        takes its precomputed features [M, F] (``frame_features``)."""
+        if self.frozen and obs.dim() == 2 and obs.is_floating_point():
+            features = obs
+        else:
+            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+                features = self.backbone(obs)
         if self.per_keypoint:
             tokens = self.to_tokens(self.backbone.per_point(features)) + self.keypoint_index
             return features, tokens
@@ -141,7 +169,8 @@ class ObsEncoder(nn.Module):
 
 
 class FusedClipEncoder(nn.Module):
-    """One clip -> ``clip_tokens`` tokens from [f(o_s), a (Kc x 7 flat), f(o_e), f(o_e)-f(o_s)].
+    """One clip -> ``clip_tokens`` tokens from [f(o_s), a (Kc x 7 flat), f(o_e), f(o_e)-f(o_s)]
+    (and, with ``clip_bilinear``, sum_t a_t[:6] (outer) (f(o_e) - f(o_s))).
 
     Seeing start, action and end together lets one MLP compute how the action moved the
     image: the signal that identifies the viewpoint. The paper's three separate tokens
@@ -152,6 +181,7 @@ class FusedClipEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         n_in = feature_dim * (3 if cfg.clip_delta else 2) + cfg.clip_steps * ACTION_DIM
+        n_in += MOTION_DIM * feature_dim if cfg.clip_bilinear else 0
         hidden = 2 * cfg.d_model
         self.mlp = nn.Sequential(
             nn.Linear(n_in, hidden),
@@ -168,6 +198,9 @@ class FusedClipEncoder(nn.Module):
         parts = [start, actions.flatten(1), end]
         if self.cfg.clip_delta:
             parts.append(end - start)
+        if self.cfg.clip_bilinear:  # [M, 6, 1] * [M, 1, F]: motion commanded x motion seen
+            moved = actions[..., :MOTION_DIM].sum(1)
+            parts.append((moved[:, :, None] * (end - start)[:, None, :]).flatten(1))
         out = self.mlp(torch.cat(parts, dim=-1))
         return out.view(len(start), self.cfg.clip_tokens, self.cfg.d_model)
 

@@ -15,6 +15,17 @@ from icwm.data.dataset import DatasetConfig
 from icwm.models.config import ModelConfig
 from icwm.train.config import TrainConfig
 
+# (dataset, encoder, its file's mtime) -> {(episode, view): features [L, F]}
+_FEATURES: dict[tuple, dict] = {}
+
+
+def _features_key(cfg: TrainConfig) -> tuple:
+    from icwm.models.pretrain import WEIGHTS
+
+    weights = Path(cfg.encoder_init) / WEIGHTS
+    stamp = weights.stat().st_mtime_ns if weights.exists() else None
+    return (str(Path(cfg.data.path).resolve()), str(Path(cfg.encoder_init).resolve()), stamp)
+
 
 def run_training(cfg: TrainConfig) -> Path:
     """Train (or resume) the run ``cfg.out``; returns the run directory."""
@@ -48,6 +59,11 @@ def run_training(cfg: TrainConfig) -> Path:
         from icwm.models.pretrain import load_encoder_init
 
         load_encoder_init(model, cfg.encoder_init)
+    if cfg.model.freeze_image_encoder:
+        # A frozen encoder's features of a frame never change: compute each one once, and
+        # once per process (the pipeline trains mv, exp and icwm in one).
+        memo = _FEATURES.setdefault(_features_key(cfg), {})
+        dataset.encode_frames(model.obs_encoder.frame_features, memo)
     return fit(cfg, model, dataset, collate, tokenizer)
 
 

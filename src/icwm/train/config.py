@@ -66,6 +66,11 @@ class TrainConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+        if self.model.freeze_image_encoder and not self.encoder_init:
+            raise ValueError(
+                "model.freeze_image_encoder keeps the conv stem fixed: pass --encoder-init "
+                "with a pretrained encoder (icwm train encoder), or unfreeze it"
+            )
 
     def aligned(self) -> TrainConfig:
         """This config with the data fields that must agree with the model copied from it.
