@@ -104,8 +104,9 @@ def test_rerun_skips_finished_stages_and_prints_the_table(tiny_run, capsys):
     run_pipeline(cfg)
     out = capsys.readouterr().out
     skipped = re.findall(r"^\[(\w+)\] done earlier", out, re.M)
-    # collect render tokenizer (encoder) 3x train
-    assert len(skipped) == len(before) + 6 + int(cfg.train.encoder_pretrain_steps > 0)
-    assert ("encoder" in skipped) == (cfg.train.encoder_pretrain_steps > 0)
+    # collect render (probe) tokenizer (encoder) 3x train
+    pretrain, probes = cfg.train.encoder_pretrain_steps > 0, cfg.train.context_source == "probes"
+    assert len(skipped) == len(before) + 6 + int(pretrain) + int(probes)
+    assert ("encoder" in skipped) == pretrain and ("probe" in skipped) == probes
     assert "| model |" in out and "Unseen avg" in out  # the final table, on the terminal
     assert {f: f.read_text() for f in before} == before  # no episode re-run or duplicated

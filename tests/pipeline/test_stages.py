@@ -152,7 +152,12 @@ def test_encoder_pretraining_is_a_stage_the_trainings_depend_on(tmp_path):
     from icwm.pipeline.steps import render_config, train_config
 
     on = PRESETS["tiny"]  # pretrains its encoder (5 steps)
-    base = dataclasses.replace(on, train=dataclasses.replace(on.train, encoder_pretrain_steps=0))
+    trained = dataclasses.replace(on.train.model, freeze_image_encoder=False)
+    base = dataclasses.replace(
+        on, train=dataclasses.replace(on.train, model=trained, encoder_pretrain_steps=0)
+    )
+    with pytest.raises(ValueError, match="freeze_image_encoder needs"):
+        dataclasses.replace(on, train=dataclasses.replace(on.train, encoder_pretrain_steps=0))
     names = [s.name for s in plan(on, Layout(tmp_path))]
     assert names.index("render") < names.index("encoder") < names.index("train_mv")
     assert "encoder" not in [s.name for s in plan(base, Layout(tmp_path))]

@@ -38,7 +38,7 @@ class DataStage:
     # The third-person camera's orbit radius and field of view (training and evaluation).
     camera_distance: float = CameraConfig.distance
     fovy_deg: float = CameraConfig.fovy_deg
-    train_probes: int = 100  # clips per training view when train.context_source="probes"
+    train_probes: int = 400  # clips per training view when train.context_source="probes"
     workers: int = 0  # render / probe processes; 0: one per core (not hashed)
 
 
@@ -66,18 +66,27 @@ class TrainStage:
     the context differ)."""
 
     # variant and image_size are set per run by the pipeline (from the run and DataStage).
+    # The encoder is pretrained (encoder_pretrain_steps) and then frozen, so every frame's
+    # features are computed once and a step costs the transformer only: RGB exp at d_model
+    # 64, batch 128, 1500 steps reached 74/80 on the seen views (26% with the encoder
+    # trained along at d_model 128, batch 64, 800 steps). clip_bilinear: see ModelConfig.
     model: ModelConfig = ModelConfig(
-        obs_mode="rgb", clip_layout="fused", d_model=128, n_layer=2, n_head=4
-    )
+        obs_mode="rgb", clip_layout="fused", d_model=64, n_layer=2, n_head=4,
+        freeze_image_encoder=True, clip_bilinear=True,
+    )  # fmt: skip
     variants: tuple[str, ...] = VARIANTS
-    context_source: Literal["segments", "probes"] = "segments"  # the paper: segments
+    # probes: the paper trains on demo segments, but the reach demos are short (median
+    # 3 steps; 5% longer than a 5-step clip) and move unlike the random probes read at
+    # evaluation, so icwm trains on probe pools recorded like the evaluation's.
+    context_source: Literal["segments", "probes"] = "probes"
     # icwm: a batch's rows of one view share this many clips, each encoded once (0: every
-    # row its own N, as the paper). Measured at batch 64, N=5, 64 px on this CPU: an icwm
-    # step cost 6.5x an exp step with 0; see icwm.train.batches.SharedContextPool.
-    context_pool_per_view: int = 8
-    steps: int = 800
-    batch_size: int = 64
-    lr: float = 1e-3
+    # row its own N, as the paper). Measured at batch 64, N=5, 64 px on this CPU with the
+    # encoder training: an icwm step cost 6.5x an exp step with 0; see
+    # icwm.train.batches.SharedContextPool. A frozen encoder's features are precomputed.
+    context_pool_per_view: int = 0
+    steps: int = 1000
+    batch_size: int = 128
+    lr: float = 2e-3
     warmup_steps: int = 100
     seed: int = 0
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
@@ -133,6 +142,10 @@ class PipelineConfig:
             raise ValueError("the context ablations evaluate icwm: add it to train.variants")
         if self.train.encoder_pretrain_steps and self.train.model.obs_mode != "rgb":
             raise ValueError("train.encoder_pretrain_steps pretrains the RGB encoder: rgb only")
+        if self.train.model.freeze_image_encoder and not self.train.encoder_pretrain_steps:
+            raise ValueError(
+                "train.model.freeze_image_encoder needs train.encoder_pretrain_steps > 0"
+            )
         if self.train.model.use_proprio:
             raise ValueError("no proprio: with it one image reveals the azimuth (MISSION.md)")
 
@@ -152,13 +165,15 @@ _TINY_MODEL = ModelConfig(
     conv_channels=(8, 8),
     spatial_keypoints=4,
     n_context=2,
+    freeze_image_encoder=True,
+    clip_bilinear=True,
 )
 
 PRESETS: dict[str, PipelineConfig] = {
     # CI: every stage on a handful of episodes; asserts structure, not success.
     "tiny": PipelineConfig(
         out="runs/quickstart-tiny",
-        data=DataStage(tasks="reach_red_block", episodes=8, workers=1),
+        data=DataStage(tasks="reach_red_block", episodes=8, train_probes=6, workers=1),
         train=TrainStage(
             model=_TINY_MODEL,
             steps=6,
@@ -208,7 +223,7 @@ PRESETS: dict[str, PipelineConfig] = {
             lr=5e-4,
             warmup_steps=1000,
             mixed_precision="bf16",
-            context_pool_per_view=0,  # the paper's own N clips per row
+            context_source="segments",  # the paper's; these tasks' demos are long enough
             num_workers=8,
             ckpt_every=2000,
         ),
@@ -238,11 +253,14 @@ PRESETS: dict[str, PipelineConfig] = {
                 keypoint_hidden=64,
                 keypoint_tokens=True,
                 keypoint_frequencies=4,
+                # without the products icwm's loss tracked mv's for all 700 steps (1.25 vs
+                # 1.24 at step 570, probe context); with them it fell below exp's (0.88 vs
+                # 0.94): offline runs of this preset's data, 2026-12-13.
+                clip_bilinear=True,
             ),
             steps=700,
             batch_size=256,
             lr=2e-3,
-            context_pool_per_view=0,  # keypoints are cheap: every row its own clips
             encoder_pretrain_steps=0,  # no images
             threads=1,
         ),

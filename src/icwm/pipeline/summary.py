@@ -34,6 +34,9 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
     if m.obs_mode == "rgb":
         seen = f"as {d.image_size} px RGB (third-person camera, no proprio)"
         encoder = f"conv {m.conv_channels} + {m.spatial_keypoints} spatial-softmax keypoints"
+        if t.encoder_pretrain_steps:
+            encoder += f" pretrained {t.encoder_pretrain_steps} steps on the rendered keypoints"
+            encoder += " (then frozen)" if m.freeze_image_encoder else ""
     else:
         seen = "as perfect keypoints (TCP + objects projected into the camera, no proprio)"
         encoder = f"keypoint MLP ({m.keypoint_frequencies} Fourier frequencies)"
@@ -43,7 +46,9 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         f"from the `{d.azimuths}` azimuths {seen}",
         f"- model: small backbone, {encoder}, {m.clip_layout} clip tokens, d_model {m.d_model}, "
         f"{m.n_layer} layers ({size}); icwm reads N={m.n_context} clips of {m.clip_steps} "
-        f"steps from `{t.context_source}`",
+        f"steps from `{t.context_source}`"
+        + (f" ({d.train_probes} per training view)" if t.context_source == "probes" else "")
+        + ("; clip encoder with action x motion products" if m.clip_bilinear else ""),
         f"- training: {', '.join(t.variants)} each {t.steps} steps x batch {t.batch_size}, "
         f"lr {t.lr:g}, FAST vocab {cfg.tokenizer.vocab_size}",
         f"- evaluation: {e.episodes} episodes per task x viewpoint on `{e.azimuths}`; "
