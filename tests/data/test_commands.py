@@ -148,24 +148,37 @@ def test_probe_pools_per_view_feed_the_dataset(tmp_path, capsys):
 
 def test_probe_pools_span_scenes_in_the_demos_layout(tmp_path):
     """A pool is recorded over n_probes / probes_per_scene scenes (a pool of one scene shows
-    one object layout per view), laid out as the demos were (disc), from the home pose."""
+    one object layout per view), laid out as the demos were (disc), from the home pose; the
+    motions are simulated once and every view renders them (the same actions in each pool),
+    and the pools do not depend on the number of workers."""
     from icwm.data.rendering import ProbeConfig, probe
     from icwm.envs.tabletop import TabletopConfig, TabletopEnv
 
-    root = tmp_path / "ds"
-    collect(CollectConfig(out=str(root), tasks="reach_red_block", episodes=1, layout="disc",
-                          start_spread_m=0.08))  # fmt: skip
-    probe(ProbeConfig(path=str(root), azimuths="30", n_probes=5, probes_per_scene=2,
-                      modes="keypoints", workers=1))  # fmt: skip
-    psi = camera_rig("30")[0]
-    pool = EpisodeStore(root).read_probes("random", psi.key, "keypoints")
-    assert pool.actions.shape == (5, 5, 7)
-    objects = pool.start_obs[:, 1:]  # [5, n_objects, ...]: static within a scene
+    pools = {}
+    for workers in (1, 2):
+        root = tmp_path / f"ds{workers}"
+        collect(CollectConfig(out=str(root), tasks="reach_red_block", episodes=1, layout="disc",
+                              start_spread_m=0.08))  # fmt: skip
+        probe(ProbeConfig(path=str(root), azimuths="30,240", n_probes=5, probes_per_scene=2,
+                          modes="keypoints", workers=workers))  # fmt: skip
+        store = EpisodeStore(root)
+        pools[workers] = [
+            store.read_probes("random", p.key, "keypoints") for p in camera_rig("30,240")
+        ]
+    for one, two in zip(pools[1], pools[2], strict=True):  # workers do not change a pool
+        for field in ("start_obs", "actions", "end_obs"):
+            np.testing.assert_array_equal(getattr(one, field), getattr(two, field))
+    at30, at240 = pools[1]
+    assert at30.actions.shape == (5, 5, 7)
+    np.testing.assert_array_equal(at30.actions, at240.actions)  # one simulation, two views
+    assert not np.allclose(at30.start_obs, at240.start_obs)
+    objects = at30.start_obs[:, 1:]  # [5, n_objects, 2]: static within a scene
     moved = np.abs(np.diff(objects, axis=0)).reshape(4, -1).max(axis=1)  # between clips
     assert moved[0] < 1e-3 and moved[2] < 1e-3  # clips 0-1, 2-3: one scene each
     assert moved[1] > 0.02 and moved[3] > 0.02  # scenes 0, 1, 2: new layouts
+    psi = camera_rig("30")[0]
     env = TabletopEnv(TabletopConfig(task="reach_red_block", obs_mode="keypoints", psi=psi,
                                      layout="disc"))  # fmt: skip
     for scene, first in enumerate((0, 2, 4)):  # each scene's first clip starts at its reset
         start, _ = env.reset(seed=scene)
-        assert np.allclose(pool.start_obs[first], start["keypoints"], atol=1e-5)
+        assert np.allclose(at30.start_obs[first], start["keypoints"], atol=1e-5)

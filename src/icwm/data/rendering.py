@@ -9,6 +9,7 @@ atomically, so a rerun renders only what is missing.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
@@ -19,6 +20,7 @@ from tqdm import tqdm
 
 from icwm.data.store import EpisodeStore, open_array, remove_stale_tmp
 from icwm.envs.psi import CameraConfig, Morphology, SystemConfig, camera_rig
+from icwm.types import ClipPool
 
 MODES = {"both": ("rgb", "keypoints"), "rgb": ("rgb",), "keypoints": ("keypoints",)}
 
@@ -153,9 +155,12 @@ def render(cfg: RenderConfig) -> int:
 class ProbeConfig:
     """Record random-probing clip pools per camera configuration.
 
-    A pool spans several scenes (a pool from one scene shows one object layout per view,
-    which a model could memorise instead of the geometry), laid out as the dataset's demos
-    (``meta["env"]``: layout), each probed from the home pose as at evaluation.
+    The probes are simulated once per scene and every camera of the rig is rendered at the
+    clip boundaries (as ``render`` does for the demos), so all views' pools show the same
+    motions and a pool costs two renders a clip instead of a simulation each. A pool spans
+    ``n_probes / probes_per_scene`` scenes (one scene shows one object layout per view,
+    which a model can memorise), laid out as the dataset's demos (``meta["env"]``) and
+    probed from the home pose, as at evaluation.
     """
 
     path: str
@@ -176,48 +181,54 @@ class ProbeConfig:
     workers: int = 0
 
 
-def probe_view(
-    root: str, psi_dict: dict[str, Any], cfg: ProbeConfig, env_meta: dict[str, Any]
-) -> int:
-    """Probe under one configuration and store its pool (all requested obs modes).
+def probe_scenes(
+    psi_dicts: list[dict[str, Any]], cfg: ProbeConfig, env_meta: dict[str, Any],
+    scenes: list[tuple[int, int]],
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], np.ndarray]:  # fmt: skip
+    """Probe the scenes ``[(scene, n_clips)]`` once and render every camera at each clip's
+    start and end -> ({mode: (start [V, M, ...], end [V, M, ...])}, actions [M, Kc, 7]).
 
-    env_meta: the scene's settings (task, layout, start spread...), as an episode's
-    ``meta["env"]``, so the probes see the scenes the demos were recorded in.
+    env_meta: the scene's settings (task, layout...), as an episode's ``meta["env"]``.
     """
-    from icwm.data.clips import clips_from_probe_results
     from icwm.envs.probing import run_probe
 
-    if cfg.probes_per_scene < 1:
-        raise ValueError(f"probes_per_scene must be >= 1, got {cfg.probes_per_scene}")
-    psi = SystemConfig.from_dict(psi_dict)
-    counts = [cfg.probes_per_scene] * (cfg.n_probes // cfg.probes_per_scene)
-    if cfg.n_probes % cfg.probes_per_scene:
-        counts.append(cfg.n_probes % cfg.probes_per_scene)
-    pools = {}
-    for mode in MODES[cfg.modes]:  # same seeds per mode: the same motions, rendered twice
-        env = _env_for(env_meta, cfg.image_size, mode, psi)
-        results = []
-        for scene, n in enumerate(counts):
-            env.reset(seed=cfg.seed + scene)
-            rng = np.random.default_rng([cfg.seed, 7, scene])
-            results += run_probe(
-                env, n_probes=n, strategy=cfg.strategy, rng=rng, clip_steps=cfg.clip_steps
-            )
-        pools[mode] = clips_from_probe_results(results, psi, mode)
-    EpisodeStore(root).write_probes(
-        cfg.strategy, psi.key, pools, task=env_meta["task"], seed=cfg.seed
+    configs = [SystemConfig.from_dict(p) for p in psi_dicts]
+    # keypoints obs: stepping renders nothing; the rig is rendered at the boundaries only
+    env = _env_for(
+        env_meta, cfg.image_size, "keypoints", SystemConfig(morphology=configs[0].morphology)
     )
-    return cfg.n_probes
+    modes = MODES[cfg.modes]
+    starts: dict[str, list] = {m: [] for m in modes}
+    ends: dict[str, list] = {m: [] for m in modes}
+    actions = []
+    for scene, n in scenes:
+        env.reset(seed=cfg.seed + scene)
+        rng = np.random.default_rng([cfg.seed, 7, scene])
+        clips = run_probe(
+            env, n_probes=n, strategy=cfg.strategy, rng=rng, clip_steps=cfg.clip_steps,
+            snapshot=lambda e: {m: e.render_views(configs, m) for m in modes},
+        )  # fmt: skip
+        for start, a, end in clips:
+            for m in modes:
+                starts[m].append(start[m])
+                ends[m].append(end[m])
+            actions.append(a)
+    views = {m: (np.stack(starts[m], axis=1), np.stack(ends[m], axis=1)) for m in modes}
+    return views, np.stack(actions).astype(np.float32)
 
 
-def _probe_job(args: tuple) -> int:
-    return probe_view(*args)
+def _probe_job(args: tuple) -> tuple:
+    return probe_scenes(*args)
 
 
 def probe(cfg: ProbeConfig) -> int:
-    """Record a probe pool for every configuration that lacks one (resumes)."""
+    """Record a probe pool for every configuration that lacks one (resumes per pool)."""
     store = EpisodeStore(cfg.path)
     remove_stale_tmp(store.root)
+    if cfg.n_probes < 1 or cfg.probes_per_scene < 1:
+        raise ValueError(
+            f"n_probes ({cfg.n_probes}) and probes_per_scene ({cfg.probes_per_scene}) must be >= 1"
+        )
     ids = store.episode_ids()
     if cfg.task is None and not ids:
         raise ValueError(f"{cfg.path} has no episodes: pass --task to choose the scene")
@@ -233,11 +244,34 @@ def probe(cfg: ProbeConfig) -> int:
     cams = _cameras(cfg.azimuths, cfg.elevation_deg, cfg.distance, cfg.fovy_deg)
     psis = [SystemConfig(camera=c, morphology=morph) for c in cams]
     have = set(store.probe_keys(cfg.strategy))
-    jobs = [(str(store.root), p.to_dict(), cfg, env_meta) for p in psis if p.key not in have]
+    todo = [p for p in psis if p.key not in have]
     print(
-        f"probe: {cfg.strategy} x {cfg.n_probes} in {task}; {len(psis) - len(jobs)} of "
+        f"probe: {cfg.strategy} x {cfg.n_probes} in {task}; {len(psis) - len(todo)} of "
         f"{len(psis)} pools already done"
     )
-    if jobs:
-        _run_jobs(_probe_job, jobs, [cfg.n_probes] * len(jobs), cfg.workers, "probe", "clip")
-    return len(jobs)
+    if not todo:
+        return 0
+    per = cfg.probes_per_scene
+    scenes = [(i, min(per, cfg.n_probes - i * per)) for i in range(-(-cfg.n_probes // per))]
+    n = _n_workers(cfg.workers, len(scenes))
+    size = max(1, len(scenes) // (4 * n))  # contiguous chunks, in order: scene order kept
+    chunks = [scenes[i : i + size] for i in range(0, len(scenes), size)]
+    jobs = [([p.to_dict() for p in todo], cfg, env_meta, chunk) for chunk in chunks]
+    parts = []
+    with (
+        tqdm(total=cfg.n_probes, desc="probe", unit="clip") as bar,
+        contextlib.ExitStack() as stack,
+    ):
+        pool = stack.enter_context(mp.get_context("spawn").Pool(n)) if n > 1 else None
+        for part in pool.imap(_probe_job, jobs) if pool else map(_probe_job, jobs):
+            parts.append(part)
+            bar.update(len(part[1]))
+    actions = np.concatenate([a for _, a in parts])
+    for v, psi in enumerate(todo):
+        pools = {}
+        for m in MODES[cfg.modes]:
+            start = np.concatenate([views[m][0][v] for views, _ in parts])
+            end = np.concatenate([views[m][1][v] for views, _ in parts])
+            pools[m] = ClipPool(start, actions, end, psi.to_dict())
+        store.write_probes(cfg.strategy, psi.key, pools, task=task, seed=cfg.seed)
+    return len(todo)

@@ -13,7 +13,8 @@ spacer is accounted for), and afterwards the robot returns to its start pose.
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from collections.abc import Callable
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -120,6 +121,7 @@ def run_probe(
     clip_steps: int = 5,
     step_size: float = 0.5,
     restore: bool = True,
+    snapshot: Callable[[Any], Any] | None = None,
 ) -> list[Clip]:
     """Record ``n_probes`` clips ``(o_start, actions [clip_steps, 7], o_end)`` under the
     env's current psi, then return to the start.
@@ -127,6 +129,8 @@ def run_probe(
     restore=True puts the simulator back into its exact start state (what driving back
     achieves on a real robot, without the drift); restore=False drives back with
     actions, as on hardware. Either way the task objects are not touched.
+    snapshot(env): what a clip records as o_start / o_end instead of the env's observation
+    (e.g. every camera of a rig at once, ``env.render_views``).
     """
     _check_strategy(strategy)
     rng = rng if rng is not None else np.random.default_rng()
@@ -136,7 +140,7 @@ def run_probe(
     lo = lo.copy()
     lo[2] = max(lo[2], safe_height(env))
     hi = np.maximum(hi, lo)
-    obs = env.observe()
+    obs = env.observe() if snapshot is None else snapshot(env)
     clips: list[Clip] = []
     for _ in range(n_probes):
         target = sample_probe_target(lo, hi, env.ee_pose(), strategy, rng)
@@ -145,6 +149,8 @@ def run_probe(
         start = obs
         for a in actions:
             obs, *_ = env.step(a)
+        if snapshot is not None:
+            obs = snapshot(env)
         clips.append((start, actions.astype(np.float32), obs))
     if restore:
         env.set_state(start_state)
