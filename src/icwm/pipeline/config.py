@@ -38,7 +38,12 @@ class DataStage:
     # The third-person camera's orbit radius and field of view (training and evaluation).
     camera_distance: float = CameraConfig.distance
     fovy_deg: float = CameraConfig.fovy_deg
-    train_probes: int = 400  # clips per training view when train.context_source="probes"
+    # train.context_source="probes": clips per training view, over train_probes /
+    # train_probes_per_scene scenes. 400 clips from 20 scenes were memorised (keypoints,
+    # 2026-12-13: NLL 0.83 with those clips as context, 1.40 with fresh probes, above MV's
+    # 1.2); 2000 from 400 scenes were not (1.01 vs 1.02; false context 2.06).
+    train_probes: int = 2000
+    train_probes_per_scene: int = 5
     workers: int = 0  # render / probe processes; 0: one per core (not hashed)
 
 
@@ -173,7 +178,10 @@ PRESETS: dict[str, PipelineConfig] = {
     # CI: every stage on a handful of episodes; asserts structure, not success.
     "tiny": PipelineConfig(
         out="runs/quickstart-tiny",
-        data=DataStage(tasks="reach_red_block", episodes=8, train_probes=6, workers=1),
+        data=DataStage(
+            tasks="reach_red_block", episodes=8, train_probes=6, train_probes_per_scene=3,
+            workers=1,
+        ),  # fmt: skip
         train=TrainStage(
             model=_TINY_MODEL,
             steps=6,

@@ -123,7 +123,7 @@ def probe_config(cfg: PipelineConfig, lay: Layout):
         path=str(lay.dataset),
         azimuths=cfg.data.azimuths,
         n_probes=cfg.data.train_probes,
-        probes_per_scene=cfg.eval.n_probes,  # one scene's pool as one deployment probes it
+        probes_per_scene=cfg.data.train_probes_per_scene,
         clip_steps=cfg.train.model.clip_steps,
         image_size=cfg.data.image_size,
         distance=cfg.data.camera_distance,
