@@ -23,7 +23,13 @@ ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
 @dataclasses.dataclass(frozen=True)
 class DataStage:
     """Expert demos (``data collect``), their multi-view replay (``data render``) and,
-    when training reads probe clips, the per-view probe pools (``data probe``)."""
+    when training reads probe clips, the per-view probe pools (``data probe``).
+
+    Probe pools need many scenes: 400 clips per view from 20 scenes were memorised
+    (keypoints, 2026-12-13: NLL 0.83 with those clips as context, 1.40 with fresh probes,
+    above MV's 1.20); 2000 from 400 scenes were not (1.01 vs 1.02; false context 2.11;
+    ``benchmarks/context_generalisation.py``).
+    """
 
     # One task: reaching the red block from 8 views is what the oracle EXP learns within
     # a CPU budget (docs/quickstart.md); "reach" (4 tasks) needs the instruction too.
@@ -38,12 +44,8 @@ class DataStage:
     # The third-person camera's orbit radius and field of view (training and evaluation).
     camera_distance: float = CameraConfig.distance
     fovy_deg: float = CameraConfig.fovy_deg
-    # train.context_source="probes": clips per training view, over train_probes /
-    # train_probes_per_scene scenes. 400 clips from 20 scenes were memorised (keypoints,
-    # 2026-12-13: NLL 0.83 with those clips as context, 1.40 with fresh probes, above MV's
-    # 1.2); 2000 from 400 scenes were not (1.01 vs 1.02; false context 2.06).
-    train_probes: int = 2000
-    train_probes_per_scene: int = 5
+    train_probes: int = 2000  # probe clips per training view (train.context_source=probes)
+    train_probes_per_scene: int = 5  # clips per scene (reset) of those pools
     workers: int = 0  # render / probe processes; 0: one per core (not hashed)
 
 
@@ -89,9 +91,10 @@ class TrainStage:
     # encoder training: an icwm step cost 6.5x an exp step with 0; see
     # icwm.train.batches.SharedContextPool. A frozen encoder's features are precomputed.
     context_pool_per_view: int = 0
-    steps: int = 1000
-    batch_size: int = 128
-    lr: float = 2e-3
+
+    steps: int = 1000  # optimizer steps per variant
+    batch_size: int = 128  # samples per step
+    lr: float = 2e-3  # peak learning rate (warmup, then cosine decay)
     warmup_steps: int = 100
     seed: int = 0
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
