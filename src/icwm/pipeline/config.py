@@ -182,7 +182,10 @@ PRESETS: dict[str, PipelineConfig] = {
     "tiny": PipelineConfig(
         out="runs/quickstart-tiny",
         data=DataStage(
-            tasks="reach_red_block", episodes=8, train_probes=6, train_probes_per_scene=3,
+            tasks="reach_red_block",
+            episodes=8,
+            train_probes=6,
+            train_probes_per_scene=3,
             workers=1,
         ),  # fmt: skip
         train=TrainStage(
