@@ -17,14 +17,17 @@ success, with these margins (success-rate points):
   and ``no_context``.
 
 The table for all 6 held-out azimuths is printed (``-s``); the run's report.md has the
-seen / unseen tables with intervals.
+seen / unseen tables with intervals. About 25 CPU minutes; ``ICWM_KEYPOINTS_OUT=DIR`` keeps
+the run in DIR (an interrupted run resumes there: the stages are cached by their settings).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,15 +53,17 @@ def success_by_azimuth(path) -> dict[float, float]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # the suite's 900 s stopped it in the third training
 @pytest.mark.xfail(
     strict=False,
     reason="not met yet (2026-12-13, runs/keypoints5): EXP 88 % seen, but ICWM ignores "
     "its clips (full = false = no context, = MV); see docs/quickstart.md",
 )
 def test_exp_and_icwm_beat_mv_and_icwm_uses_its_context(tmp_path):
-    cfg = dataclasses.replace(PRESETS["keypoints"], out=str(tmp_path / "run"))
+    out = os.environ.get("ICWM_KEYPOINTS_OUT") or str(tmp_path / "run")
+    cfg = dataclasses.replace(PRESETS["keypoints"], out=out)
     run_pipeline(cfg)
-    lay = Layout(tmp_path / "run")
+    lay = Layout(Path(out))
     rows = {
         "mv": success_by_azimuth(lay.results("mv")),
         "exp": success_by_azimuth(lay.results("exp")),
