@@ -362,3 +362,5 @@ def test_clip_bilinear_feeds_commanded_times_seen_motion():
     assert products[1, 1, 1] == 1.0 and products[1].abs().sum() == 1.0
     model = make(cfg)
     assert model.encode_context(batch()).clip_tokens.shape[-1] == cfg.d_model
+    with pytest.raises(ValueError, match="clip_layout='fused' only"):
+        dataclasses.replace(cfg, clip_layout="separate")

@@ -174,6 +174,8 @@ class ModelConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.conv_channels or min(self.conv_channels) < 1:
             raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
+        if self.clip_bilinear and self.clip_layout != "fused":
+            raise ValueError("clip_bilinear feeds the fused clip encoder: clip_layout='fused' only")
         if self.freeze_image_encoder and self.obs_mode != "rgb":
             raise ValueError("freeze_image_encoder freezes the RGB conv stem: obs_mode='rgb' only")
         if self.obs_mode == "rgb" and self.image_size < 2 ** len(self.conv_channels):
