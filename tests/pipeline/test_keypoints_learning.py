@@ -37,9 +37,10 @@ from icwm.pipeline import PRESETS, run_pipeline
 from icwm.pipeline.steps import Layout
 
 INSIDE_RANGE = (45.0, 255.0, 285.0, 315.0)
-# The margins. Measured runs of this pipeline (docs/quickstart.md) do not meet them
-# yet, hence the xfail: the margins leave room for the 80 episodes per model behind each
-# inside-range mean (4 azimuths x 20 episodes: +-11 points at 95%).
+# The margins. Measured 2026-12-13 (runs/keypoints8, twice with the same numbers:
+# the run is seeded): inside-range means MV 0.375, EXP 0.588, ICWM 0.575, ICWM without
+# context 0.25, with false context 0.04 -- the margins over MV are only just met, with
+# +-11 points at 95 % on each mean (4 azimuths x 20 episodes).
 MARGIN_OVER_MV = 0.2
 MARGIN_ABLATION = 0.2
 
@@ -54,11 +55,6 @@ def success_by_azimuth(path) -> dict[float, float]:
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)  # the suite's 900 s stopped it in the third training
-@pytest.mark.xfail(
-    strict=False,
-    reason="not met yet (2026-12-13, runs/keypoints5): EXP 88 % seen, but ICWM ignores "
-    "its clips (full = false = no context, = MV); see docs/quickstart.md",
-)
 def test_exp_and_icwm_beat_mv_and_icwm_uses_its_context(tmp_path):
     out = os.environ.get("ICWM_KEYPOINTS_OUT") or str(tmp_path / "run")
     cfg = dataclasses.replace(PRESETS["keypoints"], out=out)
