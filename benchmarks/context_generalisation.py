@@ -23,24 +23,20 @@ import numpy as np
 import torch
 
 from icwm.data.dataset import DatasetConfig, DemoDataset, collate
-from icwm.data.rendering import ProbeConfig, probe_scenes
+from icwm.data.rendering import ProbeConfig, probe_env_meta, probe_scene_list, probe_scenes
 from icwm.data.store import EpisodeStore
 from icwm.envs.psi import SystemConfig
 from icwm.train.batches import ActionTokenCollate
 from icwm.train.checkpoint import load_model
+from icwm.types import ClipPool
 
 
 def record_fresh_pools(path: str, views: list[SystemConfig], cfg: ProbeConfig, name: str) -> None:
     """Probe pools of other scenes (cfg.seed) for ``views``, stored as strategy ``name``."""
     store = EpisodeStore(path)
-    env_meta = dict(store.meta(store.episode_ids()[0]).get("env") or {})
-    env_meta.pop("morphology", None)
-    env_meta.pop("start_spread_m", None)
-    per = cfg.probes_per_scene
-    scenes = [(i, min(per, cfg.n_probes - i * per)) for i in range(-(-cfg.n_probes // per))]
+    env_meta = probe_env_meta(store)
+    scenes = probe_scene_list(cfg.n_probes, cfg.probes_per_scene)
     pools, actions = probe_scenes([v.to_dict() for v in views], cfg, env_meta, scenes)
-    from icwm.types import ClipPool
-
     for i, psi in enumerate(views):
         parts = {m: ClipPool(s[i], actions, e[i], psi.to_dict()) for m, (s, e) in pools.items()}
         store.write_probes(name, psi.key, parts, task=env_meta["task"], seed=cfg.seed)

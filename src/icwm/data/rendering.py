@@ -217,6 +217,26 @@ def probe_scenes(
     return views, np.stack(actions).astype(np.float32)
 
 
+def probe_env_meta(store: EpisodeStore, task: str | None = None) -> dict[str, Any]:
+    """The scene settings to probe in: the demos' (``meta["env"]``: layout...) from the
+    home pose, as at evaluation; ``task`` another than the demos' gives its defaults."""
+    ids = store.episode_ids()
+    if task is None and not ids:
+        raise ValueError(f"{store.root} has no episodes: pass --task to choose the scene")
+    first = store.meta(ids[0]) if ids else {}
+    env_meta = dict(first.get("env") or {"task": first.get("task")})
+    env_meta.pop("morphology", None)  # the probed psi's morphology is the config's
+    env_meta.pop("start_spread_m", None)  # probing starts from home, as at evaluation
+    if task is not None and task != env_meta.get("task"):
+        env_meta = {"task": task}
+    return env_meta
+
+
+def probe_scene_list(n_probes: int, per_scene: int) -> list[tuple[int, int]]:
+    """[(scene, clips)]: n_probes clips, per_scene per scene (the last one may have fewer)."""
+    return [(i, min(per_scene, n_probes - i * per_scene)) for i in range(-(-n_probes // per_scene))]
+
+
 def _probe_job(args: tuple) -> tuple:
     return probe_scenes(*args)
 
@@ -229,16 +249,7 @@ def probe(cfg: ProbeConfig) -> int:
         raise ValueError(
             f"n_probes ({cfg.n_probes}) and probes_per_scene ({cfg.probes_per_scene}) must be >= 1"
         )
-    ids = store.episode_ids()
-    if cfg.task is None and not ids:
-        raise ValueError(f"{cfg.path} has no episodes: pass --task to choose the scene")
-    # The demos' scene settings (layout, start spread), unless another task is asked for.
-    first = store.meta(ids[0]) if ids else {}
-    env_meta = dict(first.get("env") or {"task": first.get("task")})
-    env_meta.pop("morphology", None)  # the probed psi's morphology is cfg's
-    env_meta.pop("start_spread_m", None)  # probing starts from home, as at evaluation
-    if cfg.task is not None and cfg.task != env_meta.get("task"):
-        env_meta = {"task": cfg.task}
+    env_meta = probe_env_meta(store, cfg.task)
     task = env_meta["task"]
     morph = Morphology(link_scale=cfg.link_scale, spacer_m=cfg.spacer_m)
     cams = _cameras(cfg.azimuths, cfg.elevation_deg, cfg.distance, cfg.fovy_deg)
@@ -251,8 +262,7 @@ def probe(cfg: ProbeConfig) -> int:
     )
     if not todo:
         return 0
-    per = cfg.probes_per_scene
-    scenes = [(i, min(per, cfg.n_probes - i * per)) for i in range(-(-cfg.n_probes // per))]
+    scenes = probe_scene_list(cfg.n_probes, cfg.probes_per_scene)
     n = _n_workers(cfg.workers, len(scenes))
     size = max(1, len(scenes) // (4 * n))  # contiguous chunks, in order: scene order kept
     chunks = [scenes[i : i + size] for i in range(0, len(scenes), size)]
