@@ -23,12 +23,17 @@ import numpy as np
 import torch
 
 from icwm.data.dataset import DatasetConfig, DemoDataset, collate
-from icwm.data.rendering import ProbeConfig, probe_env_meta, probe_scene_list, probe_scenes
+from icwm.data.rendering import (
+    ProbeConfig,
+    probe_env_meta,
+    probe_scene_list,
+    probe_scenes,
+    write_probe_pools,
+)
 from icwm.data.store import EpisodeStore
 from icwm.envs.psi import SystemConfig
 from icwm.train.batches import ActionTokenCollate
 from icwm.train.checkpoint import load_model
-from icwm.types import ClipPool
 
 
 def record_fresh_pools(path: str, views: list[SystemConfig], cfg: ProbeConfig, name: str) -> None:
@@ -36,10 +41,8 @@ def record_fresh_pools(path: str, views: list[SystemConfig], cfg: ProbeConfig, n
     store = EpisodeStore(path)
     env_meta = probe_env_meta(store)
     scenes = probe_scene_list(cfg.n_probes, cfg.probes_per_scene)
-    pools, actions = probe_scenes([v.to_dict() for v in views], cfg, env_meta, scenes)
-    for i, psi in enumerate(views):
-        parts = {m: ClipPool(s[i], actions, e[i], psi.to_dict()) for m, (s, e) in pools.items()}
-        store.write_probes(name, psi.key, parts, task=env_meta["task"], seed=cfg.seed)
+    views_out, actions = probe_scenes([v.to_dict() for v in views], cfg, env_meta, scenes)
+    write_probe_pools(store, name, views, views_out, actions, task=env_meta["task"], seed=cfg.seed)
 
 
 def mean_nll(model, tokenizer, cfg: DatasetConfig, n: int, seed: int) -> float:

@@ -106,28 +106,6 @@ class ProbeClips:
         return ClipPool(p.start_obs[idx], p.actions[idx], p.end_obs[idx], p.psi)
 
 
-def clips_from_probe_results(
-    results: list[tuple[Any, np.ndarray, Any]], psi: SystemConfig, obs_mode: str
-) -> ClipPool:
-    """``run_probe`` output ``[(obs_start, actions [k,7], obs_end)]`` -> ClipPool.
-
-    Observations may be env obs dicts (the mode's entry is taken) or arrays already.
-    """
-    field = {"rgb": "image", "keypoints": "keypoints"}[obs_mode]
-
-    def pick(o: Any) -> np.ndarray:
-        return np.asarray(o[field] if isinstance(o, Mapping) else o)
-
-    if not results:
-        raise ValueError("run_probe returned no clips")
-    return ClipPool(
-        start_obs=np.stack([pick(s) for s, _, _ in results]),
-        actions=np.stack([np.asarray(a, np.float32) for _, a, _ in results]),
-        end_obs=np.stack([pick(e) for _, _, e in results]),
-        psi=psi.to_dict(),
-    )
-
-
 def _circular_gap(a: float, b: float) -> float:
     d = abs(a - b) % 360.0
     return min(d, 360.0 - d)

@@ -80,9 +80,8 @@ class FrameReader:
         pairs = [(e, k) for k in keys for e in episode_ids if self.store.has_view(e, k)]
         for e, k in tqdm(pairs, desc="load views", unit="ep", leave=False):
             arr = self._array(e, k)  # FrameFile where it can: zarr's [...] was ~8 ms a view
-            if isinstance(arr, FrameFile):
-                arr = np.stack([arr[t] for t in range(len(arr))])
-            self._ram[(e, k)] = np.asarray(arr[...])
+            is_file = isinstance(arr, FrameFile)
+            self._ram[(e, k)] = np.stack([arr[t] for t in range(len(arr))]) if is_file else arr[...]
             self._open.pop((e, k), None)
         return sum(a.nbytes for a in self._ram.values())
 

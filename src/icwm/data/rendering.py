@@ -13,6 +13,7 @@ import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
+from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
@@ -71,7 +72,6 @@ def _env_for(env_meta: dict[str, Any], image_size: int, obs_mode: str, psi: Syst
             table_texture=env_meta.get("table_texture", "default"),
             max_steps=env_meta.get("max_steps"),
             layout=env_meta.get("layout", "box"),
-            start_spread_m=env_meta.get("start_spread_m", 0.0),  # replay: unused
         )
         _ENVS[key] = TabletopEnv(cfg)
     return _ENVS[key]
@@ -109,17 +109,21 @@ def _render_job(args: tuple) -> int:
     return render_episode(*args)
 
 
-def _run_jobs(fn, jobs: list[tuple], weights: list[int], workers: int, desc: str, unit: str):
-    """Run ``fn(job)`` for every job, in ``workers`` spawned processes; tqdm over weights."""
+def _run_jobs(
+    fn, jobs: list[tuple], weights: list[int], workers: int, desc: str, unit: str,
+    done: Callable[[Any], int] = int,
+) -> list[Any]:  # fmt: skip
+    """``[fn(job) for job in jobs]`` (in job order), in ``workers`` spawned processes; tqdm
+    over weights, advanced by ``done(result)`` per finished job."""
     n = _n_workers(workers, len(jobs))
-    with tqdm(total=sum(weights), desc=desc, unit=unit, smoothing=0.1) as bar:
-        if n == 1:
-            for job in jobs:
-                bar.update(fn(job))
-            return
-        with mp.get_context("spawn").Pool(n) as pool:
-            for done in pool.imap_unordered(fn, jobs):
-                bar.update(done)
+    results = []
+    bar = tqdm(total=sum(weights), desc=desc, unit=unit, smoothing=0.1)
+    with bar, contextlib.ExitStack() as stack:
+        pool = stack.enter_context(mp.get_context("spawn").Pool(n)) if n > 1 else None
+        for result in pool.imap(fn, jobs) if pool else map(fn, jobs):
+            results.append(result)
+            bar.update(done(result))
+    return results
 
 
 def render(cfg: RenderConfig) -> int:
@@ -237,6 +241,17 @@ def probe_scene_list(n_probes: int, per_scene: int) -> list[tuple[int, int]]:
     return [(i, min(per_scene, n_probes - i * per_scene)) for i in range(-(-n_probes // per_scene))]
 
 
+def write_probe_pools(
+    store: EpisodeStore, strategy: str, psis: list[SystemConfig],
+    views: dict[str, tuple[np.ndarray, np.ndarray]], actions: np.ndarray, **meta: Any,
+) -> None:  # fmt: skip
+    """Store ``probe_scenes``' output as one pool per view (views: {mode: (start [V, M,
+    ...], end [V, M, ...])} in the order of ``psis``) under ``strategy``."""
+    for v, psi in enumerate(psis):
+        pools = {m: ClipPool(s[v], actions, e[v], psi.to_dict()) for m, (s, e) in views.items()}
+        store.write_probes(strategy, psi.key, pools, **meta)
+
+
 def _probe_job(args: tuple) -> tuple:
     return probe_scenes(*args)
 
@@ -267,21 +282,12 @@ def probe(cfg: ProbeConfig) -> int:
     size = max(1, len(scenes) // (4 * n))  # contiguous chunks, in order: scene order kept
     chunks = [scenes[i : i + size] for i in range(0, len(scenes), size)]
     jobs = [([p.to_dict() for p in todo], cfg, env_meta, chunk) for chunk in chunks]
-    parts = []
-    with (
-        tqdm(total=cfg.n_probes, desc="probe", unit="clip") as bar,
-        contextlib.ExitStack() as stack,
-    ):
-        pool = stack.enter_context(mp.get_context("spawn").Pool(n)) if n > 1 else None
-        for part in pool.imap(_probe_job, jobs) if pool else map(_probe_job, jobs):
-            parts.append(part)
-            bar.update(len(part[1]))
+    weights = [sum(k for _, k in chunk) for chunk in chunks]
+    parts = _run_jobs(_probe_job, jobs, weights, n, "probe", "clip", done=lambda p: len(p[1]))
+    views = {
+        m: tuple(np.concatenate([v[m][i] for v, _ in parts], axis=1) for i in (0, 1))
+        for m in MODES[cfg.modes]
+    }
     actions = np.concatenate([a for _, a in parts])
-    for v, psi in enumerate(todo):
-        pools = {}
-        for m in MODES[cfg.modes]:
-            start = np.concatenate([views[m][0][v] for views, _ in parts])
-            end = np.concatenate([views[m][1][v] for views, _ in parts])
-            pools[m] = ClipPool(start, actions, end, psi.to_dict())
-        store.write_probes(cfg.strategy, psi.key, pools, task=task, seed=cfg.seed)
+    write_probe_pools(store, cfg.strategy, todo, views, actions, task=task, seed=cfg.seed)
     return len(todo)

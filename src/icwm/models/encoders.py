@@ -128,8 +128,8 @@ class ObsEncoder(nn.Module):
 
     def check(self, obs: torch.Tensor, what: str) -> None:
         cfg = self.cfg
-        if self.frozen and obs.is_floating_point() and obs.shape[-1:] == (self.feature_dim,):
-            return  # features precomputed by frame_features
+        if self._is_features(obs):
+            return
         if cfg.obs_mode == "rgb":
             expected = (3, cfg.image_size, cfg.image_size)
         else:
@@ -139,6 +139,10 @@ class ObsEncoder(nn.Module):
                 f"{what} has shape {tuple(obs.shape)}, expected [..., "
                 f"{', '.join(map(str, expected))}] for obs_mode={cfg.obs_mode!r}"
             )
+
+    def _is_features(self, obs: torch.Tensor) -> bool:
+        """A frozen encoder's precomputed features [..., F] (float; images are uint8)."""
+        return self.frozen and obs.is_floating_point() and obs.shape[-1:] == (self.feature_dim,)
 
     @torch.no_grad()
     def frame_features(self, frames: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -156,7 +160,7 @@ class ObsEncoder(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs: images [M, 3, H, W] (uint8) or keypoints [M, K, 2]; a frozen encoder also
         takes its precomputed features [M, F] (``frame_features``)."""
-        if self.frozen and obs.dim() == 2 and obs.is_floating_point():
+        if self._is_features(obs):
             features = obs
         else:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
