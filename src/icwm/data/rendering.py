@@ -39,6 +39,11 @@ class RenderConfig:
     modes: Literal["both", "rgb", "keypoints"] = "both"
     workers: int = 0  # processes; 0: one per CPU core
     tasks: str | None = None  # only episodes of these tasks (comma list); None: all
+    # Only every ``episode_stride``-th episode (store order), starting at ``episode_offset``:
+    # several camera settings then split the demos between them instead of each costing a
+    # full replay (the pipeline's ``data.cameras``).
+    episode_stride: int = 1
+    episode_offset: int = 0
 
 
 def _cameras(azimuths: str, elevation: float, distance: float, fovy: float) -> list[CameraConfig]:
@@ -134,8 +139,13 @@ def render(cfg: RenderConfig) -> int:
         raise ValueError(f"modes {cfg.modes!r}: use one of {sorted(MODES)}")
     cams = _cameras(cfg.azimuths, cfg.elevation_deg, cfg.distance, cfg.fovy_deg)
     tasks = None if cfg.tasks is None else {t.strip() for t in cfg.tasks.split(",")}
+    if cfg.episode_stride < 1 or not 0 <= cfg.episode_offset < cfg.episode_stride:
+        raise ValueError(
+            f"need episode_stride >= 1 and 0 <= episode_offset < episode_stride, got "
+            f"{cfg.episode_stride}, {cfg.episode_offset}"
+        )
     jobs, weights, done_views = [], [], 0
-    for eid in store.episode_ids():
+    for eid in store.episode_ids()[cfg.episode_offset :: cfg.episode_stride]:
         meta = store.meta(eid)
         if tasks is not None and meta["task"] not in tasks:
             continue

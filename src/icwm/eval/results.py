@@ -140,8 +140,8 @@ class ResultStore:
 
 
 def iter_records(paths: Iterable[str | os.PathLike]) -> Iterator[EpisodeRecord]:
-    """Records from several files; a torn last line is skipped, duplicates (same key,
-    e.g. the same file listed twice) are yielded once, the first one winning."""
+    """Records from several files; a torn last line is skipped, duplicates (same key and
+    checkpoint, e.g. the same file listed twice) are yielded once, the first one winning."""
     seen: set[tuple] = set()
     for path in paths:
         path = Path(path)
@@ -155,6 +155,8 @@ def iter_records(paths: Iterable[str | os.PathLike]) -> Iterator[EpisodeRecord]:
                 record = EpisodeRecord.from_dict(json.loads(line))
             except (ValueError, TypeError) as e:
                 raise ValueError(f"{path}:{lineno}: bad result line ({e})") from e
-            if record.key not in seen:
-                seen.add(record.key)
+            # The checkpoint too: runs of one model with several training seeds share
+            # every other field and are pooled, not collapsed.
+            if (record.key, record.checkpoint) not in seen:
+                seen.add((record.key, record.checkpoint))
                 yield record

@@ -18,6 +18,10 @@ from icwm.models.config import ModelConfig
 
 VARIANTS = ("mv", "exp", "icwm")
 ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
+# A camera setting of the training rig: (elevation_deg, distance, fovy_deg).
+CameraSetting = tuple[float, float, float]
+# Camera axes a "configuration no training view had" moves (EvalConfig's field names).
+ShiftAxis = Literal["elevation_deg", "camera_distance", "fovy_deg"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +48,12 @@ class DataStage:
     # The third-person camera's orbit radius and field of view (training and evaluation).
     camera_distance: float = CameraConfig.distance
     fovy_deg: float = CameraConfig.fovy_deg
+    # Training cameras beyond one fixed setting: each (elevation_deg, distance, fovy_deg)
+    # is rendered at every training azimuth, episode i at setting i % len (so the demos are
+    # split between them, not replayed once per setting), each with its own probe pools.
+    # Empty: only (CameraConfig.elevation_deg, camera_distance, fovy_deg). When given, that
+    # nominal setting must be one of them (the seen-view evaluation uses it).
+    camera_settings: tuple[CameraSetting, ...] = ()
     train_probes: int = 2000  # probe clips per training view (train.context_source=probes)
     train_probes_per_scene: int = 5  # clips per scene (reset) of those pools
     workers: int = 0  # render / probe processes; 0: one per core (not hashed)
@@ -96,7 +106,9 @@ class TrainStage:
     batch_size: int = 128  # samples per step
     lr: float = 2e-3  # peak learning rate (warmup, then cosine decay)
     warmup_steps: int = 100
-    seed: int = 0
+    # One run per seed and variant (the same data; init, batch order and context draws
+    # differ); the encoder is pretrained once, with the first seed. Tables pool the seeds.
+    seeds: tuple[int, ...] = (0,)
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
     # (icwm.models.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
     encoder_pretrain_steps: int = 800
@@ -125,6 +137,11 @@ class EvalStage:
     seed: int = 7
     workers: int = 2  # processes (not hashed)
     gif_episodes: int = 0  # GIFs per task x viewpoint (not hashed)
+    # Configurations no training view had, at the training azimuths: each (axis, value)
+    # moves one camera setting away from the nominal; ``shift_episodes`` per task x view.
+    shifts: tuple[tuple[ShiftAxis, float], ...] = ()
+    shift_azimuths: str = "train"
+    shift_episodes: int = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +173,31 @@ class PipelineConfig:
             )
         if self.train.model.use_proprio:
             raise ValueError("no proprio: with it one image reveals the azimuth (MISSION.md)")
+        if not self.train.seeds or len(set(self.train.seeds)) != len(self.train.seeds):
+            raise ValueError(f"train.seeds {self.train.seeds}: give one or more distinct seeds")
+        if self.data.camera_settings and self.nominal_camera not in self.data.camera_settings:
+            raise ValueError(
+                f"data.camera_settings {self.data.camera_settings} must include the nominal "
+                f"setting {self.nominal_camera} (elevation, data.camera_distance, "
+                "data.fovy_deg): the seen-view evaluation uses it"
+            )
+        for axis, value in self.eval.shifts:
+            trained = {dict(zip(_AXES, c, strict=True))[axis] for c in self.camera_settings}
+            lo, hi = min(trained), max(trained)
+            if lo <= value <= hi:
+                raise ValueError(
+                    f"eval.shifts ({axis}, {value}) lies inside the trained range [{lo}, {hi}]: "
+                    "a configuration no training view had must lie outside it"
+                )
+
+    @property
+    def nominal_camera(self) -> CameraSetting:
+        return (CameraConfig.elevation_deg, self.data.camera_distance, self.data.fovy_deg)
+
+    @property
+    def camera_settings(self) -> tuple[CameraSetting, ...]:
+        """Every training camera setting (the nominal alone unless data.camera_settings)."""
+        return self.data.camera_settings or (self.nominal_camera,)
 
     def model_for(self, variant: str) -> ModelConfig:
         """The shared backbone as ``variant``, at the rendered image size."""
@@ -163,6 +205,8 @@ class PipelineConfig:
             self.train.model, variant=variant, image_size=self.data.image_size
         )
 
+
+_AXES = ("elevation_deg", "camera_distance", "fovy_deg")  # the order of a CameraSetting
 
 _TINY_MODEL = ModelConfig(
     obs_mode="rgb",
@@ -243,6 +287,38 @@ PRESETS: dict[str, PipelineConfig] = {
         ),
         eval=EvalStage(episodes=50, ablation_azimuths="all", workers=16),
         preset="gpu",
+    ),
+    # The science benchmark (issue 17): the quickstart's recipe on RGB from the third-person
+    # camera, no proprio, the box layout, but trained over a spread of camera settings
+    # (elevation 28-42 deg, distance 1.18-1.42 m, fov 41-49 deg around the nominal 35 deg /
+    # 1.3 m / 45 deg; the azimuths stay the protocol's 8), 3 training seeds per model, and
+    # evaluated also at camera settings outside every trained range (elevation 20 / 50,
+    # distance 1.0 / 1.6) on the training azimuths. The demos are split between the
+    # settings, so rendering costs what the quickstart's does.
+    "science": PipelineConfig(
+        out="runs/science",
+        data=DataStage(
+            camera_settings=(
+                (35.0, 1.30, 45.0),
+                (28.0, 1.18, 41.0),
+                (42.0, 1.42, 49.0),
+                (28.0, 1.42, 45.0),
+                (42.0, 1.18, 45.0),
+            ),
+            train_probes=1000,
+        ),  # fmt: skip
+        train=TrainStage(seeds=(0, 1, 2)),
+        eval=EvalStage(
+            ablations=("no_context", "false_context"),
+            shifts=(
+                ("elevation_deg", 20.0),
+                ("elevation_deg", 50.0),
+                ("camera_distance", 1.0),
+                ("camera_distance", 1.6),
+            ),
+            shift_episodes=5,
+        ),  # fmt: skip
+        preset="science",
     ),
     # Perfect keypoints (the TCP and the 8 objects projected into the camera; no robot-base
     # point, no proprio), so one observation does not reveal the azimuth: MV must fail, EXP

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from icwm.pipeline.config import PipelineConfig
 from icwm.pipeline.stages import StageRunner, config_hash, write_json_atomic
-from icwm.pipeline.steps import Layout, plan, result_files
+from icwm.pipeline.steps import Layout, plan, result_files, runs
 
 
 def _final_tables(summary, suites: list[str]) -> str:
@@ -33,18 +33,24 @@ def write_report(cfg: PipelineConfig, runner: StageRunner, lay: Layout, show: bo
     from icwm.eval.aggregate import summarize
     from icwm.eval.report import build_report
     from icwm.eval.results import iter_records
+    from icwm.pipeline.science import science_section
     from icwm.pipeline.summary import parameter_count, reading, write_section
 
     files = [p for p in result_files(cfg, lay) if p.exists()]
     summary = summarize(iter_records(files))
-    params = parameter_count(lay.run_dir(cfg.train.variants[-1]))
-    write_section(cfg, summary, runner.timings, lay.root / "analysis_quickstart.md", params)
+    params = parameter_count(lay.run_dir(runs(cfg)[-1][2]))
+    section = science_section(cfg, lay)
+    write_section(
+        cfg, summary, runner.timings, lay.root / "analysis_quickstart.md", params, section
+    )
     title = f"icwm quickstart ({cfg.preset} preset)"
     path = build_report([str(p) for p in files], lay.root, title=title)
     if show:
         print("\n" + _final_tables(summary, summary.suites()))
         for suite in summary.suites():
             print("\n".join(reading(summary, suite)))
+        if section:
+            print("\n" + "\n".join(section))
     return path
 
 

@@ -37,12 +37,27 @@ class Layout:
     def encoder(self) -> Path:
         return self.root / "encoder"
 
-    def run_dir(self, variant: str) -> Path:
-        return self.root / "checkpoints" / variant
+    def run_dir(self, run: str) -> Path:
+        """A training run by its name (``run_name``: the variant, or variant_s<seed>)."""
+        return self.root / "checkpoints" / run
 
-    def results(self, variant: str, ablation: str = "none") -> Path:
-        name = variant if ablation == "none" else f"{variant}_{ablation}"
+    def results(self, run: str, ablation: str = "none") -> Path:
+        name = run if ablation == "none" else f"{run}_{ablation}"
         return self.root / "results" / f"{name}.jsonl"
+
+    def shift_results(self, run: str, axis: str, value: float) -> Path:
+        """Results at a configuration no training view had (``EvalStage.shifts``)."""
+        return self.root / "results" / "shifts" / f"{run}@{axis}={value:g}.jsonl"
+
+
+def run_name(cfg: PipelineConfig, variant: str, seed: int) -> str:
+    """``variant`` for a one-seed preset (the quickstart's layout), else variant_s<seed>."""
+    return variant if len(cfg.train.seeds) == 1 else f"{variant}_s{seed}"
+
+
+def runs(cfg: PipelineConfig) -> list[tuple[str, int, str]]:
+    """Every training run as (variant, seed, run name), seeds inner."""
+    return [(v, s, run_name(cfg, v, s)) for v in cfg.train.variants for s in cfg.train.seeds]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +79,9 @@ def _rm(*paths: Path) -> Callable[[], None]:
     return clear
 
 
-def _clear_views(dataset: Path) -> Callable[[], None]:
-    """Drop every rendered view and probe pool (the demos stay)."""
+def _clear_views(dataset: Path, keys: set[str] | None = None) -> Callable[[], None]:
+    """Drop the rendered views and probe pools of the psi ``keys`` (None: all of them);
+    the demos stay. Per-key, so redoing one camera setting keeps the others'."""
 
     def clear() -> None:
         from icwm.data.store import EpisodeStore
@@ -73,11 +89,28 @@ def _clear_views(dataset: Path) -> Callable[[], None]:
         if not dataset.is_dir():
             return
         store = EpisodeStore(dataset)
+        if keys is None:
+            for e in store.episode_ids():
+                shutil.rmtree(store.episode_dir(e) / "views", ignore_errors=True)
+            shutil.rmtree(store.root / "probes", ignore_errors=True)
+            return
         for e in store.episode_ids():
-            shutil.rmtree(store.episode_dir(e) / "views", ignore_errors=True)
-        shutil.rmtree(store.root / "probes", ignore_errors=True)
+            for k in keys:
+                shutil.rmtree(store.view_dir(e, k), ignore_errors=True)
+        for strategy in store.probe_strategies():
+            for k in keys:
+                shutil.rmtree(store.probe_dir(strategy, k), ignore_errors=True)
 
     return clear
+
+
+def setting_keys(cfg: PipelineConfig, setting: tuple[float, float, float]) -> set[str]:
+    """psi keys of the training azimuths at one camera setting."""
+    from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
+
+    el, dist, fov = setting
+    base = SystemConfig(camera=CameraConfig(elevation_deg=el, distance=dist, fovy_deg=fov))
+    return {p.key for p in camera_rig(cfg.data.azimuths, base)}
 
 
 def collect_config(cfg: PipelineConfig, lay: Layout):
@@ -90,17 +123,23 @@ def collect_config(cfg: PipelineConfig, lay: Layout):
     )  # fmt: skip
 
 
-def render_config(cfg: PipelineConfig, lay: Layout):
+def render_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
+    """Render the demos at training camera setting ``k`` (every len(settings)-th one)."""
     from icwm.data.rendering import RenderConfig
 
+    settings = cfg.camera_settings
+    el, dist, fov = settings[k]
     return RenderConfig(
         path=str(lay.dataset),
         azimuths=cfg.data.azimuths,
         image_size=cfg.data.image_size,
-        distance=cfg.data.camera_distance,
-        fovy_deg=cfg.data.fovy_deg,
+        elevation_deg=el,
+        distance=dist,
+        fovy_deg=fov,
         modes="both" if cfg.train.encoder_pretrain_steps else cfg.train.model.obs_mode,
         workers=cfg.data.workers,
+        episode_stride=len(settings),
+        episode_offset=k,
     )
 
 
@@ -112,13 +151,15 @@ def encoder_config(cfg: PipelineConfig, lay: Layout):
         dataset=str(lay.dataset), out=str(lay.encoder), views=cfg.data.azimuths,
         conv_channels=m.conv_channels, spatial_keypoints=m.spatial_keypoints,
         image_size=cfg.data.image_size, steps=cfg.train.encoder_pretrain_steps,
-        seed=cfg.train.seed,
+        seed=cfg.train.seeds[0],
     )  # fmt: skip
 
 
-def probe_config(cfg: PipelineConfig, lay: Layout):
+def probe_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
+    """Probe pools of the training azimuths at camera setting ``k``."""
     from icwm.data.rendering import ProbeConfig
 
+    el, dist, fov = cfg.camera_settings[k]
     return ProbeConfig(
         path=str(lay.dataset),
         azimuths=cfg.data.azimuths,
@@ -126,8 +167,9 @@ def probe_config(cfg: PipelineConfig, lay: Layout):
         probes_per_scene=cfg.data.train_probes_per_scene,
         clip_steps=cfg.train.model.clip_steps,
         image_size=cfg.data.image_size,
-        distance=cfg.data.camera_distance,
-        fovy_deg=cfg.data.fovy_deg,
+        elevation_deg=el,
+        distance=dist,
+        fovy_deg=fov,
         modes=cfg.train.model.obs_mode,
         workers=cfg.data.workers,
     )
@@ -143,19 +185,21 @@ def tokenizer_config(cfg: PipelineConfig, lay: Layout):
     )  # fmt: skip
 
 
-def train_config(cfg: PipelineConfig, lay: Layout, variant: str):
+def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | None = None):
     from icwm.data.dataset import DatasetConfig
     from icwm.train.config import TrainConfig
 
     t = cfg.train
+    seed = t.seeds[0] if seed is None else seed
     data = DatasetConfig(
         path=str(lay.dataset), views=cfg.data.azimuths, obs_mode=t.model.obs_mode,
-        context_source=t.context_source, in_memory=True, seed=t.seed,
+        context_source=t.context_source, in_memory=True, seed=seed,
     )  # fmt: skip
     return TrainConfig(
         model=cfg.model_for(variant), data=data, tokenizer=str(lay.tokenizer),
-        out=str(lay.run_dir(variant)), steps=t.steps, batch_size=t.batch_size, lr=t.lr,
-        warmup_steps=t.warmup_steps, seed=t.seed, mixed_precision=t.mixed_precision,
+        out=str(lay.run_dir(run_name(cfg, variant, seed))), steps=t.steps,
+        batch_size=t.batch_size, lr=t.lr,
+        warmup_steps=t.warmup_steps, seed=seed, mixed_precision=t.mixed_precision,
         context_pool_per_view=t.context_pool_per_view if variant == "icwm" else 0,
         encoder_init=str(lay.encoder) if t.encoder_pretrain_steps else "",
         num_workers=t.num_workers, ckpt_every=min(t.ckpt_every, t.steps),
@@ -169,17 +213,29 @@ EVAL_BACKENDS = {
 }
 
 
-def eval_config(cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = "none"):
+def eval_config(
+    cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = "none",
+    run: str | None = None, shift: tuple[str, float] | None = None,
+):  # fmt: skip
+    """Evaluate run ``run`` (default: the variant's only run) as ``variant``: on the eval
+    azimuths at the nominal camera, or with one ``shift`` (axis, value) of the camera on
+    the shift azimuths (a configuration no training view had)."""
     from icwm.eval.config import EvalConfig
 
     e = cfg.eval
+    run = run or variant
+    camera = {"camera_distance": cfg.data.camera_distance, "fovy_deg": cfg.data.fovy_deg}
+    if shift is None:
+        azimuths = e.azimuths if ablation == "none" else e.ablation_azimuths
+        episodes, out = e.episodes, lay.results(run, ablation)
+    else:
+        camera[shift[0]] = shift[1]
+        azimuths, episodes, out = e.shift_azimuths, e.shift_episodes, lay.shift_results(run, *shift)
     return EvalConfig(
-        checkpoint=str(lay.run_dir(variant)), suite=cfg.data.tasks,
-        azimuths=e.azimuths if ablation == "none" else e.ablation_azimuths,
-        episodes=e.episodes, seed=e.seed, max_steps=e.max_steps, ablation=ablation,
-        execute_steps=e.execute_steps, camera_distance=cfg.data.camera_distance,
-        fovy_deg=cfg.data.fovy_deg,
-        n_probes=e.n_probes, label=variant, out=str(lay.results(variant, ablation)),
+        checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,
+        episodes=episodes, seed=e.seed, max_steps=e.max_steps, ablation=ablation,
+        execute_steps=e.execute_steps, **camera,
+        n_probes=e.n_probes, label=variant, out=str(out),
         workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
         backend=EVAL_BACKENDS[cfg.data.layout],
     )  # fmt: skip
@@ -244,13 +300,37 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
         Stage("collect", h_collect, lambda: collect(c_cfg), _rm(lay.dataset, lay.tokenizer))
     )
 
-    r_cfg = render_config(cfg, lay)
-    h_data = config_hash("render", h_collect, _hashed(r_cfg, *_SPEED))
-    stages.append(Stage("render", h_data, lambda: render(r_cfg), _clear_views(lay.dataset)))
+    # One render (and probe) stage per training camera setting; with one setting the names
+    # are the quickstart's. Each clears only its own views when it has to redo them.
+    settings = cfg.camera_settings
+    h_data = h_collect
+    for k, setting in enumerate(settings):
+        suffix = "" if len(settings) == 1 else f"_{k}"
+        keys = None if len(settings) == 1 else setting_keys(cfg, setting)
+        r_cfg = render_config(cfg, lay, k)
+        h_data = config_hash("render", h_data, _hashed(r_cfg, *_SPEED))
+        stages.append(
+            Stage(
+                f"render{suffix}",
+                h_data,
+                lambda r=r_cfg: render(r),
+                _clear_views(lay.dataset, keys),
+            )
+        )
     if cfg.train.context_source == "probes":
-        p_cfg = probe_config(cfg, lay)
-        h_data = config_hash("probe", h_data, _hashed(p_cfg, *_SPEED))
-        stages.append(Stage("probe", h_data, lambda: probe(p_cfg), _clear_views(lay.dataset)))
+        for k, setting in enumerate(settings):
+            suffix = "" if len(settings) == 1 else f"_{k}"
+            keys = None if len(settings) == 1 else setting_keys(cfg, setting)
+            p_cfg = probe_config(cfg, lay, k)
+            h_data = config_hash("probe", h_data, _hashed(p_cfg, *_SPEED))
+            stages.append(
+                Stage(
+                    f"probe{suffix}",
+                    h_data,
+                    lambda p=p_cfg: probe(p),
+                    _clear_views(lay.dataset, keys),
+                )
+            )
 
     f_cfg = tokenizer_config(cfg, lay)
     h_tok = config_hash("tokenizer", h_collect, _hashed(f_cfg, *_SPEED))
@@ -263,25 +343,33 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
         stages.append(Stage("encoder", h_data, lambda: pretrain_encoder(enc_cfg), _rm(lay.encoder)))
 
     # Each model is evaluated right after it is trained, so a long run shows its first
-    # numbers early; the ablations (of icwm) come last.
-    for v in cfg.train.variants:
-        t_cfg = train_config(cfg, lay, v)
+    # numbers early; the ablations (of icwm) come after its main evaluation, then the
+    # configurations no training view had.
+    for v, seed, run in runs(cfg):
+        t_cfg = train_config(cfg, lay, v, seed)
         h_train = config_hash("train", h_data, h_tok, _hashed(t_cfg, *_SPEED_TRAIN))
         stages.append(
             Stage(
-                f"train_{v}",
+                f"train_{run}",
                 h_train,
                 lambda t_cfg=t_cfg: train(t_cfg, cfg.train.threads),
-                _rm(lay.run_dir(v)),
+                _rm(lay.run_dir(run)),
             )
         )
-        evals = [(v, "none")] + [(v, a) for a in cfg.eval.ablations if v == "icwm"]
-        for _, ablation in evals:
-            e_cfg = eval_config(cfg, lay, v, ablation)
-            results = lay.results(v, ablation)
+        evals = [("none", None)] + [(a, None) for a in cfg.eval.ablations if v == "icwm"]
+        evals += [("none", shift) for shift in cfg.eval.shifts]
+        for ablation, shift in evals:
+            e_cfg = eval_config(cfg, lay, v, ablation, run, shift)
+            results = Path(e_cfg.out)
+            if shift is not None:
+                name = f"shift_{run}@{shift[0]}={shift[1]:g}"
+            else:
+                name = f"eval_{run}" if ablation == "none" else f"ablation_{run}_{ablation}"
+                if run == v and ablation != "none":
+                    name = f"ablation_{ablation}"  # the one-seed quickstart's stage names
             stages.append(
                 Stage(
-                    f"eval_{v}" if ablation == "none" else f"ablation_{ablation}",
+                    name,
                     config_hash("eval", h_train, _hashed(e_cfg, *_SPEED_EVAL)),
                     lambda e_cfg=e_cfg: evaluate(e_cfg),
                     _rm(results, results.parent / "gifs" / f"{v}_{ablation}_random"),
@@ -291,6 +379,8 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
 
 
 def result_files(cfg: PipelineConfig, lay: Layout) -> list[Path]:
-    """The results files the report reads, main runs first."""
-    files = [lay.results(v) for v in cfg.train.variants]
-    return files + [lay.results("icwm", a) for a in cfg.eval.ablations]
+    """The results files the report reads (nominal camera), main runs first."""
+    files = [lay.results(run) for _, _, run in runs(cfg)]
+    return files + [
+        lay.results(run, a) for v, _, run in runs(cfg) if v == "icwm" for a in cfg.eval.ablations
+    ]

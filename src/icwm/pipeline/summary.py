@@ -49,8 +49,12 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         f"steps from `{t.context_source}`"
         + (f" ({d.train_probes} per training view)" if t.context_source == "probes" else "")
         + ("; clip encoder with action x motion products" if m.clip_bilinear else ""),
+        "- training cameras (elevation deg, distance m, fov deg): "
+        + ", ".join(f"({e:g}, {dd:g}, {f:g})" for e, dd, f in cfg.camera_settings)
+        + (" (demo i rendered at setting i mod their number)" if d.camera_settings else ""),
         f"- training: {', '.join(t.variants)} each {t.steps} steps x batch {t.batch_size}, "
-        f"lr {t.lr:g}, FAST vocab {cfg.tokenizer.vocab_size}",
+        f"lr {t.lr:g}, FAST vocab {cfg.tokenizer.vocab_size}; seeds "
+        + ", ".join(str(s) for s in t.seeds),
         f"- evaluation: {e.episodes} episodes per task x viewpoint on `{e.azimuths}`; "
         f"{e.n_probes} random probes per episode; ablations "
         f"{', '.join(e.ablations) or 'none'} on `{e.ablation_azimuths}`",
@@ -106,12 +110,17 @@ def write_section(
     timings: list[StageTiming],
     path: Path,
     params: int | None,
+    extra: list[str] | None = None,
 ) -> Path:
+    """analysis_quickstart.md; ``extra``: more sections (the multi-seed tables) after the
+    reading of the numbers."""
     lines = ["## Quickstart run", "", "### What this preset ran", ""]
     lines += preset_lines(cfg, params)
     lines += ["", "### Reading of the numbers", ""]
     for suite in summary.suites():
         lines += reading(summary, suite) or ["- (not enough conditions to compare)"]
+    if extra:
+        lines += ["", *extra]
     lines += [
         "",
         "### Time per stage",
