@@ -26,6 +26,10 @@ class ContextCache:
     clip_valid: torch.Tensor  # [B, N] bool, False for padding clips
     kv: list[KV] | None  # per layer ([B, H, N * tokens_per_clip, hd],) * 2; None: not run yet
     per_clip: bool  # whether kv of a clip is independent of the other clips
+    # ModelConfig.context_calibration: each clip's feature motion [B, N, F] and summed
+    # commanded motion [B, N, 6] (icwm.models.calibration); None without it.
+    clip_motion: torch.Tensor | None = None
+    clip_moves: torch.Tensor | None = None
 
     @property
     def n_clips(self) -> int:
@@ -47,12 +51,16 @@ class ContextCache:
         n = clip_index.shape[1]
         tokens = self.clip_tokens.gather(1, clip_index[:, :, None, None].expand(b, n, tpc, d))
         valid = self.clip_valid.gather(1, clip_index)
+        motion, moves = (
+            None if x is None else x.gather(1, clip_index[:, :, None].expand(-1, -1, x.shape[2]))
+            for x in (self.clip_motion, self.clip_moves)
+        )
         kv = None
         if self.per_clip and self.kv is not None:
             kv = [
                 (self._gather_kv(k, clip_index), self._gather_kv(v, clip_index)) for k, v in self.kv
             ]
-        return ContextCache(tokens, valid, kv, self.per_clip)
+        return ContextCache(tokens, valid, kv, self.per_clip, motion, moves)
 
     def _gather_kv(self, x: torch.Tensor, clip_index: torch.Tensor) -> torch.Tensor:
         b, h, _, hd = x.shape
@@ -77,9 +85,15 @@ class ContextCache:
                 for k, v in self.kv
             ]
         )
+        motion, moves = (
+            None if x is None else x.expand(batch_size, -1, -1)
+            for x in (self.clip_motion, self.clip_moves)
+        )
         return ContextCache(
             self.clip_tokens.expand(batch_size, -1, -1, -1),
             self.clip_valid.expand(batch_size, -1),
             kv,
             self.per_clip,
+            motion,
+            moves,
         )

@@ -95,6 +95,13 @@ class ModelConfig:
     # per_clip: a context token sees only its own clip, so each clip's key/values can be
     # cached once per pool clip and any resampled subset reused; causal: the plain prefix.
     context_attention: Literal["per_clip", "causal"] = "per_clip"
+    # One more query token: a ridge regression of the clips' commands on their feature
+    # motions, applied to learned directions of the query's features (the command that
+    # this camera's clips say moves the image that way; icwm.models.calibration). Every
+    # variant builds it (equal parameters); only a model given clips can use it.
+    context_calibration: bool = False
+    calibration_heads: int = 4
+    calibration_ridge: float = 0.1  # relative to the clips' mean squared feature motion
 
     chunk: int = 5  # T actions predicted per step
     max_action_tokens: int = 48  # longest action-token sequence (end token excluded)
@@ -174,6 +181,11 @@ class ModelConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.conv_channels or min(self.conv_channels) < 1:
             raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
+        if self.calibration_heads < 1 or self.calibration_ridge <= 0:
+            raise ValueError(
+                f"need calibration_heads >= 1 and calibration_ridge > 0, got "
+                f"{self.calibration_heads}, {self.calibration_ridge}"
+            )
         if self.clip_bilinear and self.clip_layout != "fused":
             raise ValueError("clip_bilinear feeds the fused clip encoder: clip_layout='fused' only")
         if self.freeze_image_encoder and self.obs_mode != "rgb":

@@ -14,6 +14,7 @@ same modules (equal parameter counts); mv and exp just never receive clips.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import torch
@@ -22,6 +23,7 @@ from torch import nn
 
 from icwm.models.base import ActionModel, action_token_batch, as_tensor
 from icwm.models.cache import ContextCache
+from icwm.models.calibration import InContextCalibration, clip_motion
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import ActionEmbedding, FusedClipEncoder, ObsEncoder
 from icwm.models.text import InstructionEmbedding, WordTokenizer, camera_text
@@ -55,7 +57,20 @@ class SmallICWM(ActionModel):
         self.instruction = InstructionEmbedding(len(self.words), d, cfg.number_frequencies)
         self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.use_proprio else None
         self.type_embedding = nn.Embedding(8, d)
-        self.query_len = cfg.image_tokens + cfg.max_instruction_words + int(cfg.use_proprio) + 1
+        self.calibration = (
+            InContextCalibration(
+                self.obs_encoder.feature_dim, d, cfg.calibration_heads, cfg.calibration_ridge
+            )
+            if cfg.context_calibration
+            else None
+        )
+        self.query_len = (
+            cfg.image_tokens
+            + cfg.max_instruction_words
+            + int(cfg.use_proprio)
+            + int(cfg.context_calibration)
+            + 1
+        )
         self.tail_position = nn.Embedding(self.query_len + cfg.max_action_tokens, d)
         self.action_embedding = nn.Embedding(self.action_vocab + 1, d)
         self.decoder = Decoder(d, cfg.n_layer, cfg.n_head, cfg.dropout)
@@ -124,11 +139,16 @@ class SmallICWM(ActionModel):
                 [CLIP_START] * tpi + [CLIP_ACTION] + [CLIP_END] * tpi, device=device
             )
         clip = clip + self.type_embedding(types) + self.clip_slot.weight
+        motion, moves = None, None
+        if self.calibration is not None:
+            motion, moves = clip_motion(f_start.view(b, n, -1), f_end.view(b, n, -1), actions)
         return ContextCache(
             clip.view(b, n, self.tokens_per_clip, cfg.d_model),
             valid,
             None,
             cfg.context_attention == "per_clip",
+            motion,
+            moves,
         )
 
     def run_context(self, cache: ContextCache) -> ContextCache:
@@ -146,7 +166,7 @@ class SmallICWM(ActionModel):
             structure = torch.ones(s, s, dtype=torch.bool, device=valid.device).tril()
         allowed = (structure[None] & valid[:, None, :]) | eye[None]
         _, kv = self.decoder(cache.clip_tokens.reshape(b, s, d), allowed)
-        return ContextCache(cache.clip_tokens, cache.clip_valid, kv, cache.per_clip)
+        return dataclasses.replace(cache, kv=kv)
 
     # ---- query part ---------------------------------------------------------------------
     def instruction_texts(self, batch: dict[str, Any]) -> list[str]:
@@ -159,13 +179,16 @@ class SmallICWM(ActionModel):
             ]
         return texts
 
-    def query_tokens(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> tokens [B, query_len, d] and key validity [B, query_len]."""
+    def query_tokens(
+        self, batch: dict[str, Any], context: ContextCache | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> tokens [B, query_len, d] and key validity [B, query_len]. ``context`` (the
+        run cache, batch B) feeds the calibration token; without it that token is masked."""
         cfg, device = self.cfg, self.device
         query = as_tensor(batch["query_obs"], device)
         self.obs_encoder.check(query, "query_obs")
         b = len(query)
-        _, obs = self.obs_encoder(query)
+        features, obs = self.obs_encoder(query)
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(self.instruction_texts(batch), cfg.max_instruction_words)
         ids, values = ids.to(device), values.to(device)
@@ -174,6 +197,18 @@ class SmallICWM(ActionModel):
             [obs, words],
             [torch.ones(b, obs.shape[1], dtype=torch.bool, device=device), ids != 0],
         )
+        if self.calibration is not None:
+            usable = context is not None and context.clip_motion is not None
+            if usable:
+                token = self.calibration(
+                    features.float(), context.clip_motion, context.clip_moves, context.clip_valid
+                )
+                seen = context.clip_valid.any(1)
+            else:
+                token = torch.zeros(b, 1, cfg.d_model, device=device)
+                seen = torch.zeros(b, dtype=torch.bool, device=device)
+            parts.append(token + self.type_embedding.weight[CLIP])
+            valid.append(seen[:, None])
         if self.proprio is not None:
             proprio = as_tensor(batch["proprio"], device).float().view(b, -1)
             parts.append(self.proprio(proprio)[:, None] + self.type_embedding.weight[PROPRIO])
@@ -189,12 +224,12 @@ class SmallICWM(ActionModel):
         return self.action_embedding(ids) + self.type_embedding.weight[ACTION] + positions
 
     def _context_for(self, batch: dict[str, Any], cache: ContextCache | None, b: int):
-        """(past kv, past key validity [B, S]) of the context, or (None, empty)."""
+        """(the run context cache or None, past kv, past key validity [B, S])."""
         if self.variant != "icwm":
-            return None, torch.zeros(b, 0, dtype=torch.bool, device=self.device)
+            return None, None, torch.zeros(b, 0, dtype=torch.bool, device=self.device)
         cache = self.encode_context(batch) if cache is None else self.run_context(cache)
         cache = cache.expand(b)
-        return cache.kv, cache.token_valid
+        return cache, cache.kv, cache.token_valid
 
     def _run_tail(self, x, valid, past, past_valid) -> tuple[torch.Tensor, list[KV]]:
         t = x.shape[1]
@@ -224,8 +259,8 @@ class SmallICWM(ActionModel):
             raise ValueError(
                 f"action_tokens must be ids in [0, {self.action_vocab}) or -100 padding"
             )
-        x_q, valid_q = self.query_tokens(batch)
-        past, past_valid = self._context_for(batch, context_cache, b)
+        context, past, past_valid = self._context_for(batch, context_cache, b)
+        x_q, valid_q = self.query_tokens(batch, context)
         real = tokens != -100
         x = torch.cat([x_q, self.embed_actions(tokens.clamp(min=0), x_q.shape[1])], dim=1)
         out, _ = self._run_tail(x, torch.cat([valid_q, real], 1), past, past_valid)
@@ -252,9 +287,9 @@ class SmallICWM(ActionModel):
         ``min_new_tokens`` suppresses the end token before that many ids (fixed-length
         generation for latency measurements)."""
         limit = min(max_new_tokens or self.cfg.max_action_tokens, self.cfg.max_action_tokens)
-        x_q, valid_q = self.query_tokens(batch)
-        b = len(x_q)
-        past, past_valid = self._context_for(batch, context_cache, b)
+        b = len(batch["query_obs"])
+        context, past, past_valid = self._context_for(batch, context_cache, b)
+        x_q, valid_q = self.query_tokens(batch, context)
         out, kv = self._run_tail(x_q, valid_q, past, past_valid)
         kv = kv if past is None else concat_kv(past, kv)
         valid = torch.cat([past_valid, valid_q], dim=1)
