@@ -16,6 +16,7 @@ from icwm.analysis.emergent import EmergentConfig
 from icwm.analysis.identifiability import IdentifiabilityConfig
 from icwm.analysis.perturbations import MorphologyConfig, SemanticConfig
 from icwm.analysis.probing import ProbingConfig
+from icwm.analysis.sweep import SweepConfig
 
 # subcommand -> (config class, "module:function")
 ANALYSES = {
@@ -26,6 +27,7 @@ ANALYSES = {
     "semantic": (SemanticConfig, "icwm.analysis.perturbations:semantic"),
     "morphology": (MorphologyConfig, "icwm.analysis.perturbations:morphology"),
     "config-change": (ConfigChangeConfig, "icwm.analysis.config_change:config_change"),
+    "sweep": (SweepConfig, "icwm.analysis.sweep:sweep"),
 }
 
 AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a typing.Union
@@ -36,6 +38,7 @@ AnalysisConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a t
     Annotated[SemanticConfig, tyro.conf.subcommand("semantic")],
     Annotated[MorphologyConfig, tyro.conf.subcommand("morphology")],
     Annotated[ConfigChangeConfig, tyro.conf.subcommand("config-change")],
+    Annotated[SweepConfig, tyro.conf.subcommand("sweep")],
 ]
 
 
