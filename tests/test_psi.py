@@ -20,7 +20,12 @@ def test_protocol_splits_are_the_papers():
 
 
 def test_resolve_custom_list_and_bad_name():
-    assert resolve_azimuths("45, 400") == (45.0, 40.0)
+    assert resolve_azimuths("45, 0, 359.5") == (45.0, 0.0, 359.5)
+    for bad in ("45, 400", "999", "-30", "360"):  # not wrapped: 999 is a typo, not 279
+        with pytest.raises(ValueError, match=r"must be in \[0, 360\)"):
+            resolve_azimuths(bad)
+    with pytest.raises(ValueError, match="empty azimuth list"):
+        resolve_azimuths(" , ")
     with pytest.raises(ValueError, match="heldout"):
         resolve_azimuths("unseen")
 

@@ -6,14 +6,24 @@ module may define ``PRESETS: dict[str, Config]``; ``icwm <command> --preset NAME
 then starts from that preset and the flags override it. Commands are
 imported lazily so that ``icwm --help`` is instant and a command only pays for the modules
 it uses.
+
+Errors: bad input (``icwm.errors.UserError``, raised by config validation, dataset and
+checkpoint checks; a config value tyro rejects; a command's ``SystemExit("message")``)
+prints one line ``icwm <command>: error: ...`` to stderr and exits 2. Any other exception
+is a bug and keeps its traceback. ``--debug`` (anywhere) or ``ICWM_DEBUG=1`` shows the
+traceback of input errors too.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import inspect
+import os
 import sys
 import typing
+
+from icwm.errors import UserError
 
 # "group command" -> ("module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -84,14 +94,91 @@ def load_command(name: str):
     return fn, hints[params[0].name], getattr(module, "PRESETS", {})
 
 
-def main(argv: list[str] | None = None) -> None:
-    import tyro
+class UsageExit(SystemExit):
+    """Exit status 2 after an input error was printed; ``str()`` is the message."""
 
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def _debug_wanted(argv: list[str]) -> tuple[bool, list[str]]:
+    env = os.environ.get("ICWM_DEBUG", "").strip().lower() not in ("", "0", "false", "no")
+    return env or "--debug" in argv, [a for a in argv if a != "--debug"]
+
+
+def _flag(argument) -> str:
+    flags = getattr(getattr(argument, "lowered", None), "name_or_flags", ())
+    return "/".join(flags)
+
+
+@contextlib.contextmanager
+def _config_errors_as_user_errors():
+    """A config that tyro cannot build (its ``__post_init__`` raised ValueError, a value
+    does not convert, a choice is not valid) becomes a one-line UserError instead of tyro's
+    box; other parse errors (unknown or missing flags) keep tyro's box (also status 2)."""
+    try:  # tyro's parse-error hook (private in tyro 1.0); without it tyro's box is shown
+        from tyro import _errors as te
+    except ImportError:
+        yield
+        return
+    if not hasattr(te, "on_parse_error"):
+        yield
+        return
+
+    def hook(event) -> None:
+        if isinstance(event, te.InstantiationFailure):
+            flag = _flag(event.argument)
+            raise UserError(f"{flag}: {event.message}" if flag else event.message)
+        if isinstance(event, getattr(te, "InvalidChoice", ())):
+            valid = ", ".join(map(str, event.choices))
+            flag = _flag(event.argument)
+            raise UserError(f"{flag}: invalid choice {event.value!r}; valid: {valid}")
+        if isinstance(event, getattr(te, "BadValue", ())):
+            raise UserError(f"{_flag(event.argument)}: {event.reason}")
+
+    with te.on_parse_error(hook):
+        yield
+
+
+def _fail(name: str, message: str) -> UsageExit:
+    """Print ``icwm <name>: error: <message>`` on one line; the exception to raise."""
+    line = " ".join(str(message).split())
+    for head in (f"icwm {name}: ", "icwm: "):  # messages that already say where they are
+        line = line.removeprefix(head)
+    line = f"icwm {name}: error: {line}" if name else f"icwm: error: {line}"
+    print(line, file=sys.stderr)
+    return UsageExit(line)
+
+
+def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug, argv = _debug_wanted(argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return
-    name, rest = _lookup(argv)
+    name = ""
+    try:
+        name, rest = _lookup(argv)
+        _run(name, rest)
+    except UserError as e:
+        if debug:
+            raise
+        raise _fail(name, str(e)) from None
+    except SystemExit as e:
+        if isinstance(e, UsageExit) or not isinstance(e.code, str):
+            raise  # tyro's own parse errors (printed, status 2), --help (0), status codes
+        if debug:
+            raise
+        raise _fail(name, e.code) from None
+
+
+def _run(name: str, rest: list[str]) -> None:
+    import tyro
+
     fn, config_type, presets = load_command(name)
     preset, rest = _pop_preset(rest)
     default = None
@@ -102,7 +189,10 @@ def main(argv: list[str] | None = None) -> None:
         default = presets[preset]
     # No default=None: for a Union of configs (icwm analyze) tyro warns that None matches none.
     defaults = {} if default is None else {"default": default}
-    cfg = tyro.cli(config_type, args=rest, prog=f"icwm {name}", description=fn.__doc__, **defaults)
+    with _config_errors_as_user_errors():
+        cfg = tyro.cli(
+            config_type, args=rest, prog=f"icwm {name}", description=fn.__doc__, **defaults
+        )
     fn(cfg)
 
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import sys
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -19,8 +21,10 @@ from icwm.data.cleaning import CleaningCounts, clean_episode
 
 # The render and probe jobs live in icwm.data.rendering; re-exported so the CLI finds them.
 from icwm.data.rendering import ProbeConfig, RenderConfig, probe, render  # noqa: F401
-from icwm.data.store import DatasetError, Episode, EpisodeStore, remove_stale_tmp
+from icwm.data.settings import check_settings
+from icwm.data.store import MANIFEST, DatasetError, Episode, EpisodeStore, remove_stale_tmp
 from icwm.envs.psi import Morphology, SystemConfig
+from icwm.errors import check_choice, check_min, check_range
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +44,31 @@ class CollectConfig:
     # Start the TCP up to this far from home (TabletopConfig.start_spread_m): longer demos
     # that cover the states a drifting policy visits. 0: the evaluation's home pose.
     start_spread_m: float = 0.0
-    layout: str = "box"  # object placement region: box | disc (TabletopConfig.layout)
+    layout: Literal["box", "disc"] = "box"  # object placement region (TabletopConfig.layout)
+    # Delete the dataset at --out first. Without it, a rerun resumes (finished seeds are
+    # skipped) and is refused if the settings that shape an episode differ.
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        from icwm.envs.scene import MAX_DISTRACTORS, TABLE_TEXTURES
+        from icwm.envs.tasks import LAYOUTS, resolve_tasks
+
+        resolve_tasks(self.tasks)
+        check_min("CollectConfig", "episodes", self.episodes, 1)
+        check_min("CollectConfig", "seed_start", self.seed_start, 0)
+        Morphology(link_scale=self.link_scale, spacer_m=self.spacer_m)
+        check_range("CollectConfig", "distractors", self.distractors, 0, MAX_DISTRACTORS)
+        check_choice("CollectConfig", "table_texture", self.table_texture, TABLE_TEXTURES)
+        if self.max_steps is not None:
+            check_min("CollectConfig", "max_steps", self.max_steps, 1)
+        check_range("CollectConfig", "start_spread_m", self.start_spread_m, 0.0, 0.2)
+        check_choice("CollectConfig", "layout", self.layout, LAYOUTS)
+
+    def settings(self) -> dict[str, Any]:
+        """What shapes an episode beyond its id (task, seed, morphology): a resume into
+        the same dataset must use the same."""
+        names = ("distractors", "table_texture", "max_steps", "start_spread_m", "layout", "clean")
+        return {n: getattr(self, n) for n in names}
 
 
 def episode_id(task: str, seed: int, morphology: Morphology) -> str:
@@ -81,8 +109,13 @@ def collect(cfg: CollectConfig) -> CleaningCounts:
 
     tasks = resolve_tasks(cfg.tasks)
     morph = Morphology(link_scale=cfg.link_scale, spacer_m=cfg.spacer_m)
+    if cfg.overwrite and (Path(cfg.out) / MANIFEST).is_file():
+        shutil.rmtree(cfg.out)
     store = EpisodeStore(cfg.out, create=True)
     remove_stale_tmp(store.root)
+    ids = store.episode_ids()
+    first = (store.meta(ids[0]).get("env") or None) if ids else None  # unrecorded: older data
+    check_settings(store, "collect", cfg.settings(), fallback=first)
     done = set(store.episode_ids()) | set(store.rejected_ids())
     jobs = [(t, s) for t in tasks for s in range(cfg.seed_start, cfg.seed_start + cfg.episodes)]
     todo = [(t, s) for t, s in jobs if episode_id(t, s, morph) not in done]

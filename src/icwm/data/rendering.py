@@ -13,14 +13,17 @@ import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
+import shutil
 from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
 
+from icwm.data.settings import check_settings, record_settings
 from icwm.data.store import EpisodeStore, open_array, remove_stale_tmp
-from icwm.envs.psi import CameraConfig, Morphology, SystemConfig, camera_rig
+from icwm.envs.psi import CameraConfig, Morphology, SystemConfig, camera_rig, check_view_fields
+from icwm.errors import UserError, check_choice, check_min
 from icwm.types import ClipPool
 
 MODES = {"both": ("rgb", "keypoints"), "rgb": ("rgb",), "keypoints": ("keypoints",)}
@@ -39,6 +42,17 @@ class RenderConfig:
     modes: Literal["both", "rgb", "keypoints"] = "both"
     workers: int = 0  # processes; 0: one per CPU core
     tasks: str | None = None  # only episodes of these tasks (comma list); None: all
+    # Delete every rendered view first (and the recorded image size and modes). Without
+    # it a rerun renders only missing views and is refused if those settings differ.
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        check_view_fields(
+            "RenderConfig", self.azimuths, self.elevation_deg, self.distance, self.fovy_deg,
+            self.image_size,
+        )  # fmt: skip
+        check_choice("RenderConfig", "modes", self.modes, MODES)
+        check_min("RenderConfig", "workers", self.workers, 0)
 
 
 def _cameras(azimuths: str, elevation: float, distance: float, fovy: float) -> list[CameraConfig]:
@@ -130,10 +144,21 @@ def render(cfg: RenderConfig) -> int:
     """Replay states and render the missing views of every episode (resumes)."""
     store = EpisodeStore(cfg.path)
     remove_stale_tmp(store.root)
-    if cfg.modes not in MODES:
-        raise ValueError(f"modes {cfg.modes!r}: use one of {sorted(MODES)}")
+    if cfg.overwrite:
+        for eid in store.episode_ids():
+            shutil.rmtree(store.episode_dir(eid) / "views", ignore_errors=True)
+            (store.episode_dir(eid) / "views").mkdir()
+        record_settings(store, "render", None)
+    check_settings(store, "render", {"image_size": cfg.image_size, "modes": cfg.modes})
     cams = _cameras(cfg.azimuths, cfg.elevation_deg, cfg.distance, cfg.fovy_deg)
     tasks = None if cfg.tasks is None else {t.strip() for t in cfg.tasks.split(",")}
+    if tasks is not None:
+        have = {store.meta(e)["task"] for e in store.episode_ids()}
+        if not tasks & have:
+            raise UserError(
+                f"--tasks {cfg.tasks!r}: no episode of those tasks in {store.root}; it has "
+                f"{', '.join(sorted(have)) or 'no episodes'}"
+            )
     jobs, weights, done_views = [], [], 0
     for eid in store.episode_ids():
         meta = store.meta(eid)
@@ -183,6 +208,31 @@ class ProbeConfig:
     image_size: int = 96
     modes: Literal["both", "rgb", "keypoints"] = "both"
     workers: int = 0
+    overwrite: bool = False  # delete this strategy's pools first (see RenderConfig)
+
+    def __post_init__(self) -> None:
+        from icwm.envs.probing import PROBE_STRATEGIES
+        from icwm.envs.tasks import get_task
+
+        owner = "ProbeConfig"
+        check_view_fields(
+            owner, self.azimuths, self.elevation_deg, self.distance, self.fovy_deg,
+            self.image_size,
+        )  # fmt: skip
+        check_choice(owner, "strategy", self.strategy, PROBE_STRATEGIES)
+        check_choice(owner, "modes", self.modes, MODES)
+        for name in ("n_probes", "probes_per_scene", "clip_steps"):
+            check_min(owner, name, getattr(self, name), 1)
+        check_min(owner, "seed", self.seed, 0)
+        check_min(owner, "workers", self.workers, 0)
+        if self.task is not None:
+            get_task(self.task)
+        Morphology(link_scale=self.link_scale, spacer_m=self.spacer_m)
+
+    def settings(self, task: str) -> dict[str, Any]:
+        """What shapes a pool beyond its key (the camera and morphology)."""
+        names = ("n_probes", "probes_per_scene", "clip_steps", "seed", "image_size", "modes")
+        return {"task": task, **{n: getattr(self, n) for n in names}}
 
 
 def probe_scenes(
@@ -226,7 +276,7 @@ def probe_env_meta(store: EpisodeStore, task: str | None = None) -> dict[str, An
     home pose, as at evaluation; ``task`` another than the demos' gives its defaults."""
     ids = store.episode_ids()
     if task is None and not ids:
-        raise ValueError(f"{store.root} has no episodes: pass --task to choose the scene")
+        raise UserError(f"{store.root} has no episodes: pass --task to choose the scene")
     first = store.meta(ids[0]) if ids else {}
     env_meta = dict(first.get("env") or {"task": first.get("task")})
     env_meta.pop("morphology", None)  # the probed psi's morphology is the config's
@@ -260,12 +310,13 @@ def probe(cfg: ProbeConfig) -> int:
     """Record a probe pool for every configuration that lacks one (resumes per pool)."""
     store = EpisodeStore(cfg.path)
     remove_stale_tmp(store.root)
-    if cfg.n_probes < 1 or cfg.probes_per_scene < 1:
-        raise ValueError(
-            f"n_probes ({cfg.n_probes}) and probes_per_scene ({cfg.probes_per_scene}) must be >= 1"
-        )
+    job = f"probe/{cfg.strategy}"
+    if cfg.overwrite:
+        shutil.rmtree(store.root / "probes" / cfg.strategy, ignore_errors=True)
+        record_settings(store, job, None)
     env_meta = probe_env_meta(store, cfg.task)
     task = env_meta["task"]
+    check_settings(store, job, cfg.settings(task))
     morph = Morphology(link_scale=cfg.link_scale, spacer_m=cfg.spacer_m)
     cams = _cameras(cfg.azimuths, cfg.elevation_deg, cfg.distance, cfg.fovy_deg)
     psis = [SystemConfig(camera=c, morphology=morph) for c in cams]

@@ -45,6 +45,8 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
+from icwm.errors import UserError
+
 FORMAT_NAME = "icwm-episodes"
 FORMAT_VERSION = 1
 MANIFEST = "icwm_dataset.json"
@@ -70,7 +72,7 @@ every view is written to a .tmp-* directory and renamed into place (atomic).
 """
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset on disk is missing, malformed or corrupted; the message names where."""
 
 
@@ -118,9 +120,13 @@ def write_array(path: Path, data: np.ndarray, frame_chunks: bool = False) -> Non
 
 
 def open_array(path: Path) -> zarr.Array:
-    if not (Path(path) / "zarr.json").is_file():
+    meta = Path(path) / "zarr.json"
+    if not meta.is_file():
         raise DatasetError(f"missing array {path} (no zarr.json)")
-    return zarr.open_array(str(path), mode="r")
+    try:
+        return zarr.open_array(str(path), mode="r")
+    except Exception as e:  # JSONDecodeError, zarr's metadata errors, KeyError, TypeError
+        raise DatasetError(f"{meta} is damaged ({type(e).__name__}: {e})") from None
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
@@ -130,12 +136,18 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 
 def read_json(path: Path) -> dict[str, Any]:
+    """A JSON object from ``path``; DatasetError naming the file if it is anything else."""
     try:
-        return json.loads(Path(path).read_text())
+        obj = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise DatasetError(f"missing {path}") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path} is not valid JSON ({e})") from None
+    except OSError as e:
+        raise DatasetError(f"{path} cannot be read ({e})") from None
+    if not isinstance(obj, dict):
+        raise DatasetError(f"{path} must hold a JSON object, not {type(obj).__name__} {obj!r:.40}")
+    return obj
 
 
 @contextlib.contextmanager

@@ -12,6 +12,8 @@ import math
 from collections.abc import Iterable, Sequence
 from typing import Any
 
+from icwm.errors import UserError
+
 # The paper's cross-view protocol (14 azimuths, degrees).
 TRAIN_AZIMUTHS: tuple[float, ...] = (30.0, 60.0, 90.0, 120.0, 240.0, 270.0, 300.0, 330.0)
 HELDOUT_AZIMUTHS: tuple[float, ...] = (45.0, 135.0, 225.0, 255.0, 285.0, 315.0)
@@ -28,6 +30,7 @@ LINK_SCALE_SPLITS: dict[str, tuple[float, ...]] = {
     "all": (1.0, 0.9, 0.8, 0.7),
 }
 SPACERS_M: tuple[float, ...] = (0.02, 0.04, 0.08)
+IMAGE_SIZES = (64, 224)  # smallest and largest rendered image side (pixels)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,11 +45,11 @@ class CameraConfig:
 
     def __post_init__(self) -> None:
         if not -90.0 < self.elevation_deg < 90.0:
-            raise ValueError(f"elevation_deg must be in (-90, 90), got {self.elevation_deg}")
+            raise UserError(f"elevation_deg must be in (-90, 90), got {self.elevation_deg}")
         if self.distance <= 0:
-            raise ValueError(f"distance must be positive, got {self.distance}")
+            raise UserError(f"distance must be positive, got {self.distance}")
         if not 1.0 <= self.fovy_deg <= 170.0:
-            raise ValueError(f"fovy_deg must be in [1, 170], got {self.fovy_deg}")
+            raise UserError(f"fovy_deg must be in [1, 170], got {self.fovy_deg}")
 
     def position(self) -> tuple[float, float, float]:
         """Camera centre in the world frame."""
@@ -69,9 +72,9 @@ class Morphology:
 
     def __post_init__(self) -> None:
         if not 0.3 <= self.link_scale <= 1.5:
-            raise ValueError(f"link_scale must be in [0.3, 1.5], got {self.link_scale}")
+            raise UserError(f"link_scale must be in [0.3, 1.5], got {self.link_scale}")
         if not 0.0 <= self.spacer_m <= 0.2:
-            raise ValueError(f"spacer_m must be in [0, 0.2] metres, got {self.spacer_m}")
+            raise UserError(f"spacer_m must be in [0, 0.2] metres, got {self.spacer_m}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,23 +112,60 @@ class SystemConfig:
             cam["lookat"] = tuple(cam.get("lookat", (0.0, 0.0, 0.0)))
             return cls(camera=CameraConfig(**cam), morphology=Morphology(**d["morphology"]))
         except (KeyError, TypeError) as e:
-            raise ValueError(f"not a SystemConfig dict ({e}): {d!r}") from e
+            raise UserError(f"not a SystemConfig dict ({e}): {d!r}") from e
 
 
 def resolve_azimuths(spec: str | Sequence[float]) -> tuple[float, ...]:
-    """A split name (``train``, ``heldout``, ``all``) or a comma list like ``"45,135"``."""
+    """A split name (``train``, ``heldout``, ``all``) or a comma list like ``"45,135"``;
+    every azimuth in [0, 360) degrees (a list is not wrapped: 999 is an error, not 279)."""
     if not isinstance(spec, str):
-        return tuple(float(a) % 360.0 for a in spec)
-    name = spec.strip()
-    if name in AZIMUTH_SPLITS:
-        return AZIMUTH_SPLITS[name]
-    try:
-        return tuple(float(tok) % 360.0 for tok in name.split(",") if tok.strip())
-    except ValueError:
-        raise ValueError(
-            f"unknown azimuth split {spec!r}: use one of {sorted(AZIMUTH_SPLITS)} "
-            "or a comma-separated list of degrees such as '45,135'"
-        ) from None
+        values = tuple(float(a) for a in spec)
+    else:
+        name = spec.strip()
+        if name in AZIMUTH_SPLITS:
+            return AZIMUTH_SPLITS[name]
+        try:
+            values = tuple(float(tok) for tok in name.split(",") if tok.strip())
+        except ValueError:
+            raise UserError(
+                f"unknown azimuth split {spec!r}: use one of {sorted(AZIMUTH_SPLITS)} "
+                "or a comma-separated list of degrees such as '45,135'"
+            ) from None
+        if not values:
+            raise UserError(f"empty azimuth list {spec!r}; splits: {sorted(AZIMUTH_SPLITS)}")
+    bad = [a for a in values if not 0.0 <= a < 360.0]
+    if bad:
+        raise UserError(
+            f"azimuths must be in [0, 360) degrees, got {', '.join(f'{a:g}' for a in bad)} "
+            f"in {spec!r}"
+        )
+    return values
+
+
+def check_view_fields(
+    owner: str, azimuths: str | None, elevation_deg: float | None = None,
+    distance: float | None = None, fovy_deg: float | None = None,
+    image_size: int | None = None,
+) -> None:  # fmt: skip
+    """Validate a config's viewpoint fields (None: not set), naming ``owner`` (its class)."""
+    if azimuths is not None:
+        try:
+            resolve_azimuths(azimuths)
+        except UserError as e:
+            raise UserError(f"{owner}.azimuths: {e}") from None
+    cam = CameraConfig()
+    for field, value in (("elevation_deg", elevation_deg), ("distance", distance),
+                         ("fovy_deg", fovy_deg)):  # fmt: skip
+        if value is not None:
+            try:
+                dataclasses.replace(cam, **{field: value})
+            except UserError as e:
+                raise UserError(f"{owner}.{e}") from None
+    if image_size is not None and not IMAGE_SIZES[0] <= image_size <= IMAGE_SIZES[1]:
+        raise UserError(
+            f"{owner}.image_size must be in [{IMAGE_SIZES[0]}, {IMAGE_SIZES[1]}] pixels, "
+            f"got {image_size}"
+        )
 
 
 def camera_rig(

@@ -23,6 +23,7 @@ import dataclasses
 import numpy as np
 
 from icwm.envs.psi import Morphology
+from icwm.errors import UserError
 
 BASE_POS = np.array([-0.30, 0.0, 0.0])
 # The column is the mounting (not scaled); the two arm links and the wrist link scale.
@@ -217,11 +218,11 @@ def scene_xml(
     """The whole scene as an MJCF string (shadows off, simple geoms: fast on a CPU)."""
     morphology = morphology or Morphology()
     if table_texture not in TABLE_TEXTURES:
-        raise ValueError(
+        raise UserError(
             f"unknown table_texture {table_texture!r}; valid: {', '.join(TABLE_TEXTURES)}"
         )
     if not 0 <= distractors <= MAX_DISTRACTORS:
-        raise ValueError(f"distractors must be in [0, {MAX_DISTRACTORS}], got {distractors}")
+        raise UserError(f"distractors must be in [0, {MAX_DISTRACTORS}], got {distractors}")
     objects = "\n".join(_object_xml(o) for o in OBJECTS)
     extra = "\n".join(_distractor_xml(i) for i in range(distractors))
     return f"""

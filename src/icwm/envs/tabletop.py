@@ -32,7 +32,7 @@ import numpy as np
 
 from icwm.envs.camera import ViewRenderer, project
 from icwm.envs.controller import ControllerConfig, IKController, quat_from_rot, rpy_from_rot
-from icwm.envs.psi import CameraConfig, Morphology, SystemConfig
+from icwm.envs.psi import IMAGE_SIZES, CameraConfig, Morphology, SystemConfig
 from icwm.envs.scene import (
     ARM_JOINTS,
     BASE_POS,
@@ -53,6 +53,7 @@ from icwm.envs.tasks import (
     reach_success,
     sample_layout,
 )
+from icwm.errors import UserError
 
 OBS_MODES = ("rgb", "keypoints")
 PROPRIO_DIM = 8
@@ -85,19 +86,19 @@ class TabletopConfig:
     def __post_init__(self) -> None:
         get_task(self.task)
         if self.layout not in LAYOUTS:
-            raise ValueError(f"unknown layout {self.layout!r}; valid: {', '.join(LAYOUTS)}")
+            raise UserError(f"unknown layout {self.layout!r}; valid: {', '.join(LAYOUTS)}")
         if not 0.0 <= self.start_spread_m <= 0.2:
-            raise ValueError(f"start_spread_m must be in [0, 0.2], got {self.start_spread_m}")
-        if not 64 <= self.image_size <= 224:
-            raise ValueError(f"image_size must be in [64, 224], got {self.image_size}")
+            raise UserError(f"start_spread_m must be in [0, 0.2], got {self.start_spread_m}")
+        if not IMAGE_SIZES[0] <= self.image_size <= IMAGE_SIZES[1]:
+            raise UserError(f"image_size must be in {list(IMAGE_SIZES)}, got {self.image_size}")
         if self.obs_mode not in OBS_MODES:
-            raise ValueError(f"unknown obs_mode {self.obs_mode!r}; valid: {', '.join(OBS_MODES)}")
+            raise UserError(f"unknown obs_mode {self.obs_mode!r}; valid: {', '.join(OBS_MODES)}")
         if self.table_texture not in TABLE_TEXTURES:
-            raise ValueError(
+            raise UserError(
                 f"unknown table_texture {self.table_texture!r}; valid: {', '.join(TABLE_TEXTURES)}"
             )
         if not 1 <= self.control_hz <= 100:
-            raise ValueError(f"control_hz must be in [1, 100], got {self.control_hz}")
+            raise UserError(f"control_hz must be in [1, 100], got {self.control_hz}")
 
 
 @functools.lru_cache(maxsize=16)
@@ -182,7 +183,7 @@ class TabletopEnv:
         if init_state is not None:
             seeds = init_states(self.task)
             if not 0 <= init_state < len(seeds):
-                raise ValueError(f"init_state must be in [0, {len(seeds) - 1}], got {init_state}")
+                raise UserError(f"init_state must be in [0, {len(seeds) - 1}], got {init_state}")
             seed = seeds[init_state]
         if seed is not None:
             self._rng = np.random.default_rng(seed)

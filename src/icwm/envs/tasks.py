@@ -17,6 +17,7 @@ import dataclasses
 import numpy as np
 
 from icwm.envs.scene import BASE_POS, FREE_OBJECTS, OBJECTS, ObjectSpec
+from icwm.errors import UserError
 
 FAMILIES = ("reach", "push", "pick_place")
 MAX_STEPS = {"reach": 80, "push": 220, "pick_place": 200}
@@ -107,7 +108,7 @@ SUITES: dict[str, tuple[str, ...]] = {
 
 def get_task(name: str) -> TaskSpec:
     if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+        raise UserError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
     return TASKS[name]
 
 
@@ -123,12 +124,12 @@ def resolve_tasks(spec: str) -> tuple[str, ...]:
         elif tok in TASKS:
             out.append(tok)
         else:
-            raise ValueError(
+            raise UserError(
                 f"unknown task or suite {tok!r}; suites: {', '.join(SUITES)}; "
                 f"tasks: {', '.join(TASKS)}"
             )
     if not out:
-        raise ValueError(f"empty task spec {spec!r}; suites: {', '.join(SUITES)}")
+        raise UserError(f"empty task spec {spec!r}; suites: {', '.join(SUITES)}")
     return tuple(dict.fromkeys(out))
 
 
@@ -173,7 +174,7 @@ def sample_layout(
     region (``LAYOUTS``). Push tasks keep the block at least 12 cm from its zone so there
     is something to push."""
     if shape not in LAYOUTS:
-        raise ValueError(f"unknown layout {shape!r}; valid: {', '.join(LAYOUTS)}")
+        raise UserError(f"unknown layout {shape!r}; valid: {', '.join(LAYOUTS)}")
     clearance = 0.02
     for _ in range(200):
         placed: list[tuple[np.ndarray, float]] = []

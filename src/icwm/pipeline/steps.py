@@ -68,11 +68,14 @@ def _clear_views(dataset: Path) -> Callable[[], None]:
     """Drop every rendered view and probe pool (the demos stay)."""
 
     def clear() -> None:
+        from icwm.data.settings import record_settings
         from icwm.data.store import EpisodeStore
 
         if not dataset.is_dir():
             return
         store = EpisodeStore(dataset)
+        for job in ("render", *(f"probe/{s}" for s in store.probe_strategies())):
+            record_settings(store, job, None)  # the next render / probe records its own
         for e in store.episode_ids():
             shutil.rmtree(store.episode_dir(e) / "views", ignore_errors=True)
         shutil.rmtree(store.root / "probes", ignore_errors=True)

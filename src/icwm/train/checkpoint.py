@@ -32,13 +32,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from icwm.errors import UserError
+
 MODEL_FILE = "model.safetensors"
 STATE_FILE = "trainer_state.json"
 MANIFEST_FILE = "manifest.json"
 HASH_LIMIT = 512 * 2**20  # hash files up to this size; larger ones are checked by size only
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """A checkpoint is missing, incomplete, corrupted or does not match the run."""
 
 
