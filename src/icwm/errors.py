@@ -33,3 +33,11 @@ def check_choice(owner: str, name: str, value: Any, choices: Iterable[Any]) -> N
     if value not in choices:
         valid = ", ".join(map(str, choices))
         raise UserError(f"{owner}.{name}={value!r} is not valid; valid: {valid}")
+
+
+class MissingPathError(UserError, FileNotFoundError):
+    """A file or directory the user named does not exist (or lacks what it should hold)."""
+
+
+class PathExistsError(UserError, FileExistsError):
+    """An output the user named already exists and would be overwritten."""

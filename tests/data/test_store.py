@@ -79,8 +79,37 @@ def test_validate_names_corrupted_chunk(small_store):
     raw = bytearray(chunk.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     chunk.write_bytes(bytes(raw))
-    with pytest.raises(DatasetError, match="reach-s00001 view .* images: a chunk is corrupted"):
+    with pytest.raises(DatasetError, match="reach-s00001 view .* images: chunk file") as e:
         validate(store.root)
+    assert str(chunk) in str(e.value) and "corrupted" in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("target", "content", "match"),
+    [
+        ("icwm_dataset.json", "[]", r"icwm_dataset.json must hold a JSON object, not list"),
+        ("icwm_dataset.json", "{not json", r"icwm_dataset.json is not valid JSON"),
+        ("episodes/reach-s00001/meta.json", "length", r"meta.json: field 'length' must be int"),
+        ("episodes/reach-s00001/meta.json", "success", r"meta.json: field 'success' must be bool"),
+        ("episodes/reach-s00001/meta.json", "[1]", r"meta.json must hold a JSON object"),
+        ("episodes/reach-s00001/actions/zarr.json", "{bad", r"actions/zarr.json is damaged"),
+        ("episodes/reach-s00001/actions/zarr.json", "{}", r"actions/zarr.json is damaged"),
+    ],
+)
+def test_damaged_metadata_names_the_file_and_field(small_store, target, content, match):
+    store, _ = small_store
+    path = store.root / target
+    if content in ("length", "success"):  # one field of a valid file gets a wrong type
+        meta = json.loads(path.read_text())
+        meta[content] = "abc"
+        content = json.dumps(meta)
+    path.write_text(content)
+    with pytest.raises(DatasetError, match=match) as e:
+        validate(store.root)
+    assert str(path.parent) in str(e.value)
+    if "meta.json" in target or target == "icwm_dataset.json":
+        with pytest.raises(DatasetError, match=match):
+            info(store.root)
 
 
 def test_validate_names_truncated_chunk(small_store):

@@ -103,3 +103,57 @@ def test_interrupted_write_leaves_previous_checkpoint_intact(tmp_path, monkeypat
     fit_toy(cfg)  # resumes from 4 and cleans the temp dir
     assert ck.latest_checkpoint(root).name == "step_00000008"
     assert not list(root.glob(".tmp-*"))
+
+
+def test_manifest_entries_stay_inside_the_checkpoint(trained, tmp_path):
+    _, _, ckpt = trained
+    manifest_path = ckpt / ck.MANIFEST_FILE
+    good = json.loads(manifest_path.read_text())
+    outside = tmp_path / "secret.txt"
+    outside.write_text("x")
+    for rel in ("../../secret.txt", str(outside), "tokenizer/../../x"):
+        manifest_path.write_text(json.dumps({**good, rel: {"bytes": 1, "sha256": None}}))
+        with pytest.raises(ck.CheckpointError, match="is outside the checkpoint"):
+            ck.verify_checkpoint(ckpt)
+    (ckpt / "link").symlink_to(outside)  # a link out of the checkpoint is outside too
+    manifest_path.write_text(json.dumps({**good, "link": {"bytes": 1, "sha256": None}}))
+    with pytest.raises(ck.CheckpointError, match="'link' is outside"):
+        ck.verify_checkpoint(ckpt)
+
+
+def test_malformed_manifest_is_named(trained):
+    _, _, ckpt = trained
+    manifest_path = ckpt / ck.MANIFEST_FILE
+    good = json.loads(manifest_path.read_text())
+    no_bytes = {k: {"sha256": v["sha256"]} for k, v in good.items()}
+    manifest_path.write_text(json.dumps(no_bytes))
+    with pytest.raises(ck.CheckpointError, match=r"entry '.*' lacks an integer 'bytes' field"):
+        ck.verify_checkpoint(ckpt)
+    manifest_path.write_text("[]")
+    with pytest.raises(ck.CheckpointError, match=r"manifest.json must map .* not a list"):
+        ck.verify_checkpoint(ckpt)
+
+
+def test_rng_state_loads_without_running_pickled_code(trained, tmp_path):
+    """Every .pt of a checkpoint loads with weights_only=True (tensors, lists, numbers),
+    and a pickle that would run code is refused rather than executed."""
+    import pickle
+
+    _, _, ckpt = trained
+    for pt in sorted(ckpt.glob("*.pt")):
+        torch.load(pt, weights_only=True)
+    state = torch.load(ckpt / "rng_rank0.pt", weights_only=True)
+    ck.set_rng_state(state)
+    a = torch.rand(3)
+    ck.set_rng_state(state)
+    assert torch.equal(a, torch.rand(3))
+    marker = tmp_path / "ran"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    torch.save({"python": Evil()}, ckpt / "rng_rank0.pt")
+    with pytest.raises(pickle.UnpicklingError):
+        torch.load(ckpt / "rng_rank0.pt", weights_only=True)
+    assert not marker.exists()

@@ -70,6 +70,7 @@ def test_icwm_train_command_line(tmp_path, capsys):
     assert "run directory" in capsys.readouterr().out
     _, _, saved = load_model(cfg.out)
     assert saved.steps == 2 and saved.lr == 1e-3 and saved.model.n_layer == 1  # preset + flags
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(SystemExit, match="--resume"):  # an input error: one line, status 2
         cli.main(args)
+    assert "Traceback" not in capsys.readouterr().err
     cli.main([*args, "--resume"])  # already complete: resumes at step 2 and stops

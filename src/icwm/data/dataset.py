@@ -22,6 +22,7 @@ from icwm.data.clips import ClipSampler, ProbeClips, SegmentClips
 from icwm.data.frames import FrameReader
 from icwm.data.store import DatasetError, EpisodeStore
 from icwm.envs.psi import AZIMUTH_SPLITS, SystemConfig
+from icwm.errors import UserError
 from icwm.types import SAMPLE_KEYS, ClipPool
 
 log = logging.getLogger(__name__)
@@ -80,7 +81,7 @@ def resolve_views(
             ]
             if not keys:
                 stored = sorted({p.camera.azimuth_deg for p in psis.values()})
-                raise ValueError(f"no stored view in split {spec!r} {split}; stored: {stored}")
+                raise UserError(f"no stored view in split {spec!r} {split}; stored: {stored}")
             return sorted(keys)
         items = spec.split(",")
     else:
@@ -94,14 +95,14 @@ def resolve_views(
         try:
             az = float(item)
         except ValueError:
-            raise ValueError(
+            raise UserError(
                 f"view {item!r}: not a stored psi key, a number of degrees, 'stored' or a "
                 f"split ({', '.join(AZIMUTH_SPLITS)}); stored views: {sorted(psis)}"
             ) from None
         match = [k for k, p in psis.items() if _same_az(p.camera.azimuth_deg, az)]
         if not match:
             stored = sorted({p.camera.azimuth_deg for p in psis.values()})
-            raise ValueError(f"no stored view at azimuth {az:g}; stored azimuths: {stored}")
+            raise UserError(f"no stored view at azimuth {az:g}; stored azimuths: {stored}")
         keys.extend(match)
     return sorted(dict.fromkeys(keys))
 
@@ -112,7 +113,7 @@ class DemoDataset(torch.utils.data.Dataset):
     def __init__(self, cfg: DatasetConfig):
         for name in ("n_context", "clip_steps", "chunk"):
             if getattr(cfg, name) < (0 if name == "n_context" else 1):
-                raise ValueError(f"DatasetConfig.{name} must be positive, got {getattr(cfg, name)}")
+                raise UserError(f"DatasetConfig.{name} must be positive, got {getattr(cfg, name)}")
         self.cfg = cfg
         self.epoch = 0
         self.obs_are_features = False  # encode_frames: frames replaced by encoder features
@@ -122,7 +123,7 @@ class DemoDataset(torch.utils.data.Dataset):
             tasks = {store.meta(e)["task"] for e in episodes}
             unknown = set(cfg.tasks) - tasks
             if unknown:
-                raise ValueError(
+                raise UserError(
                     f"tasks {sorted(unknown)} not in the dataset; it has {sorted(tasks)}"
                 )
             episodes = [e for e in episodes if store.meta(e)["task"] in cfg.tasks]

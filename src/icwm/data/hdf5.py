@@ -29,6 +29,7 @@ import numpy as np
 
 from icwm.data.cleaning import CleaningCounts, clean_episode
 from icwm.data.store import Episode, EpisodeStore
+from icwm.errors import UserError
 
 log = logging.getLogger(__name__)
 PROPRIO_PARTS = (("ee_pos", 3), ("ee_ori", 3), ("gripper_states", 2))  # 8 dims in all
@@ -52,7 +53,7 @@ def _json_attr(attrs: Any, name: str) -> dict[str, Any]:
     try:
         return json.loads(raw)
     except (TypeError, json.JSONDecodeError) as e:
-        raise ValueError(f"attribute {name!r} of /data is not JSON ({e})") from None
+        raise UserError(f"attribute {name!r} of /data is not JSON ({e})") from None
 
 
 def _demo_keys(data: Any) -> list[str]:
@@ -76,7 +77,7 @@ def _open(path: str | Path):
     f = h5py.File(path, "r")
     if "data" not in f:
         f.close()
-        raise ValueError(f"{path}: not a robomimic/LIBERO file (no /data group)")
+        raise UserError(f"{path}: not a robomimic/LIBERO file (no /data group)")
     return f
 
 
@@ -116,11 +117,11 @@ def iter_hdf5_episodes(path: str | Path, task: str | None = None) -> Iterator[Ep
             demo = data[k]
             for field in ("states", "actions"):
                 if field not in demo:
-                    raise ValueError(f"{path}: /data/{k} has no {field!r} dataset")
+                    raise UserError(f"{path}: /data/{k} has no {field!r} dataset")
             states = np.asarray(demo["states"], np.float64)
             actions = np.asarray(demo["actions"], np.float32)
             if actions.ndim != 2 or actions.shape[1] != 7 or len(states) != len(actions):
-                raise ValueError(
+                raise UserError(
                     f"{path}: /data/{k} states {states.shape} / actions {actions.shape}: "
                     "expected [L, S] and [L, 7]"
                 )

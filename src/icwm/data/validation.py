@@ -49,8 +49,38 @@ def _check_array(
         return arr
     try:
         return arr[...]
-    except Exception as e:  # zstd length/checksum errors surface as RuntimeError
-        raise DatasetError(f"{what}: a chunk is corrupted or truncated ({e})") from None
+    except Exception:  # zstd length/checksum errors surface as RuntimeError: find the chunk
+        pass
+    for idx in itertools.product(*grid):
+        block = tuple(slice(i * c, (i + 1) * c) for i, c in zip(idx, chunks, strict=True))
+        try:
+            arr[block]
+        except Exception as e:
+            chunk_file = path / "c" / Path(*map(str, idx)) if idx else path / "c"
+            raise DatasetError(
+                f"{what}: chunk file {chunk_file} is corrupted or truncated ({e})"
+            ) from None
+    raise DatasetError(f"{what}: {path} cannot be decoded")  # every chunk alone decodes
+
+
+# meta.json fields of an episode and their types (bool is an int: checked first)
+META_FIELDS = {"task": str, "instruction": str, "success": bool, "seed": int, "length": int}
+
+
+def check_meta(path: Path) -> dict[str, Any]:
+    """An episode's meta.json, its fields present and typed; DatasetError naming the file
+    and the field otherwise."""
+    meta = read_json(path)
+    for field, tp in META_FIELDS.items():
+        if field not in meta:
+            raise DatasetError(f"{path}: lacks field {field!r}")
+        value = meta[field]
+        wrong_bool = isinstance(value, bool) != (tp is bool)
+        if not isinstance(value, tp) or wrong_bool:
+            raise DatasetError(f"{path}: field {field!r} must be {tp.__name__}, got {value!r:.40}")
+    if meta["length"] < 0:
+        raise DatasetError(f"{path}: field 'length' must be >= 0, got {meta['length']}")
+    return meta
 
 
 def validate(
@@ -71,10 +101,7 @@ def validate(
     steps = 0
     for eid in tqdm(ids, desc="validate", unit="ep", leave=False):
         d = store.episode_dir(eid)
-        meta = read_json(d / "meta.json")
-        for field in ("task", "instruction", "success", "seed", "length"):
-            if field not in meta:
-                raise DatasetError(f"episode {eid}: meta.json lacks {field!r}")
+        meta = check_meta(d / "meta.json")
         L = meta["length"]
         steps += L
         for name, (ndim, tail, kind) in EPISODE_ARRAYS.items():
@@ -87,10 +114,16 @@ def validate(
                     " rerun `icwm data render` to fill it in)"
                 )
         for key in have:
-            vmeta = read_json(store.view_dir(eid, key) / "meta.json")
+            vpath = store.view_dir(eid, key) / "meta.json"
+            vmeta = read_json(vpath)
             if "psi" not in vmeta:
-                raise DatasetError(f"episode {eid} view {key}: meta.json lacks 'psi'")
-            for mode, tail in vmeta.get("modes", {}).items():
+                raise DatasetError(f"{vpath}: lacks field 'psi'")
+            modes = vmeta.get("modes", {})
+            if not isinstance(modes, dict) or not all(isinstance(t, list) for t in modes.values()):
+                raise DatasetError(
+                    f"{vpath}: field 'modes' must map modes to shapes, got {modes!r}"
+                )
+            for mode, tail in modes.items():
                 if mode not in OBS_ARRAYS:
                     raise DatasetError(f"episode {eid} view {key}: unknown obs mode {mode!r}")
                 what = f"episode {eid} view {key} {OBS_ARRAYS[mode]}"
@@ -113,6 +146,12 @@ def validate(
             d = store.probe_dir(strategy, key)
             what = f"probe pool {strategy}/{key}"
             pmeta = read_json(d / "meta.json")
+            modes = pmeta.get("modes", [])
+            if not isinstance(modes, list) or not set(modes) <= set(OBS_ARRAYS):
+                raise DatasetError(
+                    f"{d / 'meta.json'}: field 'modes' must list modes of {sorted(OBS_ARRAYS)}, "
+                    f"got {modes!r}"
+                )
             actions = _check_array(d / "actions", f"{what} actions", None, 3, None, "f", False)
             m = actions.shape[0]
             _check_array(d / "actions", f"{what} actions", m, 3, None, "f", read_chunks)
@@ -142,7 +181,7 @@ def info(path: str | os.PathLike) -> dict[str, Any]:
     views: collections.Counter[str] = collections.Counter()
     steps = 0
     for eid in ids:
-        meta = store.meta(eid)
+        meta = check_meta(store.episode_dir(eid) / "meta.json")
         tasks[meta["task"]] += 1
         steps += meta["length"]
         views.update(store.view_keys(eid))

@@ -19,7 +19,9 @@ from icwm.envs.psi import (
     Morphology,
     SystemConfig,
     camera_rig,
+    check_view_fields,
 )
+from icwm.errors import check_choice, check_min, check_range
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +38,21 @@ class RenderGridConfig:
     distractors: int = 0
     table_texture: str = "default"
     out: Path = Path("docs/tabletop_viewpoints.png")
+
+    def __post_init__(self) -> None:
+        from icwm.envs.scene import MAX_DISTRACTORS, TABLE_TEXTURES
+        from icwm.envs.tasks import get_task
+
+        get_task(self.task)
+        owner = "RenderGridConfig"
+        check_view_fields(
+            owner, self.azimuths, self.elevation_deg, self.distance, image_size=self.image_size
+        )
+        check_min(owner, "columns", self.columns, 1)
+        check_min(owner, "seed", self.seed, 0)
+        Morphology(link_scale=self.link_scale, spacer_m=self.spacer_m)
+        check_range(owner, "distractors", self.distractors, 0, MAX_DISTRACTORS)
+        check_choice(owner, "table_texture", self.table_texture, TABLE_TEXTURES)
 
 
 def _label(az: float) -> tuple[str, tuple[int, int, int]]:
@@ -109,6 +126,12 @@ def render_grid(cfg: RenderGridConfig) -> None:
 class InfoConfig:
     suite: str = "all"  # reach, push, pick_place, all, or task names
     link_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        from icwm.envs.tasks import resolve_tasks
+
+        resolve_tasks(self.suite)
+        Morphology(link_scale=self.link_scale)
 
 
 def info(cfg: InfoConfig) -> None:

@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from icwm.envs.psi import check_view_fields
+from icwm.errors import UserError, check_choice, check_min
+
 ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
 STRATEGIES = ("random", "xy", "z", "r")
 
@@ -45,26 +48,38 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if self.ablation not in ABLATIONS:
-            raise ValueError(f"unknown ablation {self.ablation!r}; valid: {', '.join(ABLATIONS)}")
+            raise UserError(f"unknown ablation {self.ablation!r}; valid: {', '.join(ABLATIONS)}")
         if self.strategy not in STRATEGIES:
-            raise ValueError(
+            raise UserError(
                 f"unknown probing strategy {self.strategy!r}; valid: {', '.join(STRATEGIES)}"
             )
         if self.policy == "model" and not self.checkpoint:
-            raise ValueError("--checkpoint RUN_DIR is required (or use --policy expert)")
+            raise UserError("--checkpoint RUN_DIR is required (or use --policy expert)")
         if self.episodes < 1 or self.first_episode < 0:
-            raise ValueError(
+            raise UserError(
                 f"need episodes >= 1 and first_episode >= 0, got {self.episodes}, "
                 f"{self.first_episode}"
             )
         if self.execute_steps < 0:
-            raise ValueError(
+            raise UserError(
                 f"execute_steps must be >= 0 (0: whole chunk), got {self.execute_steps}"
             )
         if self.n_probes < 1:
-            raise ValueError(f"n_probes must be >= 1, got {self.n_probes}")
+            raise UserError(f"n_probes must be >= 1, got {self.n_probes}")
         if self.workers < 0 or self.threads_per_worker < 1:
-            raise ValueError("workers must be >= 0 and threads_per_worker >= 1")
+            raise UserError(
+                f"workers must be >= 0 and threads_per_worker >= 1, got {self.workers}, "
+                f"{self.threads_per_worker}"
+            )
+        # image_size: the backend's limits apply (the tabletop's [64, 224], LIBERO's own)
+        check_view_fields(
+            "EvalConfig", self.azimuths, self.elevation_deg, self.camera_distance, self.fovy_deg
+        )
+        for name in ("max_steps", "wait_steps", "seed", "gif_episodes", "image_size"):
+            check_min("EvalConfig", name, getattr(self, name), 0)
+        if self.n_context is not None:
+            check_min("EvalConfig", "n_context", self.n_context, 0)
+        check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", "rgb", "keypoints"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,6 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
+from icwm.errors import UserError
 from icwm.eval.config import EvalConfig
 from icwm.eval.results import EpisodeRecord, ResultStore, episode_key
 from icwm.eval.rollout import EpisodeOutcome, EpisodeSpec, RolloutOptions, run_episode
@@ -28,7 +29,7 @@ def load_backend(spec: str):
     """``module:Class`` -> an instance (the env/task source; tests plug in a fake)."""
     module_name, _, attr = spec.partition(":")
     if not attr:
-        raise ValueError(f"backend must look like 'module:Class', got {spec!r}")
+        raise UserError(f"backend must look like 'module:Class', got {spec!r}")
     return getattr(importlib.import_module(module_name), attr)()
 
 
@@ -88,7 +89,7 @@ def episode_specs(cfg: EvalConfig, info: RunInfo, backend) -> list[EpisodeSpec]:
     for task in backend.tasks(cfg.suite):
         n_avail = backend.n_init_states(task)
         if cfg.first_episode + cfg.episodes > n_avail:
-            raise ValueError(
+            raise UserError(
                 f"task {task!r} has {n_avail} fixed initial states; asked for episodes "
                 f"{cfg.first_episode}..{cfg.first_episode + cfg.episodes - 1}"
             )

@@ -14,6 +14,7 @@ import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from icwm.errors import UserError
 from icwm.eval import figures, tables
 from icwm.eval.aggregate import Summary, summarize
 from icwm.eval.results import iter_records
@@ -69,11 +70,11 @@ def build_report(
     """Write ``report.md``, ``results.csv`` and ``figures/*.png`` into ``out_dir``."""
     paths = [Path(p) for p in result_paths]
     if not paths:
-        raise ValueError("no results files given: pass one or more results .jsonl files")
+        raise UserError("no results files given: pass one or more results .jsonl files")
     out = Path(out_dir)
     records = list(iter_records(paths))
     if not records:
-        raise ValueError(f"the results files hold no episodes: {', '.join(map(str, paths))}")
+        raise UserError(f"the results files hold no episodes: {', '.join(map(str, paths))}")
     summary = summarize(records)
     write_text_atomic(out / "results.csv", tables.csv_table(summary))
 

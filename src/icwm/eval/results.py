@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from icwm.envs.psi import HELDOUT_AZIMUTHS, TRAIN_AZIMUTHS
+from icwm.errors import MissingPathError, UserError
 
 SCHEMA_VERSION = 1
 
@@ -146,7 +147,7 @@ def iter_records(paths: Iterable[str | os.PathLike]) -> Iterator[EpisodeRecord]:
     for path in paths:
         path = Path(path)
         if not path.exists():
-            raise FileNotFoundError(f"results file not found: {path}")
+            raise MissingPathError(f"results file not found: {path}")
         data = path.read_bytes()
         for lineno, line in enumerate(data[: _complete_prefix_length(data)].splitlines(), 1):
             if not line.strip():
@@ -154,7 +155,7 @@ def iter_records(paths: Iterable[str | os.PathLike]) -> Iterator[EpisodeRecord]:
             try:
                 record = EpisodeRecord.from_dict(json.loads(line))
             except (ValueError, TypeError) as e:
-                raise ValueError(f"{path}:{lineno}: bad result line ({e})") from e
+                raise UserError(f"{path}:{lineno}: bad result line ({e})") from e
             if record.key not in seen:
                 seen.add(record.key)
                 yield record

@@ -13,7 +13,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from icwm.envs.psi import CameraConfig
+from icwm.envs.psi import CameraConfig, check_view_fields
+from icwm.errors import check_min
 from icwm.models.config import ModelConfig
 
 VARIANTS = ("mv", "exp", "icwm")
@@ -140,6 +141,20 @@ class PipelineConfig:
     force: bool = False  # rerun every stage even if it is marked done
 
     def __post_init__(self) -> None:
+        from icwm.envs.tasks import resolve_tasks
+
+        d, e = self.data, self.eval
+        resolve_tasks(d.tasks)
+        check_view_fields("data", d.azimuths, None, d.camera_distance, d.fovy_deg, d.image_size)
+        check_view_fields("eval", e.azimuths)
+        check_view_fields("eval.ablation", e.ablation_azimuths)
+        for owner, name, value in (
+            ("data", "episodes", d.episodes), ("data", "train_probes", d.train_probes),
+            ("data", "train_probes_per_scene", d.train_probes_per_scene),
+            ("train", "steps", self.train.steps), ("train", "batch_size", self.train.batch_size),
+            ("eval", "episodes", e.episodes), ("eval", "n_probes", e.n_probes),
+        ):  # fmt: skip
+            check_min(owner, name, value, 1)
         bad = [v for v in self.train.variants if v not in VARIANTS]
         if bad or not self.train.variants:
             raise ValueError(f"train.variants {self.train.variants}: choose from {VARIANTS}")

@@ -9,6 +9,7 @@ import logging
 import os
 from typing import Literal
 
+from icwm.errors import UserError, check_choice, check_min, check_range
 from icwm.serve.server import PolicyServer, ServerOptions
 
 
@@ -26,6 +27,18 @@ class ServeConfig:
     echo_obs_shape: tuple[int, ...] = (64, 64, 3)
     echo_delay_ms: float = 0.0  # the echo policy's stand-in for model compute (benchmarks)
     log_level: str = "INFO"
+
+    def __post_init__(self) -> None:  # checked before any model is loaded
+        check_range("ServeConfig", "port", self.port, 1, 65535)
+        check_min("ServeConfig", "workers", self.workers, 1)
+        if not self.max_message_mb > 0:
+            raise UserError(f"ServeConfig.max_message_mb must be > 0, got {self.max_message_mb}")
+        check_choice("ServeConfig", "log_level", self.log_level.upper(), LOG_LEVELS)
+        if not self.host.strip():
+            raise UserError("ServeConfig.host must not be empty (127.0.0.1, 0.0.0.0, a name)")
+
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
 def build_policy(cfg: ServeConfig):
@@ -62,4 +75,7 @@ def serve(cfg: ServeConfig) -> None:
         flush=True,
     )
     with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C is the normal way to stop
-        asyncio.run(server.serve_forever())
+        try:
+            asyncio.run(server.serve_forever())
+        except OSError as e:  # the bind: port in use, no permission, unknown host
+            raise UserError(f"cannot listen on {cfg.host}:{cfg.port} ({e})") from e

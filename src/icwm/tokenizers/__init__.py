@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from icwm.errors import UserError
 from icwm.tokenizers.base import ActionTokenizer, TokenizerDecodeError, read_config
 from icwm.tokenizers.binning import BinningTokenizer
 from icwm.tokenizers.chunks import sliding_chunks
@@ -33,7 +34,7 @@ def load_tokenizer(
     config = read_config(directory)
     kind = config.get("kind", "fast")
     if kind not in KINDS:
-        raise ValueError(f"{directory}: unknown tokenizer kind {kind!r}; valid: {sorted(KINDS)}")
+        raise UserError(f"{directory}: unknown tokenizer kind {kind!r}; valid: {sorted(KINDS)}")
     if kind == "fast":
         return FastTokenizer.from_processor_dir(
             directory, config=config, time_horizon=time_horizon, action_dim=action_dim

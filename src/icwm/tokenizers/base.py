@@ -24,6 +24,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from icwm.errors import MissingPathError, UserError
 from icwm.tokenizers.normalize import QuantileNormalizer
 
 CONFIG_NAME = "processor_config.json"  # the published FAST processor's file name
@@ -204,7 +205,7 @@ class ActionTokenizer(abc.ABC):
         config = read_config(directory)
         kind = config.get("kind", "fast")
         if kind != cls.kind:
-            raise ValueError(f"{directory} holds a {kind!r} tokenizer, not {cls.kind!r}")
+            raise UserError(f"{directory} holds a {kind!r} tokenizer, not {cls.kind!r}")
         return cls._from_config(config, directory)
 
 
@@ -212,12 +213,18 @@ def read_config(directory: Path) -> dict[str, Any]:
     """The tokenizer config: ours or a published processor's (same file, or the older
     ``preprocessor_config.json`` name)."""
     if not directory.is_dir():
-        raise FileNotFoundError(f"tokenizer directory {directory} does not exist")
+        raise MissingPathError(f"tokenizer directory {directory} does not exist")
     for name in (CONFIG_NAME, "preprocessor_config.json"):
         path = directory / name
         if path.is_file():
-            return json.loads(path.read_text())
-    raise FileNotFoundError(
+            try:
+                config = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise UserError(f"{path} is not valid JSON ({e})") from None
+            if not isinstance(config, dict):
+                raise UserError(f"{path} must hold a JSON object, not {type(config).__name__}")
+            return config
+    raise MissingPathError(
         f"{directory} has no {CONFIG_NAME} or preprocessor_config.json; "
         f"it holds {sorted(p.name for p in directory.iterdir())}"
     )

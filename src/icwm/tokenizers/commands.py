@@ -14,6 +14,7 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
+from icwm.errors import UserError, check_min
 from icwm.tokenizers.base import ActionTokenizer
 from icwm.tokenizers.chunks import sliding_chunks
 
@@ -43,6 +44,14 @@ class FitConfig:
     quantile: float = 0.01
     """q for --normalize quantile; 0 uses min/max"""
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.quantile < 0.5:
+            raise UserError(f"--quantile must be in [0, 0.5), got {self.quantile}")
+        for name, lo in (("vocab_size", 2), ("n_bins", 2), ("chunk", 1), ("stride", 1)):
+            check_min("FitConfig", name, getattr(self, name), lo)
+        if not self.scale > 0:
+            raise UserError(f"FitConfig.scale must be > 0, got {self.scale}")
+
 
 @dataclasses.dataclass(frozen=True)
 class StatsConfig:
@@ -53,6 +62,11 @@ class StatsConfig:
     stride: int = 1
     max_chunks: int | None = None
     """evaluate at most this many chunks (evenly spaced), for a quick look"""
+
+    def __post_init__(self) -> None:
+        check_min("StatsConfig", "stride", self.stride, 1)
+        if self.max_chunks is not None:
+            check_min("StatsConfig", "max_chunks", self.max_chunks, 1)
 
 
 def load_action_sequences(dataset: Path | None, actions: Path | None) -> list[np.ndarray]:

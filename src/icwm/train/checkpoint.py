@@ -10,6 +10,8 @@ Layout of a run directory::
         model.safetensors             weights (tied tensors stored once)
         optimizer.pt  scheduler.pt    torch state dicts
         rng_rank{r}.pt                python / numpy / torch (/ cuda) RNG states per process
+                                      (lists, numbers, tensors: every .pt loads with
+                                      ``weights_only=True``, so no pickled code runs)
         trainer_state.json            step, epoch, samples seen, world size
         config.json  tokenizer/       so one checkpoint directory is self-contained
         manifest.json                 size (and sha256) of every file, checked on load
@@ -187,10 +189,27 @@ def verify_checkpoint(ckpt: Path) -> None:
         raise CheckpointError(f"checkpoint {ckpt} is incomplete: {MANIFEST_FILE} is missing")
     try:
         manifest = json.loads(manifest_path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint {ckpt}: {MANIFEST_FILE} is not valid JSON ({e})") from e
+    if not isinstance(manifest, dict):
+        raise CheckpointError(
+            f"{manifest_path} must map file names to {{bytes, sha256}}, not a "
+            f"{type(manifest).__name__}"
+        )
+    root = ckpt.resolve()
     for rel, meta in manifest.items():
         p = ckpt / rel
+        # Entries name files inside the checkpoint: no absolute paths, no "..", no links out.
+        if (
+            Path(rel).is_absolute()
+            or ".." in Path(rel).parts
+            or not p.resolve().is_relative_to(root)
+        ):
+            raise CheckpointError(f"{manifest_path}: entry {rel!r} is outside the checkpoint")
+        if not isinstance(meta, dict) or not isinstance(meta.get("bytes"), int):
+            raise CheckpointError(
+                f"{manifest_path}: entry {rel!r} lacks an integer 'bytes' field (got {meta!r:.60})"
+            )
         if not p.is_file():
             raise CheckpointError(f"checkpoint {ckpt} is missing {rel}")
         size = p.stat().st_size
@@ -254,7 +273,7 @@ def load_training_state(
     if scaler is not None and (ckpt / "scaler.pt").exists():
         scaler.load_state_dict(torch.load(ckpt / "scaler.pt", weights_only=True))
     rng_file = ckpt / f"rng_rank{accelerator.process_index}.pt"
-    set_rng_state(torch.load(rng_file, weights_only=False))
+    set_rng_state(torch.load(rng_file, weights_only=True))  # lists, numbers and tensors only
     return state
 
 

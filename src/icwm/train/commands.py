@@ -12,6 +12,7 @@ import dataclasses
 from pathlib import Path
 
 from icwm.data.dataset import DatasetConfig
+from icwm.errors import UserError
 from icwm.models.config import ModelConfig
 from icwm.train.config import TrainConfig
 
@@ -40,7 +41,7 @@ def run_training(cfg: TrainConfig) -> Path:
     tokenizer = load_tokenizer(cfg.tokenizer)
     horizon = getattr(tokenizer, "time_horizon", cfg.model.chunk)
     if horizon != cfg.model.chunk:
-        raise ValueError(
+        raise UserError(
             f"tokenizer {cfg.tokenizer} encodes chunks of {horizon} steps but "
             f"model.chunk={cfg.model.chunk}; refit the tokenizer or set --model.chunk {horizon}"
         )

@@ -12,6 +12,7 @@ import typing
 from typing import Any, Literal
 
 from icwm.data.dataset import DatasetConfig
+from icwm.errors import UserError
 from icwm.models.config import ModelConfig
 
 MIXED_PRECISION = ("no", "bf16", "fp16")
@@ -49,25 +50,25 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.mixed_precision not in MIXED_PRECISION:
-            raise ValueError(
+            raise UserError(
                 f"mixed_precision={self.mixed_precision!r} is not one of {MIXED_PRECISION}"
             )
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise UserError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.warmup_steps < 0 or self.num_workers < 0 or self.grad_clip < 0:
-            raise ValueError("warmup_steps, num_workers and grad_clip must be >= 0")
+            raise UserError("warmup_steps, num_workers and grad_clip must be >= 0")
         if self.context_pool_per_view and self.context_pool_per_view < self.model.context_size:
-            raise ValueError(
+            raise UserError(
                 f"context_pool_per_view={self.context_pool_per_view} must be 0 or at least "
                 f"the {self.model.context_size} clips a sample reads"
             )
         if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+            raise UserError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+            raise UserError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
         if self.model.freeze_image_encoder and not self.encoder_init:
-            raise ValueError(
+            raise UserError(
                 "model.freeze_image_encoder keeps the conv stem fixed: pass --encoder-init "
                 "with a pretrained encoder (icwm train encoder), or unfreeze it"
             )

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from icwm.errors import PathExistsError
 from icwm.train import checkpoint as ckpt_io
 from icwm.train.batches import (
     ActionTokenCollate,
@@ -97,7 +98,7 @@ def _prepare_run_dir(cfg: TrainConfig, accelerator: Any) -> Path | None:
     ckpt_root = run_dir / "checkpoints"
     ckpt = ckpt_io.latest_checkpoint(ckpt_root) if ckpt_root.is_dir() else None
     if ckpt is not None and not cfg.resume:
-        raise FileExistsError(
+        raise PathExistsError(
             f"{run_dir} already holds checkpoints (latest {ckpt.name}); pass --resume to "
             "continue it or choose another --out"
         )
