@@ -29,7 +29,7 @@ import numpy as np
 
 from icwm.data.cleaning import CleaningCounts, clean_episode
 from icwm.data.store import Episode, EpisodeStore
-from icwm.errors import UserError
+from icwm.errors import MissingPathError, UserError
 
 log = logging.getLogger(__name__)
 PROPRIO_PARTS = (("ee_pos", 3), ("ee_ori", 3), ("gripper_states", 2))  # 8 dims in all
@@ -73,8 +73,11 @@ def _open(path: str | Path):
 
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no HDF5 file at {path}")
-    f = h5py.File(path, "r")
+        raise MissingPathError(f"no HDF5 file at {path}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:  # not HDF5, truncated
+        raise UserError(f"{path} is not a readable HDF5 file ({e})") from None
     if "data" not in f:
         f.close()
         raise UserError(f"{path}: not a robomimic/LIBERO file (no /data group)")

@@ -144,12 +144,6 @@ def render(cfg: RenderConfig) -> int:
     """Replay states and render the missing views of every episode (resumes)."""
     store = EpisodeStore(cfg.path)
     remove_stale_tmp(store.root)
-    if cfg.overwrite:
-        for eid in store.episode_ids():
-            shutil.rmtree(store.episode_dir(eid) / "views", ignore_errors=True)
-            (store.episode_dir(eid) / "views").mkdir()
-        record_settings(store, "render", None)
-    check_settings(store, "render", {"image_size": cfg.image_size, "modes": cfg.modes})
     cams = _cameras(cfg.azimuths, cfg.elevation_deg, cfg.distance, cfg.fovy_deg)
     tasks = None if cfg.tasks is None else {t.strip() for t in cfg.tasks.split(",")}
     if tasks is not None:
@@ -159,6 +153,12 @@ def render(cfg: RenderConfig) -> int:
                 f"--tasks {cfg.tasks!r}: no episode of those tasks in {store.root}; it has "
                 f"{', '.join(sorted(have)) or 'no episodes'}"
             )
+    if cfg.overwrite:
+        for eid in store.episode_ids():
+            shutil.rmtree(store.episode_dir(eid) / "views", ignore_errors=True)
+            (store.episode_dir(eid) / "views").mkdir()
+        record_settings(store, "render", None)
+    check_settings(store, "render", {"image_size": cfg.image_size, "modes": cfg.modes})
     jobs, weights, done_views = [], [], 0
     for eid in store.episode_ids():
         meta = store.meta(eid)

@@ -248,6 +248,25 @@ def _run_pool(cfg, info, todo, n_workers, on_record) -> None:
                 )
 
 
+def check_resume(cfg: EvalConfig, info: RunInfo, prior: list[EpisodeRecord], path) -> None:
+    """Refuse to add to episodes recorded with another checkpoint, seed or context size
+    (their keys match, so a resume would silently keep the old results)."""
+    now = {"checkpoint": cfg.checkpoint, "seed": cfg.seed, "n_context": info.n_context}
+    same = {"checkpoint": lambda a, b: a == b or Path(a).resolve() == Path(b).resolve()}
+    diff = {
+        (f, getattr(r, f), v)
+        for r in prior
+        for f, v in now.items()
+        if not same.get(f, lambda a, b: a == b)(getattr(r, f), v)
+    }
+    if diff:
+        fields = ", ".join(f"{f}: {old!r} -> {new!r}" for f, old, new in sorted(diff, key=str))
+        raise UserError(
+            f"{path} already holds {info.model!r} episodes made with other settings ({fields};"
+            " recorded -> now): use another --out or --label"
+        )
+
+
 def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> Path:
     """Evaluate, appending to ``cfg.out`` and skipping episodes already there. Returns the
     results path. ``policy``: an already built Policy to run in this process (instead of
@@ -267,6 +286,7 @@ def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> 
     mine = {spec_key(cfg, info, s) for s in specs}
     todo = [s for s in specs if spec_key(cfg, info, s) not in done]
     prior = [r for r in records if r.key in mine]
+    check_resume(cfg, info, prior, store.path)
     n_ok = sum(r.success for r in prior)
     bar = tqdm(
         total=len(specs), initial=len(prior), desc=f"eval {info.model}", unit="ep",
