@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -182,3 +183,35 @@ def test_probe_pools_span_scenes_in_the_demos_layout(tmp_path):
     for scene, first in enumerate((0, 2, 4)):  # each scene's first clip starts at its reset
         start, _ = env.reset(seed=scene)
         assert np.allclose(at30.start_obs[first], start["keypoints"], atol=1e-5)
+
+
+def test_a_resume_with_other_settings_is_refused_and_overwrite_starts_afresh(tmp_path):
+    import json
+
+    from icwm.data.store import DatasetError
+
+    root = tmp_path / "ds"
+    collect(CollectConfig(out=str(root), tasks="reach_red_block", episodes=1))
+    more = CollectConfig(out=str(root), tasks="reach_red_block", episodes=2)
+    other = dataclasses.replace(more, distractors=2, start_spread_m=0.1)
+    with pytest.raises(DatasetError, match=r"distractors: 0 -> 2, start_spread_m: 0.0 -> 0.1"):
+        collect(other)
+    assert len(EpisodeStore(root).episode_ids()) == 1  # refused before any work
+    # A dataset written before settings were recorded: its episodes' own settings count.
+    manifest = root / "icwm_dataset.json"
+    meta = json.loads(manifest.read_text())
+    manifest.write_text(json.dumps({k: v for k, v in meta.items() if k != "settings"}))
+    with pytest.raises(DatasetError, match="distractors: 0 -> 2"):
+        collect(other)
+    collect(more)  # same settings: resumes
+    collect(dataclasses.replace(other, overwrite=True))
+    store = EpisodeStore(root)
+    assert len(store.episode_ids()) == 2
+    assert all(store.meta(e)["env"]["distractors"] == 2 for e in store.episode_ids())
+    # render: another image size (or modes) into views that exist is refused, too
+    render(RenderConfig(path=str(root), azimuths="30", modes="keypoints", image_size=64))
+    bigger = RenderConfig(path=str(root), azimuths="60", modes="keypoints", image_size=96)
+    with pytest.raises(DatasetError, match="image_size: 64 -> 96"):
+        render(bigger)
+    render(dataclasses.replace(bigger, overwrite=True, workers=1))
+    assert EpisodeStore(root).all_view_keys() == [camera_rig("60")[0].key]
