@@ -31,7 +31,7 @@ def check_range(owner: str, name: str, value: float, lo: float, hi: float) -> No
 def check_choice(owner: str, name: str, value: Any, choices: Iterable[Any]) -> None:
     choices = list(choices)
     if value not in choices:
-        valid = ", ".join(map(str, choices))
+        valid = ", ".join(str(c) if c != "" else "''" for c in choices)
         raise UserError(f"{owner}.{name}={value!r} is not valid; valid: {valid}")
 
 

@@ -30,7 +30,11 @@ def load_backend(spec: str):
     module_name, _, attr = spec.partition(":")
     if not attr:
         raise UserError(f"backend must look like 'module:Class', got {spec!r}")
-    return getattr(importlib.import_module(module_name), attr)()
+    try:
+        cls = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as e:
+        raise UserError(f"backend {spec!r} cannot be loaded ({type(e).__name__}: {e})") from e
+    return cls()
 
 
 def build_policy(cfg: EvalConfig, backend):
