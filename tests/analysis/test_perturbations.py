@@ -29,7 +29,7 @@ def test_perturbed_backend_builds_the_named_scene():
     env.close()
     with pytest.raises(ValueError, match="table_texture"):
         perturbed_backend(table_texture="marble")
-    with pytest.raises(AttributeError):
+    with pytest.raises(ValueError, match="Perturbed__nonsense' cannot be loaded"):  # UserError
         load_backend("icwm.analysis.backends:Perturbed__nonsense")
 
 

@@ -194,6 +194,7 @@ def import_hdf5(cfg: ImportHDF5Config) -> None:
     from icwm.data import hdf5
 
     store = EpisodeStore(cfg.out, create=True)
+    check_settings(store, "import-hdf5", {"clean": cfg.clean})
     total = CleaningCounts()
     for path in cfg.files:
         written, skipped, counts = hdf5.import_hdf5(path, store, task=cfg.task, clean=cfg.clean)

@@ -247,7 +247,10 @@ class EpisodeStore:
         return self.episode_dir(episode_id).is_dir()
 
     def meta(self, episode_id: str) -> dict[str, Any]:
-        return read_json(self.episode_dir(episode_id) / "meta.json")
+        """The episode's meta.json, its fields checked (DatasetError names file and field)."""
+        from icwm.data.validation import check_meta
+
+        return check_meta(self.episode_dir(episode_id) / "meta.json")
 
     def write_episode(self, ep: Episode) -> None:
         L = len(ep.actions)

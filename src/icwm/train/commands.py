@@ -54,6 +54,13 @@ def run_training(cfg: TrainConfig) -> Path:
         # K is a property of the data (the tabletop has 9: the TCP and 8 objects).
         k = int(dataset[0]["query_obs"].shape[0])
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_keypoints=k))
+    elif cfg.model.backbone == "small":  # its conv stem is built for image_size
+        size = tuple(dataset[0]["query_obs"].shape[-2:])  # [3, H, W]
+        if size != (cfg.model.image_size,) * 2:
+            raise UserError(
+                f"model.image_size={cfg.model.image_size} but {cfg.data.path} holds "
+                f"{size[0]}x{size[1]} images; set --model.image-size {size[0]} (or re-render)"
+            )
     set_seed(cfg.seed)  # python, numpy, torch (and cuda): model init is seeded
     model = build_model(cfg.model, tokenizer)
     if cfg.encoder_init:  # a resumed run then restores its own weights over these
