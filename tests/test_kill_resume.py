@@ -1,6 +1,7 @@
 """SIGKILL a real ``icwm`` process mid-job, rerun the same command: the result equals an
 uninterrupted run's (collect, probe, eval; render is in tests/data/test_commands.py and
-train in tests/train/test_resume.py). Tiny inputs; each test is a few seconds idle."""
+train in tests/train/test_resume.py). Tiny inputs: 13-62 s each measured at load 12-13
+on the 2 shared cores, mostly a fresh interpreter's imports; the model-policy eval is slow."""
 
 from __future__ import annotations
 
