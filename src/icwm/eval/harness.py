@@ -19,6 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
+from icwm.errors import UserError
 from icwm.eval.config import EvalConfig
 from icwm.eval.results import EpisodeRecord, ResultStore, episode_key
 from icwm.eval.rollout import EpisodeOutcome, EpisodeSpec, RolloutOptions, run_episode
@@ -28,8 +29,12 @@ def load_backend(spec: str):
     """``module:Class`` -> an instance (the env/task source; tests plug in a fake)."""
     module_name, _, attr = spec.partition(":")
     if not attr:
-        raise ValueError(f"backend must look like 'module:Class', got {spec!r}")
-    return getattr(importlib.import_module(module_name), attr)()
+        raise UserError(f"backend must look like 'module:Class', got {spec!r}")
+    try:
+        cls = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as e:
+        raise UserError(f"backend {spec!r} cannot be loaded ({type(e).__name__}: {e})") from e
+    return cls()
 
 
 def build_policy(cfg: EvalConfig, backend):
@@ -88,7 +93,7 @@ def episode_specs(cfg: EvalConfig, info: RunInfo, backend) -> list[EpisodeSpec]:
     for task in backend.tasks(cfg.suite):
         n_avail = backend.n_init_states(task)
         if cfg.first_episode + cfg.episodes > n_avail:
-            raise ValueError(
+            raise UserError(
                 f"task {task!r} has {n_avail} fixed initial states; asked for episodes "
                 f"{cfg.first_episode}..{cfg.first_episode + cfg.episodes - 1}"
             )
@@ -247,6 +252,25 @@ def _run_pool(cfg, info, todo, n_workers, on_record) -> None:
                 )
 
 
+def check_resume(cfg: EvalConfig, info: RunInfo, prior: list[EpisodeRecord], path) -> None:
+    """Refuse to add to episodes recorded with another checkpoint, seed or context size
+    (their keys match, so a resume would silently keep the old results)."""
+    now = {"checkpoint": cfg.checkpoint, "seed": cfg.seed, "n_context": info.n_context}
+    same = {"checkpoint": lambda a, b: a == b or Path(a).resolve() == Path(b).resolve()}
+    diff = {
+        (f, getattr(r, f), v)
+        for r in prior
+        for f, v in now.items()
+        if not same.get(f, lambda a, b: a == b)(getattr(r, f), v)
+    }
+    if diff:
+        fields = ", ".join(f"{f}: {old!r} -> {new!r}" for f, old, new in sorted(diff, key=str))
+        raise UserError(
+            f"{path} already holds {info.model!r} episodes made with other settings ({fields};"
+            " recorded -> now): use another --out or --label"
+        )
+
+
 def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> Path:
     """Evaluate, appending to ``cfg.out`` and skipping episodes already there. Returns the
     results path. ``policy``: an already built Policy to run in this process (instead of
@@ -266,6 +290,7 @@ def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> 
     mine = {spec_key(cfg, info, s) for s in specs}
     todo = [s for s in specs if spec_key(cfg, info, s) not in done]
     prior = [r for r in records if r.key in mine]
+    check_resume(cfg, info, prior, store.path)
     n_ok = sum(r.success for r in prior)
     bar = tqdm(
         total=len(specs), initial=len(prior), desc=f"eval {info.model}", unit="ep",

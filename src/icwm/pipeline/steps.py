@@ -84,16 +84,21 @@ def _clear_views(dataset: Path, keys: set[str] | None = None) -> Callable[[], No
     the demos stay. Per-key, so redoing one camera setting keeps the others'."""
 
     def clear() -> None:
+        from icwm.data.settings import record_settings
         from icwm.data.store import EpisodeStore
 
         if not dataset.is_dir():
             return
         store = EpisodeStore(dataset)
         if keys is None:
+            for job in ("render", *(f"probe/{s}" for s in store.probe_strategies())):
+                record_settings(store, job, None)  # the next render / probe records its own
             for e in store.episode_ids():
                 shutil.rmtree(store.episode_dir(e) / "views", ignore_errors=True)
             shutil.rmtree(store.root / "probes", ignore_errors=True)
             return
+        # one camera setting of several: the others keep their views, and the recorded
+        # settings (image size, modes, pool sizes) are shared by all of them
         for e in store.episode_ids():
             for k in keys:
                 shutil.rmtree(store.view_dir(e, k), ignore_errors=True)

@@ -12,6 +12,7 @@ import dataclasses
 from pathlib import Path
 
 from icwm.data.dataset import DatasetConfig
+from icwm.errors import UserError
 from icwm.models.config import ModelConfig
 from icwm.train.config import TrainConfig
 
@@ -40,7 +41,7 @@ def run_training(cfg: TrainConfig) -> Path:
     tokenizer = load_tokenizer(cfg.tokenizer)
     horizon = getattr(tokenizer, "time_horizon", cfg.model.chunk)
     if horizon != cfg.model.chunk:
-        raise ValueError(
+        raise UserError(
             f"tokenizer {cfg.tokenizer} encodes chunks of {horizon} steps but "
             f"model.chunk={cfg.model.chunk}; refit the tokenizer or set --model.chunk {horizon}"
         )
@@ -53,6 +54,13 @@ def run_training(cfg: TrainConfig) -> Path:
         # K is a property of the data (the tabletop has 9: the TCP and 8 objects).
         k = int(dataset[0]["query_obs"].shape[0])
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_keypoints=k))
+    elif cfg.model.backbone == "small":  # its conv stem is built for image_size
+        size = tuple(dataset[0]["query_obs"].shape[-2:])  # [3, H, W]
+        if size != (cfg.model.image_size,) * 2:
+            raise UserError(
+                f"model.image_size={cfg.model.image_size} but {cfg.data.path} holds "
+                f"{size[0]}x{size[1]} images; set --model.image-size {size[0]} (or re-render)"
+            )
     set_seed(cfg.seed)  # python, numpy, torch (and cuda): model init is seeded
     model = build_model(cfg.model, tokenizer)
     if cfg.encoder_init:  # a resumed run then restores its own weights over these
