@@ -12,3 +12,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
+
+# gymnasium.make("icwm/Tabletop-v0"): registered once gymnasium is imported (icwm.envs.gym).
+from icwm import _gym_hook  # noqa: E402
+
+_gym_hook.install()
