@@ -42,6 +42,11 @@ class EvalConfig:
     mp_context: Literal["spawn", "forkserver"] = "spawn"  # EGL does not survive fork
     gif_episodes: int = 0  # record this many episodes per task x viewpoint as GIFs
     backend: str = "icwm.eval.backend:TabletopBackend"  # module:class making envs and tasks
+    # local: a process pool on this machine; ray: one Ray task per episode (extra [ray]).
+    executor: Literal["local", "ray"] = "local"
+    ray_address: str = ""  # "": start a local Ray (workers CPUs); "auto": join a cluster
+    ray_cpus_per_episode: float = 1.0  # Ray resources each episode task asks for
+    ray_gpus_per_episode: float = 0.0  # > 0: the policy runs on that share of a GPU
 
     def __post_init__(self) -> None:
         if self.ablation not in ABLATIONS:
@@ -63,6 +68,8 @@ class EvalConfig:
             )
         if self.n_probes < 1:
             raise ValueError(f"n_probes must be >= 1, got {self.n_probes}")
+        if self.ray_cpus_per_episode <= 0 or self.ray_gpus_per_episode < 0:
+            raise ValueError("need ray_cpus_per_episode > 0 and ray_gpus_per_episode >= 0")
         if self.workers < 0 or self.threads_per_worker < 1:
             raise ValueError("workers must be >= 0 and threads_per_worker >= 1")
 

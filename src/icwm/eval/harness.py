@@ -32,7 +32,7 @@ def load_backend(spec: str):
     return getattr(importlib.import_module(module_name), attr)()
 
 
-def build_policy(cfg: EvalConfig, backend):
+def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
     if cfg.policy == "expert":
         from icwm.policy.expert import ExpertPolicy
 
@@ -44,6 +44,7 @@ def build_policy(cfg: EvalConfig, backend):
         n_context=cfg.n_context,
         context_sampling=cfg.context_sampling,
         ablation=cfg.ablation,
+        device=device,
     )
 
 
@@ -256,6 +257,8 @@ def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> 
         tqdm.write(f"{store.path}: dropped a half-written last line (interrupted run)")
     backend = load_backend(cfg.backend)
     if policy is not None:
+        if cfg.executor != "local":
+            raise ValueError("an in-memory policy runs in this process: use executor 'local'")
         cfg = dataclasses.replace(cfg, workers=1)
     else:
         policy = build_policy(cfg, backend)
@@ -282,7 +285,12 @@ def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> 
 
     n_workers = cfg.workers or os.cpu_count() or 1
     try:
-        if todo and min(n_workers, len(todo)) == 1:
+        if todo and cfg.executor == "ray":
+            from icwm.eval.ray_executor import run_ray
+
+            del policy  # Ray workers load their own
+            run_ray(cfg, info, todo, on_record)
+        elif todo and min(n_workers, len(todo)) == 1:
             worker = _Worker(cfg, info, policy)
             for spec in todo:
                 on_record(worker.run(spec))
