@@ -37,6 +37,9 @@ class TrainConfig:
     keep_checkpoints: int = 2  # newest checkpoints kept on disk (older ones are deleted)
     seed: int = 0
     mixed_precision: Literal["no", "bf16", "fp16"] = "no"
+    # accelerate trackers for the train/* scalars: TensorBoard in <out>/tb (default), and/or
+    # Weights & Biases (needs `pip install wandb`; project "icwm", run named after <out>).
+    log_with: Literal["tensorboard", "wandb", "tensorboard+wandb", "none"] = "tensorboard"
     # icwm only: rows of a batch that share a view share a pool of this many clips, each
     # encoded once (icwm.train.batches.SharedContextPool); 0: every row its own N clips, as
     # the paper. 8 with N=5 cuts the images per batch of 64 from 704 to at most 192.
@@ -91,7 +94,9 @@ class TrainConfig:
 
 
 # Fields that may differ when resuming: they do not change what is computed.
-RESUMABLE_CHANGES = frozenset({"out", "resume", "num_workers", "log_every", "ckpt_every"})
+RESUMABLE_CHANGES = frozenset(
+    {"out", "resume", "num_workers", "log_every", "ckpt_every", "log_with"}
+)
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

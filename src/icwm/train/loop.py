@@ -117,6 +117,20 @@ def _prepare_run_dir(cfg: TrainConfig, accelerator: Any) -> Path | None:
     return ckpt
 
 
+def log_trackers(log_with: str) -> list[str]:
+    """``TrainConfig.log_with`` -> accelerate tracker names; wandb must be installed."""
+    names = [] if log_with == "none" else log_with.split("+")
+    if "wandb" in names:
+        import importlib.util
+
+        if importlib.util.find_spec("wandb") is None:
+            raise ImportError(
+                f"--log-with {log_with} needs Weights & Biases: pip install wandb "
+                "(or use --log-with tensorboard)"
+            )
+    return names
+
+
 def _config_json(cfg: TrainConfig) -> str:
     return json.dumps(config_to_dict(cfg), indent=2)
 
@@ -139,7 +153,6 @@ def fit(
     from accelerate import Accelerator
     from accelerate.state import AcceleratorState
     from accelerate.utils import DistributedDataParallelKwargs, send_to_device
-    from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
 
     # Several runs in one process (the quickstart trains mv, exp and icwm) may ask for
@@ -150,10 +163,13 @@ def fit(
     ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
     # cpu=True without CUDA: otherwise accelerate ignores torchrun's WORLD_SIZE on a CPU
     # machine and starts independent processes that all write the same run directory.
+    trackers = log_trackers(cfg.log_with)
     accelerator = Accelerator(
         mixed_precision=cfg.mixed_precision,
         cpu=not torch.cuda.is_available(),
         kwargs_handlers=[ddp],
+        log_with=trackers or None,
+        project_dir=cfg.out,
     )
     launched = int(os.environ.get("WORLD_SIZE", "1"))
     if launched != accelerator.num_processes:
@@ -209,9 +225,14 @@ def fit(
         generator=torch.Generator().manual_seed(cfg.seed),
     )
 
-    writer = None
-    if accelerator.is_main_process:
-        writer = SummaryWriter(str(run_dir / "tb"), purge_step=start_step)
+    if trackers:  # TensorBoard writes <out>/tb (the tracker's run name), as before
+        accelerator.init_trackers(
+            "tb",
+            init_kwargs={
+                "tensorboard": {"purge_step": start_step},
+                "wandb": {"name": run_dir.name, "config": config_to_dict(cfg), "resume": "allow"},
+            },
+        )
     bar = tqdm(
         total=cfg.steps,
         initial=start_step,
@@ -252,11 +273,14 @@ def fit(
             rate = window_steps * cfg.batch_size / max(elapsed, 1e-9)
             lr = scheduler.get_last_lr()[0]
             bar.set_postfix(loss=f"{mean_loss:.4f}", lr=f"{lr:.2e}", samples_s=f"{rate:.0f}")
-            if writer is not None:
-                writer.add_scalar("train/loss", mean_loss, done)
-                writer.add_scalar("train/lr", lr, done)
-                writer.add_scalar("train/grad_norm", float(grad_norm), done)
-                writer.add_scalar("train/samples_per_s", rate, done)
+            if trackers:  # accelerate logs on the main process only
+                scalars = {
+                    "train/loss": mean_loss,
+                    "train/lr": lr,
+                    "train/grad_norm": float(grad_norm),
+                    "train/samples_per_s": rate,
+                }
+                accelerator.log(scalars, step=done)
             window_loss.zero_()
             window_steps, window_start = 0, time.perf_counter()
 
@@ -282,8 +306,6 @@ def fit(
                 keep=cfg.keep_checkpoints,
             )
     bar.close()
-    if writer is not None:
-        writer.close()
     accelerator.wait_for_everyone()
     accelerator.end_training()
     return run_dir
