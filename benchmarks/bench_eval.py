@@ -1,12 +1,14 @@
 """Evaluation throughput (episodes per minute) of the closed-loop harness on this machine.
 
 Baseline: the scripted expert in this process. Compared in the same run: the expert in
-worker processes (all cores), and a small model (ModelPolicy: 20 probes + a chunk of 5
-per inference) in this process and, with --checkpoint, in worker processes. An untrained
-model rarely succeeds, so its episodes run to the step limit: per-step figures are the
-ones that carry over. Timings are noisy when other jobs share the cores.
+worker processes (all cores), the expert as Ray tasks on a local Ray with as many CPUs
+(``--executor ray``; Ray's start-up is timed apart; skipped without Ray), and a small
+model (ModelPolicy: 20 probes + a chunk of 5 per inference) in this process and, with
+--checkpoint, in worker processes. An untrained model rarely succeeds, so its episodes
+run to the step limit: per-step figures are the ones that carry over. Timings are noisy
+when other jobs share the cores.
 
-    python benchmarks/bench_eval.py [--episodes 4] [--checkpoint RUN_DIR]
+    python benchmarks/bench_eval.py [--episodes 4] [--checkpoint RUN_DIR] [--no-ray]
 """
 
 from __future__ import annotations
@@ -46,6 +48,36 @@ def measure(name: str, cfg: EvalConfig, policy=None) -> dict:
     return row
 
 
+def ray_rows(base: dict, cores: int, out) -> list[dict]:
+    """The expert through ``--executor ray`` on a local Ray with ``cores`` CPUs, against the
+    local pool with as many workers measured just before (same load). The first Ray run
+    starts Ray's worker processes (cold, like the local pool, which spawns its workers on
+    every run); the second finds them warm, modules imported (as on a long-lived cluster)."""
+    try:
+        import ray
+    except ImportError:
+        print("ray: not installed (pip install -e '.[ray]'), rows skipped")
+        return []
+    t0 = time.perf_counter()
+    ray.init(num_cpus=cores, include_dashboard=False, log_to_driver=False)
+    print(f"ray start-up: {time.perf_counter() - t0:.1f} s (not counted below)", flush=True)
+    try:
+        cfg = EvalConfig(policy="expert", executor="ray", workers=cores, out=out("r1"), **base)
+        measure(f"expert, Ray warm-up ({cores} CPUs)", cfg)  # workers import and build envs
+        return [
+            measure(
+                f"expert, local pool {cores} workers",
+                EvalConfig(policy="expert", workers=cores, out=out("e3"), **base),
+            ),
+            measure(
+                f"expert, Ray tasks ({cores} CPUs)",
+                EvalConfig(policy="expert", executor="ray", workers=cores, out=out("r2"), **base),
+            ),
+        ]
+    finally:
+        ray.shutdown()
+
+
 def small_policy():
     import torch
 
@@ -68,11 +100,12 @@ def main() -> None:
     ap.add_argument("--azimuths", default="30,225")
     ap.add_argument("--checkpoint", default="", help="also time this checkpoint in workers")
     ap.add_argument("--model-max-steps", type=int, default=40)
+    ap.add_argument("--no-ray", action="store_true", help="skip the Ray executor rows")
     args = ap.parse_args()
     cores = os.cpu_count()
     print(
-        f"cores: {cores}; suite {args.suite}; azimuths {args.azimuths}; "
-        f"{args.episodes} episodes per task x view"
+        f"cores: {cores}; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}; "
+        f"suite {args.suite}; azimuths {args.azimuths}; {args.episodes} episodes per task x view"
     )
     with tempfile.TemporaryDirectory() as tmp:
         base = dict(suite=args.suite, azimuths=args.azimuths, episodes=args.episodes)
@@ -94,6 +127,8 @@ def main() -> None:
                 EvalConfig(policy="expert", workers=0, out=out("e2"), **base),
             )
         )
+        if not args.no_ray:
+            rows += ray_rows(base, cores, out)
         policy, n_params = small_policy()
         model_cfg = EvalConfig(
             checkpoint="(in-memory)",
@@ -118,6 +153,7 @@ def main() -> None:
                     ),
                 )
             )
+    print(f"load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     ref = rows[0]
     print("\nratio to the baseline (expert in process), measured in this run:")
     for r in rows[1:]:
