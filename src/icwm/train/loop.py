@@ -163,7 +163,14 @@ def fit(
     ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
     # cpu=True without CUDA: otherwise accelerate ignores torchrun's WORLD_SIZE on a CPU
     # machine and starts independent processes that all write the same run directory.
-    trackers = log_trackers(cfg.log_with)
+    trackers: list = log_trackers(cfg.log_with)
+    if "wandb" in trackers:  # an instance: its project is "icwm", not the TensorBoard dir name
+        from accelerate.tracking import WandBTracker
+
+        wandb = WandBTracker(
+            "icwm", name=Path(cfg.out).name, config=config_to_dict(cfg), resume="allow"
+        )
+        trackers = [wandb if t == "wandb" else t for t in trackers]
     accelerator = Accelerator(
         mixed_precision=cfg.mixed_precision,
         cpu=not torch.cuda.is_available(),
@@ -226,13 +233,7 @@ def fit(
     )
 
     if trackers:  # TensorBoard writes <out>/tb (the tracker's run name), as before
-        accelerator.init_trackers(
-            "tb",
-            init_kwargs={
-                "tensorboard": {"purge_step": start_step},
-                "wandb": {"name": run_dir.name, "config": config_to_dict(cfg), "resume": "allow"},
-            },
-        )
+        accelerator.init_trackers("tb", init_kwargs={"tensorboard": {"purge_step": start_step}})
     bar = tqdm(
         total=cfg.steps,
         initial=start_step,
