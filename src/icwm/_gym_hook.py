@@ -16,9 +16,14 @@ import sys
 
 
 def _register() -> None:
-    from icwm.envs.gym import register_envs
+    try:
+        from icwm.envs.gym import register_envs
 
-    register_envs()
+        register_envs()
+    except Exception as e:  # never break `import gymnasium` for the user
+        import warnings
+
+        warnings.warn(f"icwm: could not register its Gymnasium envs ({e})", stacklevel=2)
 
 
 class _AfterGymnasium(importlib.abc.MetaPathFinder):

@@ -94,13 +94,17 @@ def _video_store(make_store, root, lengths=(30, 17)):
     return store, rig
 
 
-def test_export_video_decodes_within_tolerance_and_imports_back(tmp_path, store_factory):
+@pytest.mark.parametrize(("pix_fmt", "tolerance"), [("yuv420p", 3.0), ("yuv444p", 2.0)])
+def test_export_video_decodes_within_tolerance_and_imports_back(
+    tmp_path, store_factory, pix_fmt, tolerance
+):
     store, rig = _video_store(store_factory, tmp_path / "ds")
     out = tmp_path / "lr"
-    export_lerobot(ExportLeRobotConfig(path=str(store.root), out=str(out)))
+    export_lerobot(ExportLeRobotConfig(path=str(store.root), out=str(out), pix_fmt=pix_fmt))
     info = json.loads((out / "meta" / "info.json").read_text())
     feat = info["features"]["observation.images.az135"]
     assert feat["dtype"] == "video" and feat["info"]["video.codec"] == "h264"
+    assert feat["info"]["video.pix_fmt"] == pix_fmt
     assert (out / "videos" / "observation.images.az135" / "chunk-000" / "file-000.mp4").is_file()
     reader = LeRobotReader(out)
     for e, eid in enumerate(store.episode_ids()):
@@ -108,7 +112,7 @@ def test_export_video_decodes_within_tolerance_and_imports_back(tmp_path, store_
             got = reader.frames(reader.episodes[e], f"observation.images.az{int(45 + 90 * v)}")
             want = store.view_array(eid, psi.key, "rgb")[...].astype(int)
             err = np.abs(got.astype(int) - want).mean()
-            assert err < 3.0, (eid, psi.key, err)  # H.264, yuv420p: lossy but close
+            assert err < tolerance, (eid, psi.key, err)  # H.264: lossy but close
             other = smooth_frames(1 - v, 1 - e, len(want)).astype(int)
             assert np.abs(got.astype(int) - other).mean() > 10 * err  # and not any frames
 

@@ -38,6 +38,9 @@ class ExportLeRobotConfig:
     images: Literal["auto", "video", "image"] = "auto"  # auto: video from video_min_px up
     video_min_px: int = 64  # smaller frames are stored as PNG images (exact)
     crf: int = 12  # H.264 quality (lower: closer to the frames, bigger files)
+    # yuv420p (LeRobot's default, plays everywhere) halves the colour resolution: on 64 px
+    # renders small coloured objects bleed; yuv444p keeps full colour.
+    pix_fmt: Literal["yuv420p", "yuv444p"] = "yuv420p"
     robot_type: str = "icwm_tabletop"
     probes: bool = True  # also write the probe pools (side table meta/icwm_probes)
     data_file_mb: int = 100  # start a new parquet file after this much
@@ -174,7 +177,9 @@ def _write(cfg, store, ids, views, names, root: Path, pa, pq) -> dict[str, Any]:
                     path = root / fmt.VIDEO_PATH.format(
                         video_key=cam, **fmt.chunk_file(video_files[k].n)
                     )
-                    writers[k] = fmt.VideoWriter(path, cfg.fps, *shapes[k][:2], cfg.crf)
+                    writers[k] = fmt.VideoWriter(
+                        path, cfg.fps, *shapes[k][:2], cfg.crf, cfg.pix_fmt
+                    )
                 w = writers[k]
                 ep_row.update(
                     {f"videos/{cam}/{n}": v for n, v in fmt.chunk_file(video_files[k].n).items()}
@@ -261,7 +266,7 @@ def _write(cfg, store, ids, views, names, root: Path, pa, pq) -> dict[str, Any]:
                 "video.height": h,
                 "video.width": w,
                 "video.codec": "h264",
-                "video.pix_fmt": fmt.PIX_FMT,
+                "video.pix_fmt": cfg.pix_fmt,
                 "video.is_depth_map": False,
                 "video.fps": cfg.fps,
                 "video.channels": c,

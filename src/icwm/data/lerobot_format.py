@@ -96,9 +96,11 @@ def image_stats(frames: np.ndarray) -> dict[str, list]:
 
 
 class VideoWriter:
-    """Frames of many episodes into one mp4 (H.264, yuv420p, one frame per 1/fps)."""
+    """Frames of many episodes into one mp4 (H.264, one frame per 1/fps)."""
 
-    def __init__(self, path: Path, fps: int, height: int, width: int, crf: int) -> None:
+    def __init__(
+        self, path: Path, fps: int, height: int, width: int, crf: int, pix_fmt: str = PIX_FMT
+    ) -> None:
         import av
 
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -106,7 +108,7 @@ class VideoWriter:
         self.container = av.open(str(path), mode="w")
         self.stream = self.container.add_stream(VIDEO_CODEC, rate=fps)
         self.stream.width, self.stream.height = width, height
-        self.stream.pix_fmt = PIX_FMT
+        self.stream.pix_fmt = pix_fmt
         self.stream.options = {"crf": str(crf), "g": "2"}
 
     def write(self, frames: np.ndarray) -> None:
