@@ -25,10 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data render": ("icwm.data.commands:render", "replay demos and render them from many views"),
     "data probe": ("icwm.data.commands:probe", "record random-probing clip pools per view"),
     "data import-hdf5": ("icwm.data.commands:import_hdf5", "read robomimic/LIBERO HDF5 demos"),
-    "data export-lerobot": (
-        "icwm.data.lerobot_export:export_lerobot",
-        "write a LeRobot v3 dataset",
-    ),
+    "data export-lerobot": ("icwm.data.lerobot_export:export_lerobot", "-> LeRobot v3 dataset"),
     "data import-lerobot": ("icwm.data.lerobot_import:import_lerobot", "LeRobot v3 -> one view"),
     "data validate": ("icwm.data.commands:validate", "check a dataset, name the first problem"),
     "data info": ("icwm.data.commands:info", "episodes, steps, views, tasks, size"),
