@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-VARIANTS = ("mv", "exp", "icwm")
+VARIANTS = ("mv", "exp", "exp_ray", "icwm")
 BACKBONES = ("small", "qwen")
 OBS_MODES = ("rgb", "keypoints")
 CLIP_LAYOUTS = ("fused", "separate")
@@ -72,7 +72,9 @@ DEFAULT_INSTRUCTION_VOCAB: tuple[str, ...] = tuple(
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    variant: Literal["mv", "exp", "icwm"] = "icwm"
+    # exp_ray: MV plus the true camera's Plücker ray map (icwm.envs.raymap) read by the
+    # observation encoder (see ObsEncoder); no context and no camera words.
+    variant: Literal["mv", "exp", "exp_ray", "icwm"] = "icwm"
     backbone: Literal["small", "qwen"] = "small"
     obs_mode: Literal["rgb", "keypoints"] = "keypoints"
     image_size: int = 64  # rgb: square H = W of the input images
@@ -178,6 +180,10 @@ class ModelConfig:
             raise ValueError("clip_bilinear feeds the fused clip encoder: clip_layout='fused' only")
         if self.freeze_image_encoder and self.obs_mode != "rgb":
             raise ValueError("freeze_image_encoder freezes the RGB conv stem: obs_mode='rgb' only")
+        if self.variant == "exp_ray" and self.backbone != "small":
+            raise ValueError(
+                "variant='exp_ray' is built on the small backbone (Qwen: icwm.models.qwen.raymap)"
+            )
         if self.obs_mode == "rgb" and self.image_size < 2 ** len(self.conv_channels):
             raise ValueError(
                 f"image_size={self.image_size} too small for {len(self.conv_channels)} conv layers"
@@ -192,7 +198,7 @@ class ModelConfig:
 
     @property
     def context_size(self) -> int:
-        """Clips per sample for this variant: mv and exp see none."""
+        """Clips per sample for this variant: mv, exp and exp_ray see none."""
         return self.n_context if self.variant == "icwm" else 0
 
 

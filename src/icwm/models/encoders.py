@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
@@ -100,11 +101,30 @@ class KeypointEncoder(nn.Module):
         return torch.cat(parts, dim=-1)
 
 
+RAY_CHANNELS = 6  # Plücker (d, m): icwm.envs.raymap
+
+
+def read_rays(rays: torch.Tensor, points: torch.Tensor, align_corners: bool) -> torch.Tensor:
+    """Ray maps [M, 6, H, W] read at image points [M, K, 2] ((x, y) in [-1, 1]) -> [M, K, 6]
+    (bilinear; points off the image read the nearest border ray)."""
+    grid = points.to(rays.dtype)[:, :, None, :]  # [M, K, 1, 2]
+    out = F.grid_sample(rays, grid, mode="bilinear", padding_mode="border",
+                        align_corners=align_corners)  # fmt: skip
+    return out[..., 0].transpose(1, 2)
+
+
 class ObsEncoder(nn.Module):
     """obs [M, ...] -> (features [M, F], tokens [M, tokens_per_image, d_model]).
 
     ``features`` are the low-dimensional localisation (spatial-softmax keypoints or the
     given keypoints); fused clips use them directly, tokens feed the transformer.
+
+    exp_ray: the token MLP also reads the camera's ray map [M, 6, H, W] at each of the K
+    image keypoints, i.e. the world-frame ray (d, m) every keypoint lies on [M, K, 6]. The
+    map enters after the spatial softmax, not as extra stem channels: the softmax emits only
+    (x, y) per keypoint, so ray channels in the stem could move keypoints but not pass the
+    geometry on; and a frozen stem's features are computed once, without any map. Reading
+    the map at the keypoints needs no parameters beyond the wider first layer (6K x hidden).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -116,9 +136,14 @@ class ObsEncoder(nn.Module):
         if self.frozen:
             self.backbone.requires_grad_(False)
         self.per_keypoint = cfg.obs_mode == "keypoints" and cfg.keypoint_tokens
+        self.reads_rays = cfg.variant == "exp_ray"
+        self.n_points = cfg.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
         n_in, n_out = self.feature_dim, cfg.image_tokens * cfg.d_model
+        if self.reads_rays:
+            n_in += RAY_CHANNELS * self.n_points
         if self.per_keypoint:  # one token per keypoint from its own features
-            n_in, n_out = self.feature_dim // cfg.n_keypoints, cfg.d_model
+            n_in = self.feature_dim // cfg.n_keypoints + RAY_CHANNELS * self.reads_rays
+            n_out = cfg.d_model
             self.keypoint_index = nn.Parameter(0.02 * torch.randn(cfg.n_keypoints, cfg.d_model))
         self.to_tokens = nn.Sequential(
             nn.Linear(n_in, cfg.keypoint_hidden),
@@ -157,18 +182,40 @@ class ObsEncoder(nn.Module):
             out[i : i + batch] = self.backbone(x.to(device)).float().cpu().numpy()
         return out
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def rays_at_points(self, features: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+        """features [M, F], ray maps [M, 6, H, W] -> the ray of each keypoint [M, K, 6]."""
+        m = len(features)
+        if rays.ndim != 4 or rays.shape[:2] != (m, RAY_CHANNELS):
+            raise ValueError(
+                f"ray_map has shape {tuple(rays.shape)}, expected [{m}, {RAY_CHANNELS}, H, W] "
+                "(icwm.envs.raymap.ray_map of each image's camera)"
+            )
+        points = features[:, : 2 * self.n_points].reshape(m, self.n_points, 2)
+        # Spatial softmax: -1 and 1 are the centres of the first and last columns; given
+        # keypoints (icwm.envs.camera): -1 and 1 are the image's edges.
+        return read_rays(rays.float(), points, align_corners=self.cfg.obs_mode == "rgb")
+
+    def forward(
+        self, obs: torch.Tensor, rays: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """obs: images [M, 3, H, W] (uint8) or keypoints [M, K, 2]; a frozen encoder also
-        takes its precomputed features [M, F] (``frame_features``)."""
+        takes its precomputed features [M, F] (``frame_features``). rays: [M, 6, H', W']
+        ray maps of the images' cameras (exp_ray only; any H', W')."""
         if self._is_features(obs):
             features = obs
         else:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
                 features = self.backbone(obs)
+        if self.reads_rays and rays is None:
+            raise ValueError("exp_ray reads the camera's ray map: pass batch['ray_map']")
+        ray_feats = self.rays_at_points(features, rays) if self.reads_rays else None
         if self.per_keypoint:
-            tokens = self.to_tokens(self.backbone.per_point(features)) + self.keypoint_index
-            return features, tokens
-        tokens = self.to_tokens(features).view(len(obs), self.cfg.image_tokens, self.cfg.d_model)
+            own = self.backbone.per_point(features)
+            if ray_feats is not None:
+                own = torch.cat([own, ray_feats], dim=-1)
+            return features, self.to_tokens(own) + self.keypoint_index
+        x = features if ray_feats is None else torch.cat([features, ray_feats.flatten(1)], 1)
+        tokens = self.to_tokens(x).view(len(obs), self.cfg.image_tokens, self.cfg.d_model)
         return features, tokens
 
 

@@ -9,7 +9,9 @@ are the paper's ``[o_s tokens, a token, o_e tokens]``. Learned type embeddings m
 parts; context tokens get no clip-index embedding (the clips are a set, N can change at
 evaluation time). The head covers the action vocabulary plus an end token only, so greedy
 decoding is constrained to action ids by construction. mv, exp and icwm build exactly the
-same modules (equal parameter counts); mv and exp just never receive clips.
+same modules (equal parameter counts); mv and exp just never receive clips. exp_ray is mv
+plus the query camera's ray map read at the image keypoints (``ObsEncoder``), which widens
+the observation MLP's first layer by 6K inputs.
 """
 
 from __future__ import annotations
@@ -165,7 +167,15 @@ class SmallICWM(ActionModel):
         query = as_tensor(batch["query_obs"], device)
         self.obs_encoder.check(query, "query_obs")
         b = len(query)
-        _, obs = self.obs_encoder(query)
+        rays = None
+        if self.variant == "exp_ray":  # the camera, as a ray map only (no camera words)
+            if batch.get("ray_map") is None:
+                raise ValueError(
+                    "an exp_ray model needs batch['ray_map'] [B, 6, H, W]: the Plücker ray "
+                    "map of each query's camera (icwm.envs.raymap.ray_map)"
+                )
+            rays = as_tensor(batch["ray_map"], device)
+        _, obs = self.obs_encoder(query, rays)
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(self.instruction_texts(batch), cfg.max_instruction_words)
         ids, values = ids.to(device), values.to(device)
