@@ -204,3 +204,23 @@ class SharedContextPool:
             batch[name] = batch[name][rows_t, clips_t][None]
         batch["context_index"] = index
         return batch
+
+
+class RayMapCollate:
+    """samples -> ``collate(samples)`` plus ``ray_map`` [B, 6, S, S] float32: the Plücker
+    ray map (``icwm.envs.raymap``) of each row's camera, looked up by its ``psi_key`` in
+    ``psis`` (key -> SystemConfig). What an exp_ray model reads instead of camera words."""
+
+    def __init__(self, collate: Callable[[list[dict]], dict], psis: dict[str, Any], size: int):
+        self.collate, self.psis, self.size = collate, dict(psis), int(size)
+
+    def __call__(self, samples: list[dict[str, Any]]) -> dict[str, Any]:
+        from icwm.envs.raymap import ray_map
+
+        batch = self.collate(samples)
+        missing = sorted({k for k in batch["psi_key"] if k not in self.psis})
+        if missing:
+            raise KeyError(f"no psi for views {missing}; known: {sorted(self.psis)}")
+        maps = [ray_map(self.psis[k].camera, self.size) for k in batch["psi_key"]]
+        batch["ray_map"] = torch.from_numpy(np.stack(maps))
+        return batch

@@ -59,11 +59,16 @@ def run_training(cfg: TrainConfig) -> Path:
         from icwm.models.pretrain import load_encoder_init
 
         load_encoder_init(model, cfg.encoder_init)
-    if cfg.model.freeze_image_encoder:
+    if cfg.model.freeze_image_encoder and not cfg.random_crop:
         # A frozen encoder's features of a frame never change: compute each one once, and
-        # once per process (the pipeline trains mv, exp and icwm in one).
+        # once per process (the pipeline trains mv, exp and icwm in one). Random crops
+        # change the frames every step, so they are then encoded on the fly.
         memo = _FEATURES.setdefault(_features_key(cfg), {})
         dataset.encode_frames(model.obs_encoder.frame_features, memo)
+    if cfg.model.variant == "exp_ray":  # each sample's camera as a ray map (psi_key -> psi)
+        from icwm.train.batches import RayMapCollate
+
+        collate = RayMapCollate(collate, dataset.psis, cfg.model.image_size)
     return fit(cfg, model, dataset, collate, tokenizer)
 
 

@@ -41,6 +41,10 @@ class TrainConfig:
     # encoded once (icwm.train.batches.SharedContextPool); 0: every row its own N clips, as
     # the paper. 8 with N=5 cuts the images per batch of 64 from 704 to at most 192.
     context_pool_per_view: int = 0
+    # Random-crop augmentation (icwm.train.augment): every RGB training image is padded by
+    # this many pixels (edge repeated) and cropped back at a random offset; 0: off. With a
+    # frozen encoder the frames are then encoded every step instead of once.
+    random_crop: int = 0
     # A pretrained RGB encoder (icwm train encoder) to start from; "": from scratch.
     encoder_init: str = ""
     # Continue from <out>/checkpoints/latest if there is one (else start fresh). Without it a
@@ -57,6 +61,13 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.warmup_steps < 0 or self.num_workers < 0 or self.grad_clip < 0:
             raise ValueError("warmup_steps, num_workers and grad_clip must be >= 0")
+        if self.random_crop < 0 or self.random_crop >= self.model.image_size:
+            raise ValueError(
+                f"random_crop={self.random_crop} must be in [0, image_size="
+                f"{self.model.image_size}) pixels"
+            )
+        if self.random_crop and self.model.obs_mode != "rgb":
+            raise ValueError("random_crop shifts images: model.obs_mode='rgb' only")
         if self.context_pool_per_view and self.context_pool_per_view < self.model.context_size:
             raise ValueError(
                 f"context_pool_per_view={self.context_pool_per_view} must be 0 or at least "

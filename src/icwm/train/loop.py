@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from icwm.train import checkpoint as ckpt_io
+from icwm.train.augment import random_shift, step_generator
 from icwm.train.batches import (
     ActionTokenCollate,
     SeededItems,
@@ -225,6 +226,9 @@ def fit(
     wrapped.train()
     for step, batch in zip(range(start_step, last_step), loader, strict=False):
         batch = send_to_device(batch, accelerator.device)
+        if cfg.random_crop:
+            shifts = step_generator(cfg.seed, step, accelerator.process_index)
+            batch = random_shift(batch, cfg.random_crop, shifts)
         with accelerator.autocast():
             loss = wrapped(batch)
         accelerator.backward(loss)
