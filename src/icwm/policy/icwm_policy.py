@@ -82,6 +82,7 @@ class ModelPolicy:
         self._strict_kw = "strict" in inspect.signature(tokenizer.decode).parameters
         self.decode_failures = 0  # chunks whose ids decoded to the wrong length
         self.camera: tuple[float, float] | None = None  # EXP's oracle input
+        self.ray_map: torch.Tensor | None = None  # EXP-ray's: [6, S, S] of the true camera
         self.pool: ClipPool | None = None
         self._pool_batch: dict[str, torch.Tensor] | None = None
         self._pool_cache = None
@@ -97,8 +98,14 @@ class ModelPolicy:
         self.rng = np.random.default_rng(rng.integers(2**63))
 
     def set_system(self, psi: SystemConfig) -> None:
-        """The true configuration: only the EXP baseline reads it (its camera angle)."""
+        """The true configuration: only the oracles read it, EXP its camera angle and
+        EXP-ray its camera's whole geometry (azimuth, elevation, distance, fov, look-at)
+        as the ray map of the model's image size."""
         self.camera = (float(psi.camera.azimuth_deg), float(psi.camera.elevation_deg))
+        if self.variant == "exp_ray":
+            from icwm.envs.raymap import ray_map
+
+            self.ray_map = torch.from_numpy(ray_map(psi.camera, self.cfg.image_size).copy())
 
     def reset(self) -> None:
         self._held = None  # per_episode: a fresh draw of N clips for the next episode
@@ -199,6 +206,10 @@ class ModelPolicy:
             if self.camera is None:
                 raise ValueError("the EXP policy needs the camera angle: call set_system(psi)")
             batch["camera"] = torch.tensor([self.camera], dtype=torch.float32)
+        if self.variant == "exp_ray":
+            if self.ray_map is None:
+                raise ValueError("the EXP-ray policy needs the true camera: call set_system(psi)")
+            batch["ray_map"] = self.ray_map[None]
         if self.cfg.use_proprio:
             batch["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
         cache = self._context(batch)

@@ -1,0 +1,57 @@
+"""The EXP-ray policy builds the ray map of the env's true camera for every psi it is told
+(azimuth and the configurations beyond it: elevation, distance, field of view)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from policy_toys import keypoint_obs, tiny_model, tokenizer
+
+from icwm.envs.psi import CameraConfig, SystemConfig
+from icwm.envs.raymap import ray_map
+from icwm.policy.icwm_policy import ModelPolicy
+
+INSTR = "put the red block on the plate"
+PSIS = [
+    SystemConfig(),
+    SystemConfig().with_azimuth(225.0),
+    SystemConfig(camera=CameraConfig(elevation_deg=55.0)),
+    SystemConfig(camera=CameraConfig(distance=1.0)),
+    SystemConfig(camera=CameraConfig(fovy_deg=60.0)),
+]
+
+
+def test_each_psi_gives_its_own_ray_map_and_no_camera_words():
+    model = tiny_model(variant="exp_ray", n_context=0, image_size=24)
+    policy = ModelPolicy(model, tokenizer())
+    assert not policy.uses_context
+    with pytest.raises(ValueError, match="set_system"):
+        policy.predict_action(keypoint_obs(np.random.default_rng(0)), INSTR)
+    seen = []
+    real = model.generate
+
+    def spy(batch, **kw):
+        seen.append(batch)
+        return real(batch, **kw)
+
+    model.generate = spy
+    outs = []
+    for psi in PSIS:
+        policy.set_system(psi)
+        outs.append(policy.predict_action(keypoint_obs(np.random.default_rng(0)), INSTR))
+        rays = seen[-1]["ray_map"]
+        assert rays.shape == (1, 6, 24, 24)
+        np.testing.assert_array_equal(rays[0].numpy(), ray_map(psi.camera, 24))
+        assert model.instruction_texts(seen[-1]) == [INSTR]
+    # the same observation under another camera is another model input
+    tokens = [model.query_tokens(b)[0] for b in seen]
+    for i in range(1, len(tokens)):
+        assert not torch.allclose(tokens[0], tokens[i])
+    assert all(o.shape == (5, 7) for o in outs)
+
+
+def test_other_variants_do_not_build_a_map():
+    policy = ModelPolicy(tiny_model(variant="exp", n_context=0), tokenizer())
+    policy.set_system(dataclasses.replace(SystemConfig()))
+    assert policy.ray_map is None
