@@ -16,7 +16,7 @@ from icwm.eval.stats import rate
 from icwm.pipeline import PRESETS, run_pipeline
 from icwm.pipeline.steps import Layout, result_files
 
-MODELS = ("mv", "exp", "icwm")
+MODELS = ("mv", "exp", "exp_ray", "icwm")
 
 
 @pytest.fixture(scope="module")

@@ -90,7 +90,8 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     stages = plan(cfg, Layout(tmp_path))  # builds every Collect/Render/Fit/Train/EvalConfig
     names = [s.name for s in stages]
     assert names[:2] == ["collect", "render"]
-    assert [f"train_{v}" for v in ("mv", "exp", "icwm")] == [n for n in names if "train" in n]
+    variants = ("mv", "exp", "exp_ray", "icwm") if name == "tiny" else ("mv", "exp", "icwm")
+    assert [f"train_{v}" for v in variants] == [n for n in names if "train" in n]
     assert len(set(s.digest for s in stages)) == len(stages)
     assert not cfg.train.model.use_proprio
     # RGB except the keypoints check of the model issue; the data follow the model's mode.
@@ -111,6 +112,17 @@ def test_presets_are_registered_and_quickstart_defaults_to_cpu():
     assert cfg.eval.episodes == 3 and cfg.data == PRESETS["tiny"].data
     gpu = PRESETS["gpu"]
     assert gpu.data.tasks == "all" and gpu.eval.episodes * 11 >= 500  # per viewpoint
+
+
+def test_random_crop_reaches_training_and_its_hash(tmp_path):
+    from icwm.pipeline.steps import train_config
+
+    cfg = PRESETS["tiny"]
+    crop = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, random_crop=3))
+    assert train_config(crop, Layout(tmp_path), "exp_ray").random_crop == 3
+    digests = [{s.name: s.digest for s in plan(c, Layout(tmp_path))} for c in (cfg, crop)]
+    assert digests[0]["train_mv"] != digests[1]["train_mv"]
+    assert digests[0]["tokenizer"] == digests[1]["tokenizer"]
 
 
 def test_invalid_settings_name_the_valid_choices():

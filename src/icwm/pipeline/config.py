@@ -16,7 +16,9 @@ from typing import Literal
 from icwm.envs.psi import CameraConfig
 from icwm.models.config import ModelConfig
 
-VARIANTS = ("mv", "exp", "icwm")
+# Selectable variants; a preset's train.variants picks which run (default: the paper's three).
+VARIANTS = ("mv", "exp", "exp_ray", "icwm")
+PAPER_VARIANTS = ("mv", "exp", "icwm")
 ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
 
 
@@ -81,7 +83,7 @@ class TrainStage:
         obs_mode="rgb", clip_layout="fused", d_model=64, n_layer=2, n_head=4,
         freeze_image_encoder=True, clip_bilinear=True,
     )  # fmt: skip
-    variants: tuple[str, ...] = VARIANTS
+    variants: tuple[str, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
     # probes: the paper trains on demo segments, but the reach demos are short (median
     # 3 steps; 5% longer than a 5-step clip) and move unlike the random probes read at
     # evaluation, so icwm trains on probe pools recorded like the evaluation's.
@@ -106,6 +108,9 @@ class TrainStage:
     # machine shared with other jobs (measured), the default is faster alone. (not hashed)
     threads: int = 0
     ckpt_every: int = 200  # (not hashed) a killed run resumes from the last one
+    # Pad + random crop of every training image by up to this many pixels (0: off); with
+    # the frozen encoder the frames are then encoded every step (TrainConfig.random_crop).
+    random_crop: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,6 +200,7 @@ PRESETS: dict[str, PipelineConfig] = {
             warmup_steps=2,
             ckpt_every=3,
             encoder_pretrain_steps=5,
+            variants=("mv", "exp", "exp_ray", "icwm"),
         ),  # fmt: skip
         eval=EvalStage(episodes=1, max_steps=10, n_probes=3, workers=1),
         preset="tiny",

@@ -159,6 +159,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str):
         context_pool_per_view=t.context_pool_per_view if variant == "icwm" else 0,
         encoder_init=str(lay.encoder) if t.encoder_pretrain_steps else "",
         num_workers=t.num_workers, ckpt_every=min(t.ckpt_every, t.steps),
+        random_crop=t.random_crop,
         log_every=max(1, min(10, t.steps)), resume=True,
     ).aligned()  # fmt: skip
 
@@ -266,7 +267,10 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     # numbers early; the ablations (of icwm) come last.
     for v in cfg.train.variants:
         t_cfg = train_config(cfg, lay, v)
-        h_train = config_hash("train", h_data, h_tok, _hashed(t_cfg, *_SPEED_TRAIN))
+        hashed = _hashed(t_cfg, *_SPEED_TRAIN)
+        if not hashed["random_crop"]:  # off: the same hash as before the option existed
+            del hashed["random_crop"]
+        h_train = config_hash("train", h_data, h_tok, hashed)
         stages.append(
             Stage(
                 f"train_{v}",

@@ -75,6 +75,19 @@ def reading(summary: Summary, suite: str) -> list[str]:
                 f"{100 * EXP_MUST_LEARN:.0f} %): it did not learn within this budget, so the "
                 "comparison below means little.**"
             )
+    if {"exp", "exp_ray"} <= models:
+        ray, exp = (_rate(summary, suite, m, "unseen") for m in ("exp_ray", "exp"))
+        if ray.trials and exp.trials:
+            if ray.low > exp.high:
+                side = "above EXP"
+            elif ray.high < exp.low:
+                side = "below EXP"
+            else:
+                side = "level with EXP: the 95% intervals overlap"
+            out.append(
+                f"- The ray-map oracle EXP-ray on unseen azimuths: {ray.pct_ci()} % vs EXP "
+                f"{exp.pct_ci()} % ({side})."
+            )
     if {"icwm", "mv"} <= models:
         icwm, mv = (_rate(summary, suite, m, "unseen") for m in ("icwm", "mv"))
         if icwm.trials and mv.trials:
