@@ -104,9 +104,10 @@ def test_rerun_skips_finished_stages_and_prints_the_table(tiny_run, capsys):
     run_pipeline(cfg)
     out = capsys.readouterr().out
     skipped = re.findall(r"^\[(\w+)\] done earlier", out, re.M)
-    # collect render (probe) tokenizer (encoder) 3x train
+    # collect render (probe) tokenizer (encoder) one train per variant
     pretrain, probes = cfg.train.encoder_pretrain_steps > 0, cfg.train.context_source == "probes"
-    assert len(skipped) == len(before) + 6 + int(pretrain) + int(probes)
+    n_train = len(cfg.train.variants)
+    assert len(skipped) == len(before) + 3 + n_train + int(pretrain) + int(probes)
     assert ("encoder" in skipped) == pretrain and ("probe" in skipped) == probes
     assert "| model |" in out and "Unseen avg" in out  # the final table, on the terminal
     assert {f: f.read_text() for f in before} == before  # no episode re-run or duplicated
