@@ -208,6 +208,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
         context_pool_per_view=t.context_pool_per_view if variant == "icwm" else 0,
         encoder_init=str(lay.encoder) if t.encoder_pretrain_steps else "",
         num_workers=t.num_workers, ckpt_every=min(t.ckpt_every, t.steps),
+        random_crop=t.random_crop,
         log_every=max(1, min(10, t.steps)), resume=True,
     ).aligned()  # fmt: skip
 
@@ -352,7 +353,10 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     # configurations no training view had.
     for v, seed, run in runs(cfg):
         t_cfg = train_config(cfg, lay, v, seed)
-        h_train = config_hash("train", h_data, h_tok, _hashed(t_cfg, *_SPEED_TRAIN))
+        hashed = _hashed(t_cfg, *_SPEED_TRAIN)
+        if not hashed["random_crop"]:  # off: the same hash as before the option existed
+            del hashed["random_crop"]
+        h_train = config_hash("train", h_data, h_tok, hashed)
         stages.append(
             Stage(
                 f"train_{run}",
