@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from serve_testkit import PointRobot, make_server  # noqa: E402
+from serve_testkit import PointRobot, make_server, train_tiny_checkpoint  # noqa: E402
 
 from icwm.serve.server import ServerThread  # noqa: E402
 
@@ -25,3 +25,9 @@ def server():
     srv = make_server(max_message_bytes=2**20)
     with ServerThread(srv) as url:
         yield srv, url
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory):
+    """A tiny trained icwm keypoints checkpoint (serve_testkit.train_tiny_checkpoint)."""
+    return train_tiny_checkpoint(tmp_path_factory.mktemp("ckpt"))

@@ -108,17 +108,14 @@ def test_probe_frame_errors_name_the_problem(server):
     _, url = server
     ws, _ = raw_session(url)
     action = np.zeros(7, np.float32)
-    assert (
-        "no clip was started"
-        in ask(ws, {"type": "probe_frame", "obs": IMAGE, "action": action})["message"]
-    )
+    frame = {"type": "probe_frame", "obs": IMAGE, "action": action}
+    assert "no clip was started" in ask(ws, frame)["message"]
     assert ask(ws, {"type": "probe_frame", "obs": IMAGE})["pending_actions"] == 0
-    r = ask(ws, {"type": "probe_frame", "obs": IMAGE, "action": action, "clip_end": True})
-    assert r["pool_size"] == 1
-    ask(ws, {"type": "probe_frame", "obs": IMAGE})
-    ask(ws, {"type": "probe_frame", "obs": IMAGE, "action": action})
-    r = ask(ws, {"type": "probe_frame", "obs": IMAGE, "action": action, "clip_end": True})
+    r = ask(ws, {**frame, "clip_end": True})  # 1 action; the policy's clips have 3
     assert r["type"] == "error" and "every clip needs the same count" in r["message"]
+    assert ask(ws, frame)["pending_actions"] == 1  # the refused frame changed nothing
+    assert ask(ws, frame)["pending_actions"] == 2
+    assert ask(ws, {**frame, "clip_end": True})["pool_size"] == 1
     ws.close()
 
 
@@ -266,16 +263,20 @@ class FaultyPolicy(ContextEchoPolicy):
         raise RuntimeError("model exploded")
 
 
-def test_server_fault_sends_the_traceback_and_keeps_serving():
+def test_server_fault_is_logged_not_sent_and_the_server_keeps_serving(caplog):
     srv = PolicyServer(
         FaultyPolicy(obs_shape=OBS_SHAPE, variant="mv"), ServerOptions(port=0, ping_interval_s=None)
     )
-    with ServerThread(srv) as url:
+    with ServerThread(srv) as url, caplog.at_level("ERROR", logger="icwm.serve"):
         client = PolicyClient(url)
-        with pytest.raises(ServerError, match="model exploded") as info:
+        with pytest.raises(ServerError, match=r"server fault (\w+); see the server log") as info:
             client.infer({"image": IMAGE}, "x")
-        assert "Traceback" in info.value.server_traceback
-        assert "predict_action" in info.value.server_traceback
+        assert info.value.code == "server_fault"
+        text = info.value.server_message
+        assert "model exploded" not in text and "Traceback" not in text and "/" not in text
+        fault_id = text.split()[2].rstrip(";")
+        logged = "\n".join(r.getMessage() + (r.exc_text or "") for r in caplog.records)
+        assert fault_id in logged and "model exploded" in caplog.text
         assert client.request({"type": "metadata"})["type"] == "metadata"
         assert srv.stats["faults"] == 1
         client.close()

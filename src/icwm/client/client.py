@@ -1,6 +1,6 @@
 """``PolicyClient``: the robot-side end of the policy server (numpy, msgpack, websockets).
 
-    client = PolicyClient("ws://gpu-host:8000", api_key="...")
+    client = PolicyClient("ws://gpu-host:8000")  # API key: api_key= or $ICWM_API_KEY
     client.probe(robot)                       # probing phase -> the server holds the pool
     while not done:
         for a in client.infer(robot.get_observation(), "put the red block in the bowl"):
@@ -8,13 +8,17 @@
 
 The client keeps its own copy of the probe pool: if the connection drops, it reconnects
 with exponential back-off and sends the pool again before retrying the request, so a
-network blip costs one round trip, not a new probing phase.
+network blip costs one round trip, not a new probing phase. A reply that does not come
+within ``timeout_s`` is different: the server may still be working on the request, so the
+client does not resend it; it raises ``TimeoutError`` at once and drops the connection (a
+late reply must not be taken for the next one's); the next request reconnects.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import time
 from typing import Any
 
@@ -41,7 +45,7 @@ class PolicyClient:
         max_message_bytes: int = 32 * 2**20,
     ):
         self.url = url
-        self.api_key = api_key
+        self.api_key = api_key if api_key is not None else os.environ.get("ICWM_API_KEY")
         self.max_retries = max_retries
         self.backoff_s = backoff_s
         self.max_backoff_s = max_backoff_s
@@ -53,6 +57,7 @@ class PolicyClient:
         self.session_id: str | None = None
         self.last_timing: dict[str, float] = {}
         self.reconnects = 0
+        self.timeouts = 0
         self._connect()
 
     # -- connection ---------------------------------------------------------------------
@@ -68,7 +73,7 @@ class PolicyClient:
         )
         hello = unpack(self._ws.recv(timeout=self.timeout_s))
         if hello["type"] == "error":
-            raise ServerError(hello.get("message", "?"), None, hello.get("traceback"))
+            raise ServerError(hello.get("message", "?"), None, hello.get("code", "server_fault"))
         if hello["type"] != "metadata":
             raise ServerError(f"expected a metadata message on connect, got {hello['type']!r}")
         self.metadata = hello["metadata"]
@@ -119,22 +124,36 @@ class PolicyClient:
 
     # -- requests -----------------------------------------------------------------------
     def _roundtrip(self, message: dict[str, Any]) -> dict[str, Any]:
+        if self._ws is None:
+            raise ConnectionError("not connected (an earlier request timed out or was closed)")
         self._ws.send(pack(message))
-        reply = unpack(self._ws.recv(timeout=self.timeout_s))
+        try:
+            raw = self._ws.recv(timeout=self.timeout_s)
+        except TimeoutError:
+            self.timeouts += 1
+            self.close()  # a late reply would be read as the next request's
+            raise TimeoutError(
+                f"no reply to {message.get('type')!r} within {self.timeout_s}s; the request "
+                "was not resent (the server may still run it); the next request reconnects"
+            ) from None
+        reply = unpack(raw)
         self.last_timing = reply.get("timing", {})
         if reply["type"] == "error":
             raise ServerError(
-                reply.get("message", "?"), reply.get("request"), reply.get("traceback")
+                reply.get("message", "?"), reply.get("request"), reply.get("code", "bad_request")
             )
         return reply
 
     def request(self, message: dict[str, Any]) -> dict[str, Any]:
         """Send one request; on a dropped connection reconnect (replaying the pool) and
-        retry once. Error frames raise ServerError with the server's message."""
+        retry once. A timeout raises TimeoutError and is not retried. Error frames raise
+        ServerError with the server's message and error code."""
+        if self._ws is None:
+            self._reconnect()
         try:
-            if self._ws is None:
-                self._reconnect()
             return self._roundtrip(message)
+        except TimeoutError:
+            raise
         except (ConnectionClosed, OSError) as e:
             log.warning("connection lost (%s); reconnecting", e)
             self._reconnect()

@@ -11,6 +11,8 @@ from typing import Literal
 
 from icwm.serve.server import PolicyServer, ServerOptions
 
+log = logging.getLogger("icwm.serve")
+
 
 @dataclasses.dataclass(frozen=True)
 class ServeConfig:
@@ -18,10 +20,21 @@ class ServeConfig:
     policy: Literal["checkpoint", "echo"] = "checkpoint"  # echo: smoke-test a robot setup
     host: str = "127.0.0.1"  # 0.0.0.0 to accept robots from the network
     port: int = 8000
-    api_key: str | None = None  # default: $ICWM_API_KEY if set; clients send X-API-Key
+    # The key clients must send (X-API-Key / Bearer / openpi's Api-Key). Prefer
+    # $ICWM_API_KEY or --api-key-file: a key on the command line is visible in `ps`.
+    api_key: str | None = None
+    api_key_file: str | None = None  # a file holding the key (first line)
+    protocol: Literal["auto", "icwm", "openpi"] = "auto"  # auto: by each client's first message
+    openpi_probes: int = 20  # probe clips the server drives for an openpi client (icwm policy)
     max_message_mb: float = 32.0
+    max_queue: int = 2  # frames buffered per connection
+    max_connections: int = 32
+    max_session_mb: float = 64.0  # a session's probe pool and streamed clip
+    idle_timeout_s: float = 600.0  # close connections silent this long (0: never)
     workers: int = 4
-    serialize_inference: bool = True
+    serialize_inference: bool = True  # model calls on one thread, batched across sessions
+    max_batch: int = 16  # sessions' infer calls per forward pass (1: no batching)
+    batch_window_ms: float = 0.0  # wait this long to fill a batch (0: what is queued)
     echo_obs_mode: Literal["rgb", "keypoints"] = "rgb"
     echo_obs_shape: tuple[int, ...] = (64, 64, 3)
     echo_delay_ms: float = 0.0  # the echo policy's stand-in for model compute (benchmarks)
@@ -44,16 +57,44 @@ def build_policy(cfg: ServeConfig):
     return load_policy(cfg.checkpoint)
 
 
+def resolve_api_key(cfg: ServeConfig) -> str | None:
+    """--api-key-file, else --api-key (with a warning), else $ICWM_API_KEY, else None."""
+    if cfg.api_key_file is not None:
+        try:
+            with open(cfg.api_key_file, encoding="utf-8") as f:
+                key = f.readline().strip()
+        except OSError as e:
+            raise SystemExit(f"icwm serve: cannot read --api-key-file: {e}") from None
+        if not key:
+            raise SystemExit(f"icwm serve: --api-key-file {cfg.api_key_file!r} is empty")
+        return key
+    if cfg.api_key is not None:
+        log.warning(
+            "--api-key is visible to every user of this machine (ps, /proc); "
+            "prefer $ICWM_API_KEY or --api-key-file"
+        )
+        return cfg.api_key
+    return os.environ.get("ICWM_API_KEY") or None
+
+
 def serve(cfg: ServeConfig) -> None:
     """Websocket policy server: metadata on connect, probe pool per session, action chunks."""
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
     options = ServerOptions(
         host=cfg.host,
         port=cfg.port,
-        api_key=cfg.api_key if cfg.api_key is not None else os.environ.get("ICWM_API_KEY"),
+        api_key=resolve_api_key(cfg),
         max_message_bytes=int(cfg.max_message_mb * 2**20),
+        max_queue=cfg.max_queue,
+        max_connections=cfg.max_connections,
+        idle_timeout_s=cfg.idle_timeout_s or None,
+        max_session_bytes=int(cfg.max_session_mb * 2**20),
         workers=cfg.workers,
         serialize_inference=cfg.serialize_inference,
+        max_batch=cfg.max_batch,
+        batch_window_ms=cfg.batch_window_ms,
+        protocol=cfg.protocol,
+        openpi_probes=cfg.openpi_probes,
     )
     server = PolicyServer(build_policy(cfg), options)
     print(

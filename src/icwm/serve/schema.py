@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from icwm.serve.protocol import ProtocolError
+from icwm.serve.protocol import ProtocolError, short_names
 
 ACTION_DIM = 7  # LIBERO layout (dx, dy, dz, droll, dpitch, dyaw, gripper), see icwm.types
 OBS_MODES: dict[str, tuple[str, str]] = {  # obs mode -> (observation key, dtype)
@@ -140,9 +140,11 @@ def check_obs_dict(obs: Any, meta: ServerMetadata) -> dict[str, np.ndarray]:
     missing = [k for k in required if k not in obs]
     if missing:
         raise ProtocolError(f"obs is missing key(s) {missing}; required: {required}")
-    unknown = sorted(str(k) for k in obs if k not in allowed)
+    unknown = [k for k in obs if k not in allowed]
     if unknown:
-        raise ProtocolError(f"obs has unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+        raise ProtocolError(
+            f"obs has unknown key(s) {short_names(unknown)}; allowed: {sorted(allowed)}"
+        )
     out = {
         meta.obs_key: check_array(
             obs[meta.obs_key], f"obs[{meta.obs_key!r}]", meta.obs_dtype, meta.obs_shape
@@ -169,9 +171,11 @@ def check_fields(message: dict[str, Any], required: tuple[str, ...], optional: t
     if missing:
         raise ProtocolError(f"{kind} is missing field(s) {missing}; required: {list(required)}")
     allowed = {"type", *required, *optional}
-    unknown = sorted(str(k) for k in message if k not in allowed)
+    unknown = [k for k in message if k not in allowed]
     if unknown:
-        raise ProtocolError(f"{kind} has unknown field(s) {unknown}; allowed: {sorted(allowed)}")
+        raise ProtocolError(
+            f"{kind} has unknown field(s) {short_names(unknown)}; allowed: {sorted(allowed)}"
+        )
 
 
 def check_flag(message: dict[str, Any], key: str) -> bool:
@@ -182,3 +186,58 @@ def check_flag(message: dict[str, Any], key: str) -> bool:
     if not isinstance(value, bool):
         raise ProtocolError(f"{key} must be true or false, got {type(value).__name__}")
     return value
+
+
+PSI_FIELDS: dict[str, tuple[str, ...]] = {
+    "camera": ("azimuth_deg", "elevation_deg", "distance", "fovy_deg", "lookat"),
+    "morphology": ("link_scale", "spacer_m"),
+}
+
+
+def _finite(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ProtocolError(f"psi is not a SystemConfig dict: {name} must be a number")
+    if not np.isfinite(value):
+        raise ProtocolError(f"psi is not a SystemConfig dict: {name} must be finite")
+    return float(value)
+
+
+def check_psi(psi: Any):
+    """The client's psi (absent, {} or ``SystemConfig.to_dict()``) -> a SystemConfig or None.
+    Only the known fields, finite numbers and a 3-number ``lookat``; missing parts take
+    their defaults. Checked without recursion, so any nesting is a clean error."""
+    if psi is None or (isinstance(psi, dict) and not psi):
+        return None
+    if not isinstance(psi, dict):
+        raise ProtocolError("psi must be a map (or absent)")
+    from icwm.envs.psi import CameraConfig, Morphology, SystemConfig  # dataclasses only
+
+    unknown = [k for k in psi if k not in PSI_FIELDS]
+    if unknown:
+        raise ProtocolError(
+            f"psi is not a SystemConfig dict: unknown key(s) {short_names(unknown)}; "
+            f"valid: {sorted(PSI_FIELDS)}"
+        )
+    parts: dict[str, dict[str, Any]] = {}
+    for part, fields in PSI_FIELDS.items():
+        d = psi.get(part, {})
+        if not isinstance(d, dict):
+            raise ProtocolError(f"psi is not a SystemConfig dict: psi[{part!r}] must be a map")
+        unknown = [k for k in d if k not in fields]
+        if unknown:
+            raise ProtocolError(
+                f"psi is not a SystemConfig dict: psi[{part!r}] has unknown key(s) "
+                f"{short_names(unknown)}; valid: {list(fields)}"
+            )
+        parts[part] = {k: v for k, v in d.items() if k != "lookat"}
+        for k, v in parts[part].items():
+            parts[part][k] = _finite(v, f"{part}.{k}")
+        if "lookat" in d:
+            look = d["lookat"]
+            if not isinstance(look, list) or len(look) != 3:
+                raise ProtocolError("psi is not a SystemConfig dict: lookat must be 3 numbers")
+            parts[part]["lookat"] = tuple(_finite(x, "camera.lookat") for x in look)
+    try:
+        return SystemConfig(CameraConfig(**parts["camera"]), Morphology(**parts["morphology"]))
+    except (ValueError, TypeError) as e:
+        raise ProtocolError(f"psi is not a SystemConfig dict: {str(e)[:200]}") from None

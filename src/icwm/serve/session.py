@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import threading
 import time
 from typing import Any
@@ -21,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from icwm.policy.base import Policy
-from icwm.serve.protocol import ProtocolError
+from icwm.serve.batching import InferCall
+from icwm.serve.protocol import LimitError, ProtocolError
 from icwm.serve.schema import (
     ServerMetadata,
     check_actions,
@@ -30,8 +32,17 @@ from icwm.serve.schema import (
     check_flag,
     check_instruction,
     check_obs_dict,
+    check_psi,
 )
 from icwm.types import ClipPool
+
+
+@dataclasses.dataclass(frozen=True)
+class SessionLimits:
+    """Per-session bounds (what one robot may make the server hold)."""
+
+    max_session_bytes: int = 64 * 2**20  # the pool plus the clip being streamed
+    max_clip_steps: int = 256  # actions per clip when the policy does not fix clip_steps
 
 
 def fork_policy(policy: Policy) -> Policy:
@@ -43,16 +54,7 @@ def fork_policy(policy: Policy) -> Policy:
 
 def system_config(psi: dict[str, Any]):
     """The client's psi (optional) as a SystemConfig, or None if it sent none."""
-    if not psi:
-        return None
-    from icwm.envs.psi import SystemConfig  # dataclasses only, no simulator
-
-    try:
-        cfg = SystemConfig.from_dict(psi)
-        float(cfg.camera.azimuth_deg), float(cfg.camera.elevation_deg)  # noqa: B018
-    except (ValueError, TypeError) as e:
-        raise ProtocolError(f"psi is not a SystemConfig dict: {e}") from None
-    return cfg
+    return check_psi(psi)
 
 
 def _ms(t0: float) -> float:
@@ -68,9 +70,11 @@ class Session:
         policy: Policy,
         meta: ServerMetadata,
         model_lock: threading.Lock | contextlib.nullcontext | None = None,
+        limits: SessionLimits = SessionLimits(),
     ):
         self.policy = policy
         self.meta = meta
+        self.limits = limits
         self.model_lock = model_lock if model_lock is not None else contextlib.nullcontext()
         self.start_obs: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
@@ -82,8 +86,10 @@ class Session:
         self.requests = 0
 
     # -- dispatch -----------------------------------------------------------------------
-    def handle(self, message: dict[str, Any]) -> dict[str, Any]:
-        """One request -> one reply. Raises ProtocolError for bad input."""
+    def handle(self, message: dict[str, Any]) -> dict[str, Any] | InferCall:
+        """One request -> one reply, or for ``infer`` the model call to run (the server
+        runs it, batched with other sessions' calls). Raises ProtocolError for bad input;
+        a refused request leaves the session as it was."""
         self.requests += 1
         kind = message["type"]
         handler = {
@@ -103,6 +109,27 @@ class Session:
     @property
     def pool_size(self) -> int:
         return len(self.start_obs)
+
+    @property
+    def clip_steps(self) -> int | None:
+        """The actions per clip every clip must have (the policy's, else the pool's)."""
+        return self.meta.clip_steps or (len(self.actions[0]) if self.actions else None)
+
+    def held_bytes(self) -> int:
+        """What this session's pool and pending clip hold in memory."""
+        pool = sum(a.nbytes for xs in (self.start_obs, self.actions, self.end_obs) for a in xs)
+        if self._pending is not None:
+            start, acts, _ = self._pending
+            pool += 2 * start.nbytes + sum(a.nbytes for a in acts)
+        return pool
+
+    def _check_room(self, extra_bytes: int) -> None:
+        total = self.held_bytes() + extra_bytes
+        if total > self.limits.max_session_bytes:
+            raise LimitError(
+                f"the session would hold {total / 2**20:.1f} MiB, more than "
+                f"max_session_bytes={self.limits.max_session_bytes / 2**20:.1f} MiB"
+            )
 
     def pool(self) -> ClipPool | None:
         if not self.start_obs:
@@ -130,29 +157,42 @@ class Session:
             )
         psi = message.get("psi")
         psi = {} if psi is None else psi
-        if not isinstance(psi, dict):
-            raise ProtocolError("psi must be a map (or absent)")
-        system_config(psi)  # checked before the pool changes
+        check_psi(psi)  # checked before the pool changes
         append = check_flag(message, "append")
-        if append and self.actions and self.actions[0].shape != actions.shape[1:]:
+        k = self.clip_steps if append or self.meta.clip_steps else None
+        if k is not None and actions.shape[1] != k:
             raise ProtocolError(
-                f"appended clips have {actions.shape[1]} actions each, the pool "
-                f"has {len(self.actions[0])}"
+                f"probe clips have {actions.shape[1]} actions each, expected {k} "
+                f"({'the policy' if self.meta.clip_steps else 'the pool'}'s clip_steps)"
             )
-        if not append:
-            self.start_obs, self.actions, self.end_obs = [], [], []
-        if self.pool_size + n > m.max_pool_size:
-            raise ProtocolError(
-                f"pool would hold {self.pool_size + n} clips, more than "
-                f"max_pool_size={m.max_pool_size}"
+        if actions.shape[1] > self.limits.max_clip_steps:
+            raise LimitError(f"clips longer than max_clip_steps={self.limits.max_clip_steps}")
+        size = (self.pool_size if append else 0) + n
+        if size > m.max_pool_size:
+            raise LimitError(
+                f"pool would hold {size} clips, more than max_pool_size={m.max_pool_size}"
             )
-        self.start_obs += list(start)
-        self.actions += list(actions)
-        self.end_obs += list(end)
+        kept = self.held_bytes() if append else 0
+        new_bytes = start.nbytes + actions.nbytes + end.nbytes
+        if kept + new_bytes > self.limits.max_session_bytes:
+            raise LimitError(
+                f"the pool would hold {(kept + new_bytes) / 2**20:.1f} MiB, more than "
+                f"max_session_bytes={self.limits.max_session_bytes / 2**20:.1f} MiB"
+            )
+        old = (self.start_obs, self.actions, self.end_obs, self.psi)
+        keep = append
+        self.start_obs = (self.start_obs if keep else []) + list(start)
+        self.actions = (self.actions if keep else []) + list(actions)
+        self.end_obs = (self.end_obs if keep else []) + list(end)
         self.psi = psi
-        self._pending = None
         t0 = time.perf_counter()
-        self._install_context()  # compute the context cache now, not on the first infer
+        try:
+            self._install_context()  # compute the context cache now, not on the first infer
+        except Exception:
+            self.start_obs, self.actions, self.end_obs, self.psi = old
+            self._restore_context()
+            raise
+        self._pending = None
         return {
             "type": "ok",
             "request": "probe_clips",
@@ -171,6 +211,13 @@ class Session:
         if action is None:
             if clip_end:
                 raise ProtocolError("a probe_frame that ends a clip needs the action before it")
+            dropped = self._pending
+            self._pending = None
+            try:
+                self._check_room(2 * obs.nbytes)
+            except LimitError:
+                self._pending = dropped
+                raise
             self._pending = (obs, [], obs)
             return self._frame_reply()
         action = check_actions(action, "action", (m.action_dim,))
@@ -180,22 +227,31 @@ class Session:
                 "frame without 'action' first (the clip's start observation)"
             )
         start, acts, _ = self._pending
-        acts.append(action)
-        self._pending = (start, acts, obs)
+        n = len(acts) + 1
+        k = self.clip_steps
+        limit = k if k is not None else self.limits.max_clip_steps
+        if n > limit:
+            raise LimitError(
+                f"the clip would have {n} actions, more than {limit} "
+                f"({'clip_steps' if k is not None else 'max_clip_steps'}): end it with clip_end"
+            )
         if clip_end:
-            if self.actions and len(self.actions[0]) != len(acts):
-                self._pending = None
+            if k is not None and n != k:
                 raise ProtocolError(
-                    f"clip has {len(acts)} actions but the pool's clips have "
-                    f"{len(self.actions[0])}; every clip needs the same count"
+                    f"clip has {n} actions but the pool's clips have {k}; "
+                    "every clip needs the same count"
                 )
             if self.pool_size >= m.max_pool_size:
-                raise ProtocolError(f"pool is full (max_pool_size={m.max_pool_size})")
+                raise LimitError(f"pool is full (max_pool_size={m.max_pool_size})")
+            self._check_room(action.nbytes)
             self.start_obs.append(start)
-            self.actions.append(np.stack(acts))
+            self.actions.append(np.stack([*acts, action]))
             self.end_obs.append(obs)
             self._pending = None
             self._context_dirty = True  # installed lazily, once, at the next infer
+            return self._frame_reply()
+        self._check_room(action.nbytes)
+        self._pending = (start, [*acts, action], obs)
         return self._frame_reply()
 
     def _frame_reply(self) -> dict[str, Any]:
@@ -208,33 +264,25 @@ class Session:
             "timing": {},
         }
 
-    def _infer(self, message: dict[str, Any]) -> dict[str, Any]:
+    def _infer(self, message: dict[str, Any]) -> InferCall:
         check_fields(message, ("obs", "instruction"), ())
         obs = check_obs_dict(message["obs"], self.meta)
         instruction = check_instruction(message["instruction"])
+        return self.infer_call(obs, instruction)
+
+    def infer_call(self, obs: dict[str, np.ndarray], instruction: str) -> InferCall:
+        """The model call for checked ``obs`` (installing a streamed pool first)."""
         timing: dict[str, float] = {}
-        if self._context_dirty:
-            t0 = time.perf_counter()
-            self._install_context()
-            timing["context_ms"] = _ms(t0)
-        if self.context_installs == 0 and self.meta.variant == "icwm":
+        if self.context_installs == 0 and self.meta.variant == "icwm" and not self.start_obs:
             raise ProtocolError(
                 "this icwm policy needs the robot's probe pool first: send "
                 "probe_clips (the whole pool) or probe_frame messages"
             )
-        t0 = time.perf_counter()
-        with self.model_lock:  # queue_ms: waiting for other sessions' model calls
-            timing["queue_ms"] = _ms(t0)
+        if self._context_dirty:
             t0 = time.perf_counter()
-            actions = self.policy.predict_action(obs, instruction)
-        timing["infer_ms"] = _ms(t0)
-        actions = np.asarray(actions, dtype=np.float32)
-        if actions.ndim != 2 or actions.shape[1] != self.meta.action_dim:
-            raise RuntimeError(
-                f"policy returned actions of shape {actions.shape}, "
-                f"expected [T, {self.meta.action_dim}]"
-            )
-        return {"type": "actions", "actions": actions, "timing": timing}
+            self._install_context()
+            timing["context_ms"] = _ms(t0)
+        return InferCall(self.policy, obs, instruction, self.meta.action_dim, timing)
 
     def _reset(self, message: dict[str, Any]) -> dict[str, Any]:
         """A new episode: the policy forgets per-episode state; the pool is kept (it belongs
@@ -263,8 +311,14 @@ class Session:
         self._context_dirty = False
         self.context_installs += 1
 
+    def _restore_context(self) -> None:
+        """After a failed install: the policy gets back the pool the session holds."""
+        with contextlib.suppress(Exception), self.model_lock:
+            self.policy.set_context(self.pool() if self.context_installs else None)
+
     def close(self) -> None:
         """Drop the pool and the policy copy's context (frees its cache)."""
         self.start_obs, self.actions, self.end_obs = [], [], []
+        self._pending = None
         with contextlib.suppress(Exception), self.model_lock:
             self.policy.set_context(None)

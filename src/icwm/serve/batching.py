@@ -1,0 +1,223 @@
+"""Inference for all sessions on one thread, batching the calls that arrive together.
+
+Sessions turn an ``infer`` request into an ``InferCall`` (their own policy copy, the checked
+observation); ``InferenceRunner`` runs the calls queued at that moment (up to ``max_batch``,
+waiting at most ``window_ms`` for more) as one model forward pass where it can:
+
+- a ``ModelPolicy`` whose context is a ``ContextCache`` (the small backbone): each session's
+  N clips are drawn from its own pool with its own RNG, exactly as ``predict_action`` does,
+  the rows are stacked (queries [B, ...], caches [B, N, ...]) and ``model.generate`` runs
+  once; every row is decoded by its own policy;
+- anything else (the echo policy, a Qwen backbone, a row without a cached context): one
+  ``predict_action`` per call, still one at a time.
+
+Greedy decoding per row is independent of the other rows, so a batched chunk equals the
+unbatched one (up to float summation order). The runner holds the model lock while it runs,
+so ``set_context`` / ``reset`` calls from sessions never overlap a forward pass.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("icwm.serve")
+
+
+@dataclasses.dataclass
+class InferCall:
+    """One session's checked ``infer``: run ``policy`` on ``obs``; ``timing`` gains
+    queue_ms / infer_ms / batch on the way."""
+
+    policy: Any
+    obs: dict[str, np.ndarray]
+    instruction: str
+    action_dim: int
+    timing: dict[str, float]
+    future: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+    submitted: float = 0.0
+
+    def reply(self, actions: Any) -> dict[str, Any]:
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.ndim != 2 or actions.shape[1] != self.action_dim:
+            raise RuntimeError(
+                f"policy returned actions of shape {actions.shape}, expected [T, {self.action_dim}]"
+            )
+        return {"type": "actions", "actions": actions, "timing": self.timing}
+
+
+def _model_row(policy: Any, obs: dict[str, np.ndarray], instruction: str):
+    """(batch row, context cache) as ``ModelPolicy.predict_action`` builds them, or None
+    when this call cannot join a batch."""
+    from icwm.models.cache import ContextCache
+    from icwm.policy.icwm_policy import ModelPolicy, obs_key, to_model_obs
+
+    if type(policy) is not ModelPolicy or not hasattr(policy.model, "query_tokens"):
+        return None
+    import torch
+
+    cfg = policy.cfg
+    row: dict[str, Any] = {
+        "query_obs": to_model_obs(obs[obs_key(cfg.obs_mode)], cfg.obs_mode)[None],
+        "instruction": [instruction],
+    }
+    if policy.variant == "exp":
+        if policy.camera is None:
+            return None  # predict_action names the problem
+        row["camera"] = torch.tensor([policy.camera], dtype=torch.float32)
+    if cfg.use_proprio:
+        row["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
+    cache = policy._context(row)  # draws this step's clips with the session's RNG
+    if policy.uses_context and not isinstance(cache, ContextCache):
+        return None  # context in the row itself (uncached pool or no_context): run alone
+    return row, cache
+
+
+def _cat_caches(caches: list[Any]):
+    import torch
+
+    from icwm.models.cache import ContextCache
+
+    if all(c is None for c in caches):
+        return None
+    if any(c is None for c in caches) or len({c.clip_tokens.shape[1:] for c in caches}) != 1:
+        raise ValueError("caches differ")
+    if len({c.kv is None for c in caches}) != 1 or len({c.per_clip for c in caches}) != 1:
+        raise ValueError("caches differ")
+    kv = None
+    if caches[0].kv is not None:
+        kv = [
+            (torch.cat([c.kv[i][0] for c in caches]), torch.cat([c.kv[i][1] for c in caches]))
+            for i in range(len(caches[0].kv))
+        ]
+    return ContextCache(
+        torch.cat([c.clip_tokens for c in caches]),
+        torch.cat([c.clip_valid for c in caches]),
+        kv,
+        caches[0].per_clip,
+    )
+
+
+def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
+    """One forward pass for ``calls`` (all ModelPolicy forks of one model), or None if
+    they cannot be batched (nothing was drawn from any RNG then only if the first row fails)."""
+    import torch
+
+    models = {id(c.policy.model) for c in calls if hasattr(c.policy, "model")}
+    if len(models) != 1 or len(calls) < 2:
+        return None
+    rows = []
+    for c in calls:
+        row = _model_row(c.policy, c.obs, c.instruction)
+        if row is None:
+            return None if not rows else _finish_alone(calls, rows)
+        rows.append(row)
+    keys = {tuple(sorted(r.keys())) for r, _ in rows}
+    try:
+        if len(keys) != 1:
+            raise ValueError("rows differ")
+        cache = _cat_caches([cache for _, cache in rows])
+    except ValueError:
+        return _finish_alone(calls, rows)
+    batch: dict[str, Any] = {"instruction": [i for r, _ in rows for i in r["instruction"]]}
+    for k in rows[0][0]:
+        if k != "instruction":
+            batch[k] = torch.cat([r[k] for r, _ in rows])
+    ids = calls[0].policy.model.generate(batch, context_cache=cache)
+    return [c.policy._decode(row_ids) for c, row_ids in zip(calls, ids, strict=True)]
+
+
+def _finish_alone(calls: list[InferCall], rows: list[tuple]) -> list[np.ndarray]:
+    """Rows already drawn (their RNG moved) run one by one with their drawn context."""
+    out = []
+    for i, c in enumerate(calls):
+        if i < len(rows):
+            row, cache = rows[i]
+            out.append(c.policy._decode(c.policy.model.generate(row, context_cache=cache)[0]))
+        else:
+            out.append(c.policy.predict_action(c.obs, c.instruction))
+    return out
+
+
+class InferenceRunner:
+    """One thread that runs queued InferCalls, up to ``max_batch`` per forward pass."""
+
+    def __init__(self, lock: Any = None, max_batch: int = 16, window_ms: float = 0.0):
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        self.max_batch, self.window_s = max_batch, window_ms / 1e3
+        self._lock = lock if lock is not None else contextlib.nullcontext()
+        self._queue: queue.SimpleQueue[InferCall | None] = queue.SimpleQueue()
+        self.batches: list[int] = []  # sizes of the recent batches (stats, tests)
+        self._thread = threading.Thread(target=self._loop, name="icwm-infer", daemon=True)
+        self._thread.start()
+
+    def submit(self, call: InferCall) -> concurrent.futures.Future:
+        call.submitted = time.perf_counter()
+        self._queue.put(call)
+        return call.future
+
+    def close(self) -> None:
+        self._queue.put(None)
+
+    def _take(self) -> tuple[list[InferCall], bool]:
+        first = self._queue.get()
+        if first is None:
+            return [], True
+        calls, deadline = [first], time.perf_counter() + self.window_s
+        while len(calls) < self.max_batch:
+            try:
+                wait = deadline - time.perf_counter()
+                c = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if c is None:
+                return calls, True
+            calls.append(c)
+        return calls, False
+
+    def _loop(self) -> None:
+        stop = False
+        while not stop:
+            calls, stop = self._take()
+            calls = [c for c in calls if c.future.set_running_or_notify_cancel()]
+            if calls:
+                self._run(calls)
+
+    def _run(self, calls: list[InferCall]) -> None:
+        t0 = time.perf_counter()
+        for c in calls:
+            c.timing["queue_ms"] = (t0 - c.submitted) * 1e3
+            c.timing["batch"] = len(calls)
+        with self._lock:
+            try:
+                results = predict_batch(calls) if len(calls) > 1 else None
+            except Exception:  # a batch failure: every call runs (and fails) alone
+                log.exception("batched inference failed; running the calls one by one")
+                results = None
+            if results is None:
+                results = []
+                for c in calls:
+                    try:
+                        results.append(c.policy.predict_action(c.obs, c.instruction))
+                    except Exception as e:
+                        results.append(e)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.batches = [*self.batches[-999:], len(calls)]
+        for c, r in zip(calls, results, strict=True):
+            c.timing["infer_ms"] = ms
+            if isinstance(r, BaseException):
+                c.future.set_exception(r)
+            else:
+                try:
+                    c.future.set_result(c.reply(r))
+                except Exception as e:
+                    c.future.set_exception(e)
