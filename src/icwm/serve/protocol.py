@@ -193,6 +193,13 @@ class _Budget:
         return obj
 
 
+_MSGPACK_LIMITS = {
+    "max_array_len": ("max_items", "list"),
+    "max_map_len": ("max_keys", "map"),
+    "max_str_len": ("max_str_chars", "string"),
+}
+
+
 def _check_depth(message: Any, max_depth: int) -> None:
     """Iterative (a deep message cannot exhaust the Python stack)."""
     stack = [(message, 0)]
@@ -244,6 +251,9 @@ def decode(data: bytes | bytearray | memoryview | str, limits: DecodeLimits | No
     except ProtocolError:
         raise
     except Exception as e:
+        for theirs, ours in _MSGPACK_LIMITS.items():  # msgpack's own per-object checks
+            if theirs in str(e):
+                raise LimitError(f"message has a {ours[1]} over the limit {ours[0]}") from None
         raise ProtocolError(f"not a msgpack message ({type(e).__name__}: {_short(e)})") from None
     if not isinstance(message, dict):
         raise ProtocolError(f"a message must be a msgpack map, got {type(message).__name__}")
