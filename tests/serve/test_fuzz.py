@@ -1,6 +1,9 @@
 """Fuzz the server with malformed and random messages (loopback 127.0.0.1 only, bounded in
 count and time): it must answer every frame with a reply or a clean close, never classify
-bad input as its own fault, and still serve a valid session afterwards."""
+bad input as its own fault, keep every error typed, short and free of internals, and still
+serve a valid session afterwards. Besides random values the frames include the hostile
+shapes of issue 20: deep nesting, many arrays / keys, bad psi, runaway probe streams,
+over-size pools, openpi ``__ndarray__`` maps, and bare openpi observations."""
 
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ from websockets.sync.client import connect
 
 from icwm.client import PolicyClient
 from icwm.serve.echo_policy import expected_actions
-from icwm.serve.protocol import NDARRAY_EXT, pack, unpack
+from icwm.serve.protocol import ERROR_CODES, MAX_ERROR_CHARS, NDARRAY_EXT, pack, unpack
 from icwm.types import ClipPool
 
 MAX_MESSAGES = 400
@@ -110,7 +113,66 @@ def mutated_message(rng: np.random.Generator) -> dict:
     return message
 
 
+def nested_bytes(rng: np.random.Generator, depth: int) -> bytes:
+    """msgpack of maps/lists nested ``depth`` deep (built as bytes: msgpack's packer stops
+    at 512 levels)."""
+    levels = [b"\x91" if rng.random() < 0.5 else b"\x81\xa6camera" for _ in range(depth)]
+    return b"".join(levels) + b"\xc0"
+
+
+def openpi_array(rng: np.random.Generator) -> dict:
+    arr = random_array(rng)
+    dtype = arr.dtype.str if rng.random() < 0.8 else ["|O", ">f4", "<U3", 7][rng.integers(4)]
+    shape = list(arr.shape) if rng.random() < 0.8 else [int(rng.integers(-2, 2**40))]
+    data = arr.tobytes() if rng.random() < 0.8 else rng.bytes(int(rng.integers(0, 9)))
+    return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": shape}
+
+
+def hostile_frame(rng: np.random.Generator) -> bytes:
+    """The frames of issue 20's measurements, in small sizes and random variants."""
+    image = np.zeros(OBS_SHAPE, np.uint8)
+    empty = msgpack.ExtType(NDARRAY_EXT, msgpack.packb(["float32", [0], b""]))
+    kind = rng.integers(8)
+    if kind == 0:  # deep nesting in psi: {"type": "probe_clips", "psi": ...}
+        head = b"\x82\xa4type\xabprobe_clips\xa3psi"
+        return head + nested_bytes(rng, int(rng.integers(5, 1500)))
+    if kind == 1:
+        message = {"type": "infer", "obs": {"image": [empty] * int(rng.integers(1000, 6000))}}
+    elif kind == 2:
+        message = {"type": "metadata", **{f"k{i}" * 5: 0 for i in range(rng.integers(10, 6000))}}
+    elif kind == 3:
+        bad = [float("nan"), float("inf"), "x", [1, 2], {"a": 1}, True, None][rng.integers(7)]
+        field = ["azimuth_deg", "elevation_deg", "distance", "lookat"][rng.integers(4)]
+        message = {"type": "probe_clips", "start_obs": image[None], "end_obs": image[None],
+                   "actions": np.zeros((1, 3, 7), np.float32),
+                   "psi": {"camera": {field: bad}}}  # fmt: skip
+    elif kind == 4:  # a probe stream that never ends its clip
+        message = {"type": "probe_frame", "obs": image, "action": np.zeros(7, np.float32)}
+    elif kind == 5:  # an over-size pool, replacing or appending
+        m = int(rng.integers(250, 300))
+        message = {"type": "probe_clips", "start_obs": np.zeros((m, *OBS_SHAPE), np.uint8),
+                   "actions": np.zeros((m, 3, 7), np.float32), "append": bool(rng.integers(2)),
+                   "end_obs": np.zeros((m, *OBS_SHAPE), np.uint8)}  # fmt: skip
+    elif kind == 6:  # openpi-format arrays inside an icwm request
+        message = {"type": "infer", "obs": {"image": openpi_array(rng)}, "instruction": "x"}
+    else:  # long strings and odd keys
+        message = {"type": "infer", "instruction": "y" * int(rng.integers(900, 70000)),
+                   "obs": {"image": image}, ("z" * 300): 1}  # fmt: skip
+    return pack(message)
+
+
+def check_reply(reply: dict) -> None:
+    assert reply["type"] in ("ok", "actions", "metadata", "error")
+    if reply["type"] == "error":
+        assert reply["message"] and reply["code"] in ERROR_CODES
+        assert reply["code"] != "server_fault", reply
+        assert len(reply["message"]) <= MAX_ERROR_CHARS and "traceback" not in reply
+        assert "Traceback" not in reply["message"] and ".py" not in reply["message"]
+
+
 def random_frame(rng: np.random.Generator) -> bytes | str:
+    if rng.random() < 0.3:
+        return hostile_frame(rng)
     kind = rng.integers(12)
     if kind >= 8:
         return pack(mutated_message(rng))
@@ -147,9 +209,7 @@ def test_server_survives_random_and_malformed_messages(server):
         try:
             ws.send(frame)
             reply = unpack(ws.recv(timeout=5))
-            assert reply["type"] in ("ok", "actions", "metadata", "error")
-            if reply["type"] == "error":
-                assert reply["message"]
+            check_reply(reply)
             replies += 1
         except ConnectionClosed:  # allowed: a clean close; reconnect and go on
             closes += 1
@@ -170,3 +230,29 @@ def test_server_survives_random_and_malformed_messages(server):
         atol=1e-6,
     )
     client.close()
+
+
+def test_server_survives_random_openpi_observations(server):
+    """Bare openpi maps (random keys, values and __ndarray__ maps): a reply or a text error."""
+    srv, url = server
+    rng = np.random.default_rng(99)
+    ws = connect(url, proxy=None, compression=None)
+    ws.recv(timeout=5)
+    keys = ["observation/image", "observation/state", "prompt", "observation/wrist_image"]
+    for i in range(150):
+        obs = {k: random_value(rng) for k in keys if rng.random() < 0.6}
+        if rng.random() < 0.5:
+            obs["observation/image"] = openpi_array(rng) if rng.random() < 0.5 else (
+                np.full(OBS_SHAPE, i, np.uint8))  # fmt: skip
+        if rng.random() < 0.5:
+            obs["prompt"] = "reach"
+        obs.pop("type", None)
+        ws.send(msgpack.packb(obs, default=lambda o: openpi_array(rng)))
+        reply = ws.recv(timeout=5)
+        if isinstance(reply, str):
+            assert reply.startswith("icwm serve error [") and "server_fault" not in reply
+            assert len(reply) <= MAX_ERROR_CHARS + 40
+        else:
+            assert "actions" in msgpack.unpackb(reply)
+    ws.close()
+    assert srv.stats["faults"] == 0
