@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import socket
 import threading
 import time
+import tracemalloc
 import urllib.request
 
 import msgpack
@@ -135,6 +138,41 @@ def test_receive_queue_and_connection_cap_are_configurable():
         assert ask(c, {"type": "metadata"})["type"] == "metadata"
         b.close(), c.close()
         assert srv.stats["refused"] == 1
+
+
+def buffered_frames(max_queue: int) -> float:
+    """Memory the server gains (in frames) while one client floods it with 40 frames of
+    786 KB without reading replies and the model takes 400 ms per call (issue item 2)."""
+    shape = (512, 512, 3)
+    policy = ContextEchoPolicy(obs_shape=shape, variant="mv", delay_ms=400)
+    opts = ServerOptions(port=0, ping_interval_s=None, max_queue=max_queue, close_timeout_s=0.5)
+    srv = PolicyServer(policy, opts)
+    frame = pack({"type": "infer", "obs": {"image": np.zeros(shape, np.uint8)}, "instruction": "x"})
+    with ServerThread(srv) as url:
+        ws = raw_session(url, max_size=None)
+        tracemalloc.start()
+        try:
+            base = tracemalloc.get_traced_memory()[0]
+
+            def send_all() -> None:  # blocks once the server stops reading: that is the point
+                with contextlib.suppress(ConnectionClosed, OSError):
+                    for _ in range(40):
+                        ws.send(frame)
+
+            flood = threading.Thread(target=send_all, daemon=True)
+            flood.start()
+            time.sleep(2.0)
+            grown = tracemalloc.get_traced_memory()[0] - base
+        finally:
+            tracemalloc.stop()
+        ws.socket.shutdown(socket.SHUT_RDWR)  # abrupt: a close handshake would wait its turn
+        flood.join(timeout=10)
+    return grown / len(frame)
+
+
+def test_a_flooding_connection_buffers_only_max_queue_frames():
+    bounded, loose = buffered_frames(2), buffered_frames(16)
+    assert bounded < 8 < 12 < loose, (bounded, loose)
 
 
 def test_session_memory_cap_refuses_and_keeps_the_old_pool(server):

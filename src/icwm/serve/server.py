@@ -76,6 +76,7 @@ class ServerOptions:
     openpi_probes: int = 20  # server-driven probe clips for openpi clients (0: none)
     openpi_probe_step: float = 0.5  # size of a probing action
     ping_interval_s: float | None = 20.0
+    close_timeout_s: float = 10.0  # how long closing waits for the peer's close frame
 
 
 def _presented_key(request: Request) -> str | None:
@@ -138,7 +139,7 @@ class PolicyServer:
             self._handle, o.host, o.port, process_request=self._process_request,
             max_size=o.max_message_bytes, max_queue=o.max_queue,
             compression=None,  # images and arrays barely compress; deflate costs CPU
-            ping_interval=o.ping_interval_s,
+            ping_interval=o.ping_interval_s, close_timeout=o.close_timeout_s,
         )  # fmt: skip
         self.port = self._server.sockets[0].getsockname()[1]
         log.info("icwm policy server on ws://%s:%d (%s)", o.host, self.port, self.meta.variant)
