@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import threading
+import time
 
 import numpy as np
 import torch
@@ -117,3 +118,32 @@ def test_openpi_client_runs_a_trained_icwm_checkpoint(trained_run):
         (session,) = srv.sessions.values()
         assert session.policy.pool.actions.shape == (3, 5, 7)
         ws.close()
+
+
+def test_the_runner_waits_only_for_the_sessions_of_the_last_batch():
+    from serve_testkit import OBS_SHAPE
+
+    from icwm.serve.batching import InferenceRunner
+    from icwm.serve.echo_policy import ContextEchoPolicy
+
+    policy = ContextEchoPolicy(obs_shape=OBS_SHAPE, variant="mv", delay_ms=150)
+    image = {"image": np.zeros(OBS_SHAPE, np.uint8)}
+    runner = InferenceRunner(max_batch=8, window_ms=400)
+
+    def call():
+        return runner.submit(InferCall(policy, image, "x", 7, {}))
+
+    try:
+        first = call()  # alone: runs at once, no wait for company
+        time.sleep(0.05)
+        queued = [call() for _ in range(3)]  # queued behind it: one batch of 3
+        assert first.result(5)["timing"]["queue_ms"] < 100
+        for f in queued:
+            assert f.result(5)["timing"]["batch"] == 3
+        late = [call()]  # the 3 sessions come back at different times: still one batch
+        time.sleep(0.15)
+        late += [call(), call()]
+        assert [f.result(5)["timing"]["batch"] for f in late] == [3, 3, 3]
+        assert runner.batches == [1, 3, 3]
+    finally:
+        runner.close()

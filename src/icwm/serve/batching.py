@@ -1,8 +1,9 @@
 """Inference for all sessions on one thread, batching the calls that arrive together.
 
 Sessions turn an ``infer`` request into an ``InferCall`` (their own policy copy, the checked
-observation); ``InferenceRunner`` runs the calls queued at that moment (up to ``max_batch``,
-waiting at most ``window_ms`` for more) as one model forward pass where it can:
+observation); ``InferenceRunner`` runs the calls queued at that moment (up to ``max_batch``;
+while fewer than the last batch's size are queued it waits up to ``window_ms`` for the
+rest) as one model forward pass where it can:
 
 - a ``ModelPolicy`` whose context is a ``ContextCache`` (the small backbone): each session's
   N clips are drawn from its own pool with its own RNG, exactly as ``predict_action`` does,
@@ -55,43 +56,43 @@ class InferCall:
 
 
 def _model_row(policy: Any, obs: dict[str, np.ndarray], instruction: str):
-    """(batch row, context cache) as ``ModelPolicy.predict_action`` builds them, or None
-    when this call cannot join a batch."""
-    from icwm.models.cache import ContextCache
+    """(batch row, context cache) as ``ModelPolicy.predict_action`` builds them (this
+    draws the step's clips with the session's RNG), or None, before drawing, for a policy
+    whose calls cannot join a batch."""
+    from icwm.models.small import SmallICWM
     from icwm.policy.icwm_policy import ModelPolicy, obs_key, to_model_obs
 
-    if type(policy) is not ModelPolicy or not hasattr(policy.model, "query_tokens"):
+    if type(policy) is not ModelPolicy or not isinstance(policy.model, SmallICWM):
         return None
     import torch
 
     cfg = policy.cfg
+    key = obs_key(cfg.obs_mode)
+    if key not in obs or (policy.variant == "exp" and policy.camera is None):
+        return None  # predict_action names the problem
     row: dict[str, Any] = {
-        "query_obs": to_model_obs(obs[obs_key(cfg.obs_mode)], cfg.obs_mode)[None],
+        "query_obs": to_model_obs(obs[key], cfg.obs_mode)[None],
         "instruction": [instruction],
     }
     if policy.variant == "exp":
-        if policy.camera is None:
-            return None  # predict_action names the problem
         row["camera"] = torch.tensor([policy.camera], dtype=torch.float32)
     if cfg.use_proprio:
         row["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
-    cache = policy._context(row)  # draws this step's clips with the session's RNG
-    if policy.uses_context and not isinstance(cache, ContextCache):
-        return None  # context in the row itself (uncached pool or no_context): run alone
-    return row, cache
+    return row, policy._context(row)
 
 
 def _cat_caches(caches: list[Any]):
+    """Batch-1 ContextCaches -> one [B, ...] cache; ValueError if they do not stack."""
     import torch
 
     from icwm.models.cache import ContextCache
 
     if all(c is None for c in caches):
         return None
-    if any(c is None for c in caches) or len({c.clip_tokens.shape[1:] for c in caches}) != 1:
-        raise ValueError("caches differ")
-    if len({c.kv is None for c in caches}) != 1 or len({c.per_clip for c in caches}) != 1:
-        raise ValueError("caches differ")
+    if not all(isinstance(c, ContextCache) for c in caches):
+        raise ValueError("some rows have a cache and some not")
+    if len({(c.clip_tokens.shape, c.kv is None, c.per_clip) for c in caches}) != 1:
+        raise ValueError("the caches differ in shape")
     kv = None
     if caches[0].kv is not None:
         kv = [
@@ -106,12 +107,25 @@ def _cat_caches(caches: list[Any]):
     )
 
 
-def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
-    """One forward pass for ``calls`` (all ModelPolicy forks of one model), or None if
-    they cannot be batched (nothing was drawn from any RNG then only if the first row fails)."""
+def _collate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batch-1 rows -> one batch: tensors concatenated on dim 0, instructions listed."""
     import torch
 
-    models = {id(c.policy.model) for c in calls if hasattr(c.policy, "model")}
+    if len({tuple(sorted(r)) for r in rows}) != 1:
+        raise ValueError("the rows have different fields")
+    shapes = {k: {tuple(r[k].shape[1:]) for r in rows} for k in rows[0] if k != "instruction"}
+    if any(len(v) != 1 for v in shapes.values()):
+        raise ValueError("the rows differ in shape")
+    batch = {k: torch.cat([r[k] for r in rows]) for k in shapes}
+    batch["instruction"] = [i for r in rows for i in r["instruction"]]
+    return batch
+
+
+def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
+    """One forward pass for ``calls`` (ModelPolicy forks of one small model), or None when
+    the first call cannot be batched (then no RNG has moved). Rows that were drawn but do
+    not stack run one by one with the clips they drew."""
+    models = {id(getattr(c.policy, "model", None)) for c in calls}
     if len(models) != 1 or len(calls) < 2:
         return None
     rows = []
@@ -120,23 +134,18 @@ def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
         if row is None:
             return None if not rows else _finish_alone(calls, rows)
         rows.append(row)
-    keys = {tuple(sorted(r.keys())) for r, _ in rows}
     try:
-        if len(keys) != 1:
-            raise ValueError("rows differ")
         cache = _cat_caches([cache for _, cache in rows])
+        batch = _collate([row for row, _ in rows])
     except ValueError:
         return _finish_alone(calls, rows)
-    batch: dict[str, Any] = {"instruction": [i for r, _ in rows for i in r["instruction"]]}
-    for k in rows[0][0]:
-        if k != "instruction":
-            batch[k] = torch.cat([r[k] for r, _ in rows])
     ids = calls[0].policy.model.generate(batch, context_cache=cache)
     return [c.policy._decode(row_ids) for c, row_ids in zip(calls, ids, strict=True)]
 
 
 def _finish_alone(calls: list[InferCall], rows: list[tuple]) -> list[np.ndarray]:
-    """Rows already drawn (their RNG moved) run one by one with their drawn context."""
+    """Rows already drawn (their RNG moved) run one by one with the clips they drew; the
+    rest through ``predict_action``."""
     out = []
     for i, c in enumerate(calls):
         if i < len(rows):
@@ -150,13 +159,14 @@ def _finish_alone(calls: list[InferCall], rows: list[tuple]) -> list[np.ndarray]
 class InferenceRunner:
     """One thread that runs queued InferCalls, up to ``max_batch`` per forward pass."""
 
-    def __init__(self, lock: Any = None, max_batch: int = 16, window_ms: float = 0.0):
+    def __init__(self, lock: Any = None, max_batch: int = 16, window_ms: float = 20.0):
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         self.max_batch, self.window_s = max_batch, window_ms / 1e3
         self._lock = lock if lock is not None else contextlib.nullcontext()
         self._queue: queue.SimpleQueue[InferCall | None] = queue.SimpleQueue()
         self.batches: list[int] = []  # sizes of the recent batches (stats, tests)
+        self._last = 1  # size of the last batch
         self._thread = threading.Thread(target=self._loop, name="icwm-infer", daemon=True)
         self._thread.start()
 
@@ -169,19 +179,24 @@ class InferenceRunner:
         self._queue.put(None)
 
     def _take(self) -> tuple[list[InferCall], bool]:
+        """The next batch: every queued call, and while fewer than the last batch had
+        arrived, more for up to ``window_ms`` (the sessions of the last batch are on their
+        way back; a lone session never waits)."""
         first = self._queue.get()
         if first is None:
             return [], True
         calls, deadline = [first], time.perf_counter() + self.window_s
+        target = min(self.max_batch, self._last)
         while len(calls) < self.max_batch:
             try:
-                wait = deadline - time.perf_counter()
+                wait = deadline - time.perf_counter() if len(calls) < target else 0.0
                 c = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
             except queue.Empty:
                 break
             if c is None:
                 return calls, True
             calls.append(c)
+        self._last = len(calls)
         return calls, False
 
     def _loop(self) -> None:

@@ -71,7 +71,7 @@ class ServerOptions:
     workers: int = 4  # threads decoding, validating and encoding
     serialize_inference: bool = True  # model calls on one thread (batched); False: concurrent
     max_batch: int = 16  # infer calls of different sessions in one forward pass (1: off)
-    batch_window_ms: float = 0.0  # wait this long for more calls (0: batch what is queued)
+    batch_window_ms: float = 20.0  # longest wait for the rest of the last batch's sessions
     protocol: Protocol = "auto"  # auto: icwm or openpi, by each connection's first message
     openpi_probes: int = 20  # server-driven probe clips for openpi clients (0: none)
     openpi_probe_step: float = 0.5  # size of a probing action
