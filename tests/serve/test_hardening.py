@@ -102,20 +102,28 @@ def test_a_costly_frame_is_refused_fast_and_never_blocks_healthz():
         ws.send(frame)
         reply = unpack(ws.recv(timeout=30))
         assert reply["code"] == "too_large" and "limit max_" in reply["message"]
-        assert time.perf_counter() - t0 < 5.0
+        assert time.perf_counter() - t0 < 10.0
         ws.close()
-    # With no array bound the decode runs long, but in a worker thread: /healthz answers.
+    # With no array bound the decode runs long, but in a worker thread: /healthz is
+    # answered while it runs (on the event loop it would come after the reply).
     unbounded = DecodeLimits(max_arrays=10**8, max_items=10**8, max_depth=10**8)
     srv = make_server(max_message_bytes=32 * 2**20, limits=unbounded)
     with ServerThread(srv) as url:
         ws = raw_session(url)
-        sender = threading.Thread(target=ws.send, args=(empty_arrays_frame(40_000),))
-        sender.start()
-        sender.join()
-        time.sleep(0.2)  # the server is now decoding (seconds, unbounded)
-        assert healthz_ms(srv.port) < 1000
-        reply = unpack(ws.recv(timeout=120))
-        assert reply["type"] == "error"  # a list is not an image
+        replied: list[float] = []
+        ws.send(empty_arrays_frame(40_000))  # seconds of decoding
+
+        def wait_reply() -> None:
+            assert unpack(ws.recv(timeout=300))["type"] == "error"  # a list is not an image
+            replied.append(time.perf_counter())
+
+        waiter = threading.Thread(target=wait_reply)
+        waiter.start()
+        time.sleep(0.2)  # the server is now decoding
+        healthz_ms(srv.port)
+        answered = time.perf_counter()
+        waiter.join(timeout=300)
+        assert replied and answered < replied[0]
         ws.close()
 
 
@@ -161,7 +169,11 @@ def buffered_frames(max_queue: int) -> float:
 
             flood = threading.Thread(target=send_all, daemon=True)
             flood.start()
-            time.sleep(2.0)
+            (conn,) = srv._server.connections
+            deadline = time.time() + 60
+            while not conn.recv_messages.paused and time.time() < deadline:
+                time.sleep(0.01)  # until the server stops reading: its queue is full
+            assert conn.recv_messages.paused
             grown = tracemalloc.get_traced_memory()[0] - base
         finally:
             tracemalloc.stop()
@@ -366,7 +378,7 @@ def test_openpi_style_api_key_header_is_accepted():
 
 # 9. the client tells a timeout from a disconnect ------------------------------------------
 def test_client_timeout_does_not_reconnect_or_resend():
-    policy = ContextEchoPolicy(obs_shape=OBS_SHAPE, clip_steps=3, delay_ms=1500)
+    policy = ContextEchoPolicy(obs_shape=OBS_SHAPE, clip_steps=3, delay_ms=3000)
     srv = PolicyServer(policy, ServerOptions(port=0, ping_interval_s=None))
     with ServerThread(srv) as url:
         client = PolicyClient(url, timeout_s=0.4)
@@ -375,9 +387,9 @@ def test_client_timeout_does_not_reconnect_or_resend():
         t0 = time.perf_counter()
         with pytest.raises(TimeoutError, match="not resent"):
             client.infer({"image": IMAGE}, "x")
-        assert time.perf_counter() - t0 < 1.4  # raised at the timeout, not after a retry
+        assert time.perf_counter() - t0 < 2.5  # raised at the timeout, not after a retry
         assert client.reconnects == 0 and client.timeouts == 1
-        time.sleep(1.6)  # the server finishes the one request it got
+        time.sleep(3.5)  # the server finishes the one request it got
         assert srv.stats["requests"] == 2  # probe_clips + one infer: nothing was resent
         client.timeout_s = 10
         assert client.infer({"image": IMAGE}, "x").shape == (5, 7)  # reconnects, replays

@@ -281,9 +281,8 @@ class PolicyServer:
             self.stats["faults"] += 1
             fault = uuid.uuid4().hex[:8]
             log.exception("server fault %s encoding the reply to %s", fault, kind)
-            return pack(
-                error_message(f"server fault {fault} encoding the reply", kind, "server_fault")
-            )
+            error = error_message(f"server fault {fault} encoding the reply", kind, "server_fault")
+            return self._encode(conn, error)
 
     async def _run_call(self, call: InferCall) -> dict[str, Any]:
         if self.runner is not None:

@@ -180,10 +180,9 @@ class Session:
                 f"max_session_bytes={self.limits.max_session_bytes / 2**20:.1f} MiB"
             )
         old = (self.start_obs, self.actions, self.end_obs, self.psi)
-        keep = append
-        self.start_obs = (self.start_obs if keep else []) + list(start)
-        self.actions = (self.actions if keep else []) + list(actions)
-        self.end_obs = (self.end_obs if keep else []) + list(end)
+        self.start_obs = (self.start_obs if append else []) + list(start)
+        self.actions = (self.actions if append else []) + list(actions)
+        self.end_obs = (self.end_obs if append else []) + list(end)
         self.psi = psi
         t0 = time.perf_counter()
         try:
@@ -238,7 +237,7 @@ class Session:
         if clip_end:
             if k is not None and n != k:
                 raise ProtocolError(
-                    f"clip has {n} actions but the pool's clips have {k}; "
+                    f"clip has {n} actions but clips have {k} (clip_steps); "
                     "every clip needs the same count"
                 )
             if self.pool_size >= m.max_pool_size:
@@ -280,7 +279,11 @@ class Session:
             )
         if self._context_dirty:
             t0 = time.perf_counter()
-            self._install_context()
+            try:
+                self._install_context()
+            except Exception:
+                self._restore_context()  # the policy keeps a consistent (older) context
+                raise
             timing["context_ms"] = _ms(t0)
         return InferCall(self.policy, obs, instruction, self.meta.action_dim, timing)
 
