@@ -95,6 +95,50 @@ def grid(task: str, out: str, size: int) -> None:
     env.close()
 
 
+def probe_gif(task: str, out: str, size: int, n_probes: int, azimuths=(30.0, 240.0)) -> None:
+    """A random-strategy probe pool (as ``icwm.envs.probing`` records it for training and
+    evaluation) filmed at every control step from two azimuths side by side."""
+    from PIL import Image, ImageDraw
+
+    from icwm.envs.libero.env import LiberoConfig, LiberoEnv
+    from icwm.envs.probing import run_probe
+    from icwm.envs.psi import CameraConfig
+
+    env = LiberoEnv(LiberoConfig(task=task, image_size=size, render_size=size, obs_mode="state"))
+    env.reset(init_state=0)
+    cams = [CameraConfig(azimuth_deg=a) for a in azimuths]
+    frames: list[Image.Image] = []
+
+    def film(tag: str) -> None:
+        views = env.render_views(cams)
+        canvas = Image.new("RGB", (len(cams) * size, size + 14), "white")
+        draw = ImageDraw.Draw(canvas)
+        for i, (az, img) in enumerate(zip(azimuths, views, strict=True)):
+            canvas.paste(Image.fromarray(img), (i * size, 14))
+            draw.text((i * size + 3, 1), f"az {az:g}  {tag}", fill="black")
+        frames.append(canvas)
+
+    step, clip = env.step, [0]
+
+    def filming_step(action):
+        result = step(action)
+        film(f"probe {clip[0] // 5 + 1}/{n_probes}")
+        clip[0] += 1
+        return result
+
+    film("home")
+    env.step = filming_step
+    try:
+        run_probe(env, n_probes=n_probes, strategy="random", rng=np.random.default_rng(0))
+    finally:
+        del env.step
+    palette = frames[0].quantize(colors=64)  # one palette, no dithering: a small file
+    gif = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+    gif[0].save(out, save_all=True, append_images=gif[1:], duration=120, loop=0, optimize=True)
+    print(f"wrote {out}: {n_probes} random probes on {task}, {len(frames)} frames")
+    env.close()
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="libero_spatial:0")
@@ -102,9 +146,14 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--grid", default="", help="write the 14-viewpoint PNG grid here")
     p.add_argument("--grid-size", type=int, default=160)
+    p.add_argument("--probe-gif", default="", help="write a probe pool GIF (two azimuths) here")
+    p.add_argument("--probes", type=int, default=8)
     args = p.parse_args()
     if args.grid:
         grid(args.task, args.grid, args.grid_size)
+        return
+    if args.probe_gif:
+        probe_gif(args.task, args.probe_gif, 128, args.probes)
         return
     bench(args.task, args.repeats, args.steps)
 

@@ -2,7 +2,15 @@ import numpy as np
 import pytest
 
 from icwm.envs import make_env
-from icwm.envs.probing import PROBE_STRATEGIES, probe_actions, run_probe, sample_probe_target
+from icwm.envs.controller import rot_from_quat
+from icwm.envs.probe_targets import rot_from_rpy, rpy_from_rot, tool_axis_angle
+from icwm.envs.probing import (
+    PROBE_STRATEGIES,
+    probe_actions,
+    run_probe,
+    sample_probe_target,
+    strategy_tilt,
+)
 from icwm.envs.psi import Morphology, SystemConfig
 
 
@@ -19,9 +27,9 @@ def test_strategies_vary_only_their_components():
         t = {s: sample_probe_target(lo, hi, cur, s, rng) for s in PROBE_STRATEGIES}
         assert np.all(t["random"][:3] >= lo) and np.all(t["random"][:3] <= hi)
         assert not np.allclose(t["random"][3:], cur[3:])
-        np.testing.assert_array_equal(t["xy"][2:], cur[2:])
+        np.testing.assert_allclose(t["xy"][2:], cur[2:], atol=1e-12)
         assert not np.allclose(t["xy"][:2], cur[:2])
-        np.testing.assert_array_equal(t["z"][[0, 1, 3, 4, 5, 6]], cur[[0, 1, 3, 4, 5, 6]])
+        np.testing.assert_allclose(t["z"][[0, 1, 3, 4, 5, 6]], cur[[0, 1, 3, 4, 5, 6]], atol=1e-12)
         np.testing.assert_array_equal(t["r"][:3], cur[:3])
         assert abs(np.linalg.norm(t["r"][3:]) - 1) < 1e-9
     with pytest.raises(ValueError, match="random, xy, z, r"):
@@ -71,3 +79,63 @@ def test_restore_is_exact(env):
     state = env.get_state()
     run_probe(env, n_probes=3, strategy="z", rng=np.random.default_rng(0))
     np.testing.assert_array_equal(env.get_state(), state)
+
+
+# LIBERO's Panda points down with a half turn about a horizontal axis (what reset gives).
+PANDA_DOWN = np.array([0.02, -0.707, -0.707, 0.02]) / np.linalg.norm([0.02, -0.707, -0.707, 0.02])
+
+
+@pytest.mark.parametrize("home", [np.array([1.0, 0, 0, 0]), PANDA_DOWN])
+@pytest.mark.parametrize("strategy", PROBE_STRATEGIES)
+def test_orientations_are_small_tilts_of_home_and_agree_with_the_client(home, strategy):
+    """Whatever home's absolute orientation, targets keep the tool axis within the
+    strategy's tilt of home's (never near the identity when home is not), and the
+    robot-side client (numpy only, roll-pitch-yaw poses) draws the same targets."""
+    from icwm.client.robot import sample_probe_target as client_target
+
+    lo, hi = np.array([0.1, -0.3, 0.1]), np.array([0.5, 0.3, 0.4])
+    cur = np.concatenate([[0.3, 0.0, 0.2], home])
+    cur_rpy = np.concatenate([cur[:3], rpy_from_rot(rot_from_quat(home))])
+    tilts = []
+    for seed in range(100):
+        t = sample_probe_target(lo, hi, cur, strategy, np.random.default_rng(seed), home)
+        c = client_target(lo, hi, cur_rpy, strategy, np.random.default_rng(seed))
+        np.testing.assert_allclose(c[:3], t[:3], atol=1e-12)
+        np.testing.assert_allclose(rot_from_rpy(c[3:]), rot_from_quat(t[3:]), atol=1e-9)
+        tilts.append(tool_axis_angle(rot_from_quat(t[3:]), rot_from_quat(home)))
+    assert max(tilts) <= strategy_tilt(strategy) + 1e-9
+    if strategy_tilt(strategy):
+        assert max(tilts) > 0.8 * strategy_tilt(strategy)
+
+
+@pytest.mark.parametrize("strategy", PROBE_STRATEGIES)
+def test_every_tabletop_probe_keeps_the_tool_axis_near_home(strategy):
+    """Closed loop on the tabletop: the measured tool axis stays within the strategy's
+    tilt of home's at every step of every probe (plus the controller's tracking error,
+    ~2 degrees while it translates)."""
+    env = make_env(task="put_green_block_in_bin", obs_mode="keypoints")
+    env.reset(seed=3)
+    angles = tool_axis_angles_while_probing(env, strategy, n_probes=10)
+    assert len(angles) == 10 * 5
+    assert max(angles) <= strategy_tilt(strategy) + 0.06
+    if strategy_tilt(strategy):
+        assert max(angles) > 0.5 * strategy_tilt(strategy)
+
+
+def tool_axis_angles_while_probing(env, strategy: str, n_probes: int) -> list[float]:
+    """Run a probe on ``env`` and return the tool axis's angle (rad) from home's after
+    every control step (the env's step is wrapped for the run)."""
+    home = rot_from_quat(env.home_quat())
+    angles, step = [], env.step
+
+    def recording_step(action):
+        out = step(action)
+        angles.append(tool_axis_angle(rot_from_quat(env.ee_pose()[3:]), home))
+        return out
+
+    env.step = recording_step
+    try:
+        run_probe(env, n_probes=n_probes, strategy=strategy, rng=np.random.default_rng(2))
+    finally:
+        del env.step
+    return angles

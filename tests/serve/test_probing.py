@@ -11,6 +11,7 @@ from icwm.client.robot import (
     sample_probe_target,
     step_toward,
 )
+from icwm.envs.probe_targets import tool_axis_angle
 
 LO, HI = np.array([-0.3, -0.2, 0.0]), np.array([0.3, 0.2, 0.4])
 POSE = np.array([0.05, -0.05, 0.2, 0.1, 0.0, -0.2])
@@ -30,10 +31,15 @@ def test_targets_lie_in_the_box_and_follow_the_strategy_axes(strategy):
     np.testing.assert_array_equal(moved, np.array(expected, bool))
     for axis in np.flatnonzero(moved[:3]):
         assert (targets[:, axis] >= LO[axis]).all() and (targets[:, axis] <= HI[axis]).all()
-    if moved[3]:  # orientations stay within the ranges around the reference (here: POSE)
-        offset = np.abs(targets[:, 3:] - POSE[3:]).max(0)
-        assert (offset <= [ORIENT_TILT, ORIENT_TILT, ORIENT_YAW]).all()
-        assert (offset > 0.8 * np.array([ORIENT_TILT, ORIENT_TILT, ORIENT_YAW])).all()
+    home = rot_from_rpy(POSE[3:])
+    tilts = np.array([tool_axis_angle(rot_from_rpy(t[3:]), home) for t in targets])
+    if moved[3]:  # home (here: POSE) composed with a tilt <= ORIENT_TILT, a turn <= ORIENT_YAW
+        assert tilts.max() <= ORIENT_TILT + 1e-9 and tilts.max() > 0.8 * ORIENT_TILT
+        turns = [np.linalg.norm(rotvec_from_rot(home.T @ rot_from_rpy(t[3:]))) for t in targets]
+        assert max(turns) <= ORIENT_TILT + ORIENT_YAW + 1e-9
+        assert max(turns) > 0.8 * ORIENT_YAW
+    else:
+        np.testing.assert_allclose(tilts, 0.0, atol=1e-6)
 
 
 def test_restricted_strategies_keep_above_the_box_floor():

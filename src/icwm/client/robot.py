@@ -14,8 +14,30 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-PROBE_STRATEGIES: tuple[str, ...] = ("random", "xy", "z", "r")
+from icwm.envs.probe_targets import (  # numpy only, shared with the simulators' probing
+    ORIENT_TILT,
+    ORIENT_YAW,
+    PROBE_STRATEGIES,
+    rot_from_rpy,
+    rotvec_from_rot,
+    rpy_from_rot,
+    target_position,
+    target_rotation,
+)
+
 GRIPPER_OPEN = -1.0
+__all__ = [
+    "GRIPPER_OPEN",
+    "ORIENT_TILT",
+    "ORIENT_YAW",
+    "PROBE_STRATEGIES",
+    "RobotInterface",
+    "probe",
+    "rot_from_rpy",
+    "rotvec_from_rot",
+    "sample_probe_target",
+    "step_toward",
+]
 
 
 @runtime_checkable
@@ -45,38 +67,6 @@ class RobotInterface(Protocol):
         """(metres, radians) that an action component of 1.0 moves in one step."""
 
 
-# Orientation targets: roll/pitch within +-ORIENT_TILT of the home orientation, yaw
-# +-ORIENT_YAW (the ranges of icwm.envs.probing, so deployment clips look like training's).
-ORIENT_TILT, ORIENT_YAW = 0.35, 0.8
-
-
-def rot_from_rpy(rpy: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw [3] -> rotation [3, 3] = Rz(yaw) Ry(pitch) Rx(roll)."""
-    cr, cp, cy = np.cos(rpy)
-    sr, sp, sy = np.sin(rpy)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def rotvec_from_rot(r: np.ndarray) -> np.ndarray:
-    """Rotation [3, 3] -> rotation vector [3] (axis * angle, angle in [0, pi])."""
-    angle = np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
-    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * axis  # small-angle limit
-    if np.pi - angle < 1e-6:  # axis from the symmetric part: r = 2 a a^T - I
-        a = np.sqrt(np.clip((np.diag(r) + 1.0) / 2.0, 0.0, None))
-        i = int(np.argmax(a))
-        a = (r[i] + np.eye(3)[i]) / (2 * a[i])
-        return a / np.linalg.norm(a) * angle
-    return axis / (2 * np.sin(angle)) * angle
-
-
 def sample_probe_target(
     lo: np.ndarray,
     hi: np.ndarray,
@@ -85,28 +75,19 @@ def sample_probe_target(
     rng: np.random.Generator,
     home_rpy: np.ndarray | None = None,
 ) -> np.ndarray:
-    """A target pose [6] (position, roll-pitch-yaw). ``random``: position uniform in the box
-    and an orientation near ``home_rpy`` (default: the current one); ``xy``/``z``: only
-    those position axes move; ``r``: only the orientation. Position axes that stay keep
-    the current value, raised to the box's floor (probing stays above the objects)."""
+    """A target pose [6] (position, roll-pitch-yaw), drawn as the simulators' probing draws
+    it (``icwm.envs.probe_targets``, the same code): ``random``: position uniform in the
+    box and the orientation ``home_rpy`` (default: the current one) composed with a small
+    tool-frame tilt and turn; ``xy``/``z``: only those position axes move, the orientation
+    is home's; ``r``: only the orientation. Position axes that stay keep the current value,
+    raised to the box's floor (probing stays above the objects)."""
     if strategy not in PROBE_STRATEGIES:
         raise ValueError(f"unknown probe strategy {strategy!r}; valid: {list(PROBE_STRATEGIES)}")
-    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    if lo.shape != (3,) or hi.shape != (3,) or not (lo <= hi).all():
-        raise ValueError(f"workspace box needs lo <= hi, both [3]; got {lo}, {hi}")
-    target = np.asarray(current_pose, np.float64).copy()
-    position = rng.uniform(lo, hi)
-    if strategy in ("random", "xy"):
-        target[:2] = position[:2]
-    if strategy in ("random", "z"):
-        target[2] = position[2]
-    target[2] = max(target[2], lo[2])
-    if strategy in ("random", "r"):
-        ref = target[3:6] if home_rpy is None else np.asarray(home_rpy, np.float64)
-        offset = rng.uniform(
-            [-ORIENT_TILT, -ORIENT_TILT, -ORIENT_YAW], [ORIENT_TILT, ORIENT_TILT, ORIENT_YAW]
-        )
-        target[3:6] = ref + offset
+    current = np.asarray(current_pose, np.float64)
+    home = current[3:6] if home_rpy is None else np.asarray(home_rpy, np.float64)
+    target = np.empty(6)
+    target[:3] = target_position(lo, hi, current[:3], strategy, rng)
+    target[3:6] = rpy_from_rot(target_rotation(rot_from_rpy(home), strategy, rng))
     return target
 
 

@@ -4,7 +4,11 @@ Each probe samples a target pose inside the workspace box (forward kinematics ov
 joint limits, base frame: independent of the camera) and moves toward it in fixed-step
 increments for ``clip_steps`` control steps (it need not reach it). Strategies (the
 paper's comparison): ``random`` (position and orientation), ``xy`` (x, y only), ``z``
-(height only), ``r`` (orientation only).
+(height only), ``r`` (orientation only). Orientations are the robot's home orientation
+(``env.home_quat()``: pointing down) composed with a small tilt and a turn about the
+tool axis (``icwm.envs.probe_targets``, shared with the robot-side client), never an
+absolute orientation, so a backend whose "down" is not the identity (LIBERO's Panda)
+gets the same small motions.
 
 Probing must not disturb the task: targets are raised above a safe height over the
 tallest object (computed from privileged object poses and the true TCP, so a flange
@@ -14,43 +18,45 @@ spacer is accounted for), and afterwards the robot returns to its start pose.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 import numpy as np
 
-from icwm.envs.controller import quat_from_rot, rot_from_quat, rot_from_rotvec, rotvec_from_rot
+from icwm.envs.controller import rot_from_quat, rot_from_rotvec, rotvec_from_rot
+from icwm.envs.probe_targets import (
+    ORIENT_TILT,
+    ORIENT_YAW,
+    PROBE_STRATEGIES,
+    check_strategy,
+    quat_from_rot,
+    strategy_tilt,
+    target_position,
+    target_rotation,
+)
 
 ProbeStrategy = Literal["random", "xy", "z", "r"]
-PROBE_STRATEGIES: tuple[str, ...] = get_args(ProbeStrategy)
-# Orientation targets: roll/pitch within +-ORIENT_TILT of pointing down, yaw +-ORIENT_YAW.
-ORIENT_TILT, ORIENT_YAW = 0.35, 0.8
 SAFE_CLEARANCE = 0.06  # metres between the fingertips' path and the tallest object top
 
 Clip = tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]
+__all__ = [
+    "ORIENT_TILT",
+    "ORIENT_YAW",
+    "PROBE_STRATEGIES",
+    "ProbeStrategy",
+    "home_quat",
+    "probe_actions",
+    "run_probe",
+    "safe_height",
+    "sample_probe_target",
+    "strategy_tilt",
+]
 
 
-def _check_strategy(strategy: str) -> None:
-    if strategy not in PROBE_STRATEGIES:
-        raise ValueError(
-            f"unknown probe strategy {strategy!r}; valid: {', '.join(PROBE_STRATEGIES)}"
-        )
-
-
-def _random_orientation(rng: np.random.Generator) -> np.ndarray:
-    roll, pitch = rng.uniform(-ORIENT_TILT, ORIENT_TILT, 2)
-    yaw = rng.uniform(-ORIENT_YAW, ORIENT_YAW)
-    cr, sr, cp, sp, cy, sy = (
-        np.cos(roll),
-        np.sin(roll),
-        np.cos(pitch),
-        np.sin(pitch),
-        np.cos(yaw),
-        np.sin(yaw),
-    )
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return quat_from_rot(rz @ ry @ rx)
+def home_quat(env) -> np.ndarray:
+    """The robot's home orientation [4] (wxyz, base frame): ``env.home_quat()`` where the
+    env defines it, else its current orientation."""
+    fn = getattr(env, "home_quat", None)
+    return np.asarray(fn() if fn is not None else env.ee_pose()[3:], np.float64)
 
 
 def sample_probe_target(
@@ -59,21 +65,18 @@ def sample_probe_target(
     current_pose: np.ndarray,
     strategy: ProbeStrategy,
     rng: np.random.Generator,
+    home: np.ndarray | None = None,
 ) -> np.ndarray:
     """Target pose [7] (base frame, pos + quat wxyz). lo/hi [3]: the workspace box;
-    current_pose [7]: what stays fixed for the restricted strategies."""
-    _check_strategy(strategy)
-    target = np.asarray(current_pose, dtype=np.float64).copy()
-    pos = rng.uniform(lo, hi)
-    if strategy == "random":
-        target[:3] = pos
-        target[3:] = _random_orientation(rng)
-    elif strategy == "xy":
-        target[:2] = pos[:2]
-    elif strategy == "z":
-        target[2] = pos[2]
-    else:  # "r"
-        target[3:] = _random_orientation(rng)
+    current_pose [7]: the position axes the strategy does not sample; home [4]: the
+    orientation targets are relative to (default: current_pose's). See
+    ``icwm.envs.probe_targets``: the tool axis stays within ``strategy_tilt`` of home's."""
+    check_strategy(strategy)
+    current_pose = np.asarray(current_pose, dtype=np.float64)
+    home_rot = rot_from_quat(current_pose[3:] if home is None else home)
+    target = np.empty(7)
+    target[:3] = target_position(lo, hi, current_pose[:3], strategy, rng)
+    target[3:] = quat_from_rot(target_rotation(home_rot, strategy, rng))
     return target
 
 
@@ -132,25 +135,24 @@ def run_probe(
     snapshot(env): what a clip records as o_start / o_end instead of the env's observation
     (e.g. every camera of a rig at once, ``env.render_views``).
     """
-    _check_strategy(strategy)
+    check_strategy(strategy)
     rng = rng if rng is not None else np.random.default_rng()
     start_state = env.get_state()
     start_pose = env.ee_pose()
+    home = home_quat(env)
     lo, hi = env.workspace_bounds()
     lo = lo.copy()
     lo[2] = max(lo[2], safe_height(env))
     hi = np.maximum(hi, lo)
-    obs = env.observe() if snapshot is None else snapshot(env)
+    obs = _plain(env.observe()) if snapshot is None else snapshot(env)
     clips: list[Clip] = []
     for _ in range(n_probes):
-        target = sample_probe_target(lo, hi, env.ee_pose(), strategy, rng)
-        target[2] = max(target[2], lo[2])  # restricted strategies keep z: still stay safe
+        target = sample_probe_target(lo, hi, env.ee_pose(), strategy, rng, home)
         actions = probe_actions(env, target, clip_steps, step_size)
         start = obs
         for a in actions:
             obs, *_ = env.step(a)
-        if snapshot is not None:
-            obs = snapshot(env)
+        obs = _plain(obs) if snapshot is None else snapshot(env)
         clips.append((start, actions.astype(np.float32), obs))
     if restore:
         env.set_state(start_state)
@@ -158,6 +160,12 @@ def run_probe(
         _drive_back(env, start_pose, step_size)
         env.steps = int(start_state[0])
     return clips
+
+
+def _plain(obs):
+    """A dict of the observation now (an env with lazily rendered images, e.g. LIBERO's
+    ``lazy_images``, renders only the clip boundaries' frames, read here)."""
+    return obs if isinstance(obs, dict) else dict(obs)
 
 
 def _drive_back(env, pose: np.ndarray, step_size: float, max_steps: int = 60) -> None:

@@ -345,6 +345,11 @@ class TabletopEnv:
         rot = d.site_xmat[self._tcp_nominal].reshape(3, 3)
         return np.concatenate([d.site_xpos[self._tcp_nominal] - BASE_POS, quat_from_rot(rot)])
 
+    def home_quat(self) -> np.ndarray:
+        """[4] wxyz, base frame: the home orientation (gripper pointing down), what probe
+        orientations are relative to (``icwm.envs.probing``)."""
+        return quat_from_rot(_DOWN)
+
     def tcp_pos(self) -> np.ndarray:
         """True TCP position [3] in the base frame (privileged: includes the spacer)."""
         return self.data.site_xpos[self._tcp] - BASE_POS

@@ -185,6 +185,7 @@ class LiberoEnv:
         for _ in range(self.cfg.settle_steps):
             self.env.step(NOOP)
         self.steps = 0
+        self._home = self.ee_pose()[3:]  # probing's reference orientation (pointing down)
         return self._obs(), {"success": self.check_success(), "seed": seed}
 
     def step(
@@ -285,6 +286,13 @@ class LiberoEnv:
 
     def tcp_pos(self) -> np.ndarray:
         return self.ee_pose()[:3]
+
+    def home_quat(self) -> np.ndarray:
+        """[4] wxyz, base frame: the end-effector orientation after the last reset (the
+        Panda's start pose, gripper pointing down); probe orientations are relative to it
+        (``icwm.envs.probing``)."""
+        home = getattr(self, "_home", None)
+        return (home if home is not None else self.ee_pose()[3:]).copy()
 
     def object_poses(self) -> dict[str, np.ndarray]:
         d = self._sim.data
