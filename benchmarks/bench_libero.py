@@ -1,6 +1,8 @@
 """LIBERO backend costs on this machine: render time per frame (128/224/256 px), control
-step time with the harness's observation (agentview + wrist at 256 -> 224), and the
-evaluation episodes per hour that follow; optionally the 14-viewpoint PNG grid.
+step time and evaluation episodes per hour *before* (agentview + wrist at 256 -> 224,
+rendered every step) and *after* (what ``LiberoBackend`` now does: only the camera the
+policy reads, at its size, rendered only when the harness reads it: once per replanned
+chunk), in one run; optionally the 14-viewpoint PNG grid or a probe-pool GIF.
 
     python benchmarks/bench_libero.py                  # timings (needs the libero extra)
     python benchmarks/bench_libero.py --grid docs/libero_viewpoints.png
@@ -12,6 +14,7 @@ medians over a few repeats, per process (one core each).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -27,9 +30,10 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench(task: str, repeats: int, steps: int) -> None:
-    from icwm.envs.libero.env import LiberoConfig, LiberoEnv
+def bench(task: str, repeats: int, steps: int, chunk: int) -> None:
+    from icwm.envs.libero.env import DEFAULT_PSI, LiberoConfig, LiberoEnv
     from icwm.envs.psi import CameraConfig
+    from icwm.eval.libero_backend import LiberoBackend
 
     t0 = time.perf_counter()
     env = LiberoEnv(LiberoConfig(task=task, image_size=224, render_size=256))
@@ -47,28 +51,63 @@ def bench(task: str, repeats: int, steps: int) -> None:
     rig = [CameraConfig(azimuth_deg=a) for a in (30, 60, 90, 120, 240, 270, 300, 330)]
     dt = _median_time(lambda: env.render_views(rig), max(1, repeats // 3))
     print(f"render_views, 8 views at 256->224 {dt * 1000 / len(rig):6.1f} ms/view")
-    noop = np.array([0, 0, 0, 0, 0, 0, -1.0])
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        env.step(noop)
-    rgb_step = (time.perf_counter() - t0) / steps
-    print(f"step, rgb obs (agentview+wrist)  {rgb_step * 1000:7.1f} ms")
+    # One scene, two configs (the env reads its cfg on every observation).
+    before = env.cfg
+    after = LiberoBackend().env_config(task, DEFAULT_PSI, "rgb", 224)
+    print(f"before: {_describe(before)} | after: {_describe(after)}")
+    per_ep = {}
+    for label, cfg, read_every in (("before", before, 1), ("after", after, chunk)):
+        env.cfg = cfg
+        reset_s = _median_time(lambda: env.reset(init_state=0)[0]["image"], 1)
+        step_s = _step_time(env, steps, read_every)
+        probe_s = _probe_time(env)
+        per_ep[label] = (reset_s, step_s, probe_s)
+        print(f"{label:6s} reset {reset_s:5.2f} s, step {step_s * 1000:6.1f} ms "
+              f"(obs read every {read_every}), 20 probes {probe_s:5.1f} s")  # fmt: skip
+    for n, what in ((135, "expert-length episode (135 steps)"), (280, "failed Object episode")):
+        rates = {}
+        for probing in (False, True):
+            for label, (reset_s, step_s, probe_s) in per_ep.items():
+                t = reset_s + n * step_s + (probe_s + reset_s if probing else 0.0)
+                rates[label, probing] = 3600 / t
+            tag = f"{what}{', + probing' if probing else ''}"
+            b, a = rates["before", probing], rates["after", probing]
+            print(f"eval {tag:48s} {b:6.1f} -> {a:6.1f} episodes/hour/process "
+                  f"({a / b:4.1f}x; policy time excluded)")  # fmt: skip
+    env.cfg = dataclasses.replace(before, obs_mode="state")
+    env.reset(init_state=0)
+    print(f"step, no images (collection)     {_step_time(env, steps, 0) * 1000:7.1f} ms")
     env.close()
-    state_env = LiberoEnv(LiberoConfig(task=task, obs_mode="state"))
-    state_env.reset(init_state=0)
+
+
+NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
+
+
+def _describe(c) -> str:
+    cams = "agentview + wrist" if c.wrist_camera else "agentview only"
+    lazy = "rendered when read" if c.lazy_images else "every step"
+    return f"{cams}, {c.render_size} -> {c.image_size}, {lazy}"
+
+
+def _step_time(env, steps: int, read_every: int) -> float:
+    """Seconds per control step when the harness reads the observation's image every
+    ``read_every`` steps (the replanning cadence; 0: never)."""
     t0 = time.perf_counter()
-    for _ in range(steps):
-        state_env.step(noop)
-    state_step = (time.perf_counter() - t0) / steps
-    print(f"step, no images (collection)     {state_step * 1000:7.1f} ms")
-    state_env.close()
-    reset_s = 10 * rgb_step
-    for label, n in (
-        ("expert-length episode (135 steps)", 135),
-        ("failed Object episode (280)", 280),
-    ):
-        per_ep = reset_s + n * rgb_step
-        print(f"eval {label:34s} {3600 / per_ep:6.1f} episodes/hour/process (policy time excluded)")
+    for k in range(steps):
+        obs = env.step(NOOP)[0]
+        if read_every and (k + 1) % read_every == 0 and "image" in obs:
+            _ = obs["image"]
+    return (time.perf_counter() - t0) / steps
+
+
+def _probe_time(env, n_probes: int = 20) -> float:
+    """Seconds for the evaluation's probing phase (20 random probes of 5 steps)."""
+    from icwm.envs.probing import run_probe
+
+    env.reset(init_state=0)
+    t0 = time.perf_counter()
+    run_probe(env, n_probes=n_probes, strategy="random", rng=np.random.default_rng(0))
+    return time.perf_counter() - t0
 
 
 def grid(task: str, out: str, size: int) -> None:
@@ -144,6 +183,7 @@ def main() -> None:
     p.add_argument("--task", default="libero_spatial:0")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--chunk", type=int, default=5, help="steps between replans (obs reads)")
     p.add_argument("--grid", default="", help="write the 14-viewpoint PNG grid here")
     p.add_argument("--grid-size", type=int, default=160)
     p.add_argument("--probe-gif", default="", help="write a probe pool GIF (two azimuths) here")
@@ -155,7 +195,7 @@ def main() -> None:
     if args.probe_gif:
         probe_gif(args.task, args.probe_gif, 128, args.probes)
         return
-    bench(args.task, args.repeats, args.steps)
+    bench(args.task, args.repeats, args.steps, args.chunk)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ A backend is any class with these methods; ``EvalConfig.backend`` names it as
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,7 @@ class TaskSuiteBackend:
 
     def frame(self, env, obs) -> np.ndarray:
         """[H, W, 3] uint8 of the evaluation camera, for GIFs (keypoint runs too)."""
-        if isinstance(obs, dict) and "image" in obs:
+        if isinstance(obs, Mapping) and "image" in obs:  # a dict, or LIBERO's LazyObs
             return np.asarray(obs["image"])
         return env.render_views([env.psi.camera], "rgb")[0]
 

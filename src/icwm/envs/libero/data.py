@@ -108,22 +108,14 @@ def replay_demo(env, states: np.ndarray, actions: np.ndarray) -> dict[str, Any]:
     }
 
 
-_ENVS: dict[tuple, Any] = {}  # per-process env cache (building a LIBERO scene takes ~20 s)
-
-
 def _env(task_id: str, image_size: int, render_size: int):
-    key = (task_id, image_size, render_size)
-    if key not in _ENVS:
-        from icwm.envs.libero.env import LiberoConfig, LiberoEnv
+    """The worker's one scene (``shared_env``: built once per task, reconfigured after)."""
+    from icwm.envs.libero.env import LiberoConfig, shared_env
 
-        for old in _ENVS.values():  # one scene per worker at a time: they are big
-            old.close()
-        _ENVS.clear()
-        cfg = LiberoConfig(
-            task=task_id, image_size=image_size, render_size=render_size, obs_mode="state"
-        )
-        _ENVS[key] = LiberoEnv(cfg)
-    return _ENVS[key]
+    cfg = LiberoConfig(
+        task=task_id, image_size=image_size, render_size=render_size, obs_mode="state"
+    )
+    return shared_env(cfg)
 
 
 def replay_job(args: tuple) -> int:
@@ -175,7 +167,7 @@ class ReplayConfig:
     files: tuple[str, ...]  # .hdf5 files (official LIBERO demos or write_robomimic_hdf5's)
     out: str  # dataset directory (created if missing; rerun resumes)
     task: str = ""  # "suite:index"; "": the file's problem_info.problem_name
-    azimuths: str = "train"  # split or degrees "45,135" (0 = LIBERO's agentview)
+    azimuths: str = "train"  # split, degrees "45,135" (0 = LIBERO's agentview), or "none"
     image_size: int = 224
     render_size: int = 256
     workers: int = 0  # processes; 0: one per CPU core
@@ -211,7 +203,9 @@ def replay(cfg: ReplayConfig) -> int:
     store = EpisodeStore(cfg.out, create=True)
     remove_stale_tmp(store.root)
     base = SystemConfig(camera=CameraConfig(azimuth_deg=0.0))
-    psis = [p.to_dict() for p in camera_rig(cfg.azimuths, base)]
+    # "none": replay only (the episodes' states; ``icwm data render`` renders them later)
+    rig = [] if cfg.azimuths == "none" else camera_rig(cfg.azimuths, base)
+    psis = [p.to_dict() for p in rig]
     rejected = set(store.rejected_ids())
     jobs = []
     for path in cfg.files:

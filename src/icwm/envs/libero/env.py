@@ -56,6 +56,9 @@ class LiberoConfig:
     settle_steps: int = 10  # no-op steps after every reset (objects settle; harness wait)
     max_steps: int | None = None  # None: the suite's limit (Spatial 220 ... Long 520)
     hard_reset: bool = False  # True rebuilds the scene on every reset (LIBERO's default, slow)
+    # True: images are rendered when first read (lazy_obs.LazyObs), so steps whose
+    # observation nobody reads (inside an executed chunk, inside a probe) render nothing.
+    lazy_images: bool = False
 
     def __post_init__(self) -> None:
         if self.obs_mode not in ("rgb", "keypoints", "state"):
@@ -95,6 +98,7 @@ class LiberoEnv:
         self._psi = cfg.psi
         self._gripper = -1.0
         self.steps = 0
+        self._version = 0  # bumped by every step / reset / set_state (lazy observations)
         # What probing (icwm.envs.probing) reads off a controller: step sizes, gripper.
         self.controller = types.SimpleNamespace(
             cfg=types.SimpleNamespace(max_pos_step=MAX_POS_STEP, max_rot_step=MAX_ROT_STEP),
@@ -143,6 +147,7 @@ class LiberoEnv:
 
     def set_camera(self, camera: CameraConfig) -> None:
         """Move the agentview camera (model fields only: no scene rebuild)."""
+        self._version += 1
         self._place_camera(camera)
         self._psi = dataclasses.replace(self._psi, camera=camera)
 
@@ -166,6 +171,7 @@ class LiberoEnv:
         if seed is not None:
             self.env.seed(int(seed))
             np.random.seed(int(seed) % 2**32)  # noqa: NPY002 - LIBERO's samplers use it
+        self._version += 1
         self.env.reset()
         if self.cfg.hard_reset:
             self._bind_sim()
@@ -196,6 +202,7 @@ class LiberoEnv:
         action = validate_action(action)
         self._gripper = float(action[6])
         self.controller.gripper = self._gripper
+        self._version += 1
         self.env.step(action)
         self.steps += 1
         success = self.check_success()
@@ -216,6 +223,7 @@ class LiberoEnv:
         want = 1 + m.nq + m.nv
         if state.shape != (want,):
             raise ValueError(f"state must have shape ({want},) for this task, got {state.shape}")
+        self._version += 1
         self.env.set_state(state)
         self._sim.forward()
 
@@ -223,16 +231,23 @@ class LiberoEnv:
     def observe(self) -> dict[str, np.ndarray]:
         return self._obs()
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        obs: dict[str, np.ndarray] = {}
+    def _obs(self):
+        """A dict, or with ``lazy_images`` a LazyObs (the same keys, images on read)."""
+        cams = {}
         if self.cfg.obs_mode == "rgb":
-            obs["image"] = self._render("agentview")
+            cams["image"] = "agentview"
             if self.cfg.wrist_camera:
-                obs["wrist_image"] = self._render("robot0_eye_in_hand")
-        elif self.cfg.obs_mode == "keypoints":
+                cams["wrist_image"] = "robot0_eye_in_hand"
+        obs: dict[str, np.ndarray] = {}
+        if self.cfg.obs_mode == "keypoints":
             obs["keypoints"] = self.keypoints(self._psi.camera)
         obs["proprio"] = self.proprio()
-        return obs
+        if self.cfg.lazy_images and cams:
+            from icwm.envs.libero.lazy_obs import LazyObs
+
+            lazy = {k: functools.partial(self._render, c) for k, c in cams.items()}
+            return LazyObs(obs, lazy, lambda: self._version)
+        return {**{k: self._render(c) for k, c in cams.items()}, **obs}
 
     def _render(self, camera_name: str) -> np.ndarray:
         size = self.cfg.render_size
@@ -306,9 +321,49 @@ class LiberoEnv:
         lo, hi = _workspace(m._model, tuple(self._arm_adr), self._eef, tuple(self._pivot))
         return lo - self._base, hi - self._base
 
+    def reconfigure(self, cfg: LiberoConfig) -> LiberoEnv:
+        """Adopt another config of the same task without rebuilding the scene (~20 s):
+        observation mode, image and render size, cameras, psi, settle steps, limits."""
+        if (cfg.task, cfg.hard_reset) != (self.cfg.task, self.cfg.hard_reset):
+            raise ValueError(f"reconfigure keeps the scene: task {cfg.task!r} != {self.task!r}")
+        self.cfg = cfg
+        self.max_steps = cfg.max_steps if cfg.max_steps is not None else self.spec.max_steps
+        self.set_camera(cfg.psi.camera)
+        self._psi = cfg.psi
+        return self
+
     def close(self) -> None:
+        """Free the scene; a no-op for the process's shared env (``shared_env``), which
+        later users reconfigure instead of rebuilding."""
+        if getattr(self, "shared", False):
+            return
         with contextlib.suppress(Exception):  # robosuite's EGL teardown may fail harmlessly
             self.env.close()
+
+
+_SHARED: dict[str, LiberoEnv] = {}
+
+
+def shared_env(cfg: LiberoConfig) -> LiberoEnv:
+    """This process's one LIBERO scene, reconfigured to ``cfg`` (built, replacing the
+    previous task's, when the task changes). Collection, replay, rendering, probing and
+    evaluation in one process then pay the scene build once per task, not once per
+    stage and camera. ``close()`` on it does nothing; ``release_shared()`` frees it."""
+    env = _SHARED.get("env")
+    if env is not None and (env.cfg.task, env.cfg.hard_reset) == (cfg.task, cfg.hard_reset):
+        return env.reconfigure(cfg)
+    release_shared()
+    env = LiberoEnv(cfg)
+    env.shared = True
+    _SHARED["env"] = env
+    return env
+
+
+def release_shared() -> None:
+    env = _SHARED.pop("env", None)
+    if env is not None:
+        env.shared = False
+        env.close()
 
 
 def _axis_angle(rot: np.ndarray) -> np.ndarray:
