@@ -56,8 +56,14 @@ _ENVS: dict[str, Any] = {}  # per-process env cache, keyed by the env's JSON des
 
 
 def _env_for(env_meta: dict[str, Any], image_size: int, obs_mode: str, psi: SystemConfig):
-    """A TabletopEnv able to replay an episode recorded with ``env_meta`` (cached)."""
+    """An env able to replay an episode recorded with ``env_meta`` (cached): a TabletopEnv,
+    or LIBERO's scene for episodes with ``env_meta["backend"] == "libero"``."""
     import json
+
+    if env_meta.get("backend") == "libero":
+        from icwm.envs.libero.data import _env as libero_env
+
+        return libero_env(env_meta["task"], image_size, image_size)
 
     from icwm.envs.tabletop import TabletopConfig, TabletopEnv
 

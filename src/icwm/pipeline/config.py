@@ -47,6 +47,10 @@ class DataStage:
     train_probes: int = 2000  # probe clips per training view (train.context_source=probes)
     train_probes_per_scene: int = 5  # clips per scene (reset) of those pools
     workers: int = 0  # render / probe processes; 0: one per core (not hashed)
+    # "libero": tasks are LIBERO's ("libero_object:0", "libero_spatial", ...); demos from
+    # the scripted experts or libero_hdf5, evaluation by LiberoBackend (pipeline/libero.py).
+    env: Literal["tabletop", "libero"] = "tabletop"
+    libero_hdf5: str = ""  # glob of official LIBERO demo files; "": scripted experts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +142,9 @@ class PipelineConfig:
     eval: EvalStage = EvalStage()
     preset: str = "cpu"  # the name shown in the report
     force: bool = False  # rerun every stage even if it is marked done
+    # Print every stage with its inputs, outputs and estimated cost (here and on one GPU),
+    # then stop: nothing runs, nothing is written (icwm.pipeline.dryrun).
+    dry_run: bool = False
 
     def __post_init__(self) -> None:
         bad = [v for v in self.train.variants if v not in VARIANTS]
@@ -175,6 +182,21 @@ _TINY_MODEL = ModelConfig(
     n_context=2,
     freeze_image_encoder=True,
     clip_bilinear=True,
+)
+
+# LIBERO (DataStage.env="libero"): libero_object's instructions are "pick up the <item>
+# and place it in the basket"; the small backbone's word vocabulary needs those words.
+_LIBERO_WORDS = (
+    "pick", "up", "the", "and", "place", "it", "in", "basket", "alphabet", "soup", "cream",
+    "cheese", "salad", "dressing", "bbq", "sauce", "ketchup", "tomato", "butter", "milk",
+    "chocolate", "pudding", "orange", "juice",
+)  # fmt: skip
+_LIBERO_SMALL = dataclasses.replace(
+    PipelineConfig().train.model,
+    instruction_vocab=ModelConfig().instruction_vocab + _LIBERO_WORDS,
+)
+_LIBERO_TINY_MODEL = dataclasses.replace(
+    _TINY_MODEL, instruction_vocab=_LIBERO_SMALL.instruction_vocab
 )
 
 PRESETS: dict[str, PipelineConfig] = {
@@ -280,5 +302,98 @@ PRESETS: dict[str, PipelineConfig] = {
         ),
         eval=EvalStage(episodes=20, ablations=("no_context", "false_context")),
         preset="keypoints",
+    ),
+    # LIBERO end to end, CI-sized (<= 10 min on 2 idle cores; tests/pipeline/
+    # test_libero_tiny.py, slow): 1 scripted-expert demo of libero_object:0 replayed and
+    # rendered from the 8 training azimuths, probe pools per view, the three tiny models,
+    # closed-loop evaluation with probing at one seen (30) and one unseen (45) azimuth.
+    # Asserts that every stage runs, not success.
+    "libero-tiny": PipelineConfig(
+        out="runs/libero-tiny",
+        data=DataStage(
+            env="libero",
+            tasks="libero_object:0",
+            episodes=1,
+            train_probes=6,
+            train_probes_per_scene=3,
+            workers=1,
+        ),
+        train=TrainStage(
+            model=_LIBERO_TINY_MODEL,
+            steps=6,
+            batch_size=8,
+            warmup_steps=2,
+            ckpt_every=3,
+            encoder_pretrain_steps=5,
+            threads=1,
+        ),  # fmt: skip
+        eval=EvalStage(
+            azimuths="30,45",
+            ablation_azimuths="45",
+            episodes=1,
+            max_steps=10,
+            n_probes=3,
+            ablations=("no_context", "false_context"),
+            workers=1,
+        ),  # fmt: skip
+        preset="libero-tiny",
+    ),
+    # LIBERO on this CPU in <= 90 min (estimate: icwm run --preset libero-cpu --dry-run):
+    # 20 expert demos of libero_object:0 from the 8 training azimuths at 64 px, 400 probe
+    # clips per view from 80 scenes, the quickstart's small model, 3 episodes (fixed init
+    # states 0-2) per viewpoint on all 14 azimuths, ablations on the 6 unseen ones.
+    "libero-cpu": PipelineConfig(
+        out="runs/libero-cpu",
+        data=DataStage(
+            env="libero",
+            tasks="libero_object:0",
+            episodes=20,
+            train_probes=400,
+            train_probes_per_scene=5,
+            workers=2,
+        ),  # fmt: skip
+        train=TrainStage(model=_LIBERO_SMALL, steps=1500, batch_size=64, threads=1),
+        eval=EvalStage(episodes=3, ablations=("no_context", "false_context"), workers=2),
+        preset="libero-cpu",
+    ),
+    # The paper's LIBERO configuration, for a GPU cluster (icwm run --preset libero-paper
+    # --dry-run prints the plan): the 4 suites, the official LIBERO HDF5 demos (50 per
+    # task; download them to data/libero first) replayed from the 8 training azimuths at
+    # 224 px, Qwen2.5-VL-3B with FAST tokens (vocab 2048, scale 10), the paper's optimiser
+    # (AdamW, peak lr 5e-5, cosine), demo segments as training context, 50 trials per task
+    # x 14 views, the four context ablations on the unseen views.
+    "libero-paper": PipelineConfig(
+        out="runs/libero-paper",
+        data=DataStage(
+            env="libero",
+            tasks="libero_spatial,libero_object,libero_goal,libero_10",
+            episodes=50,
+            image_size=224,
+            libero_hdf5="data/libero/*/*_demo.hdf5",
+        ),  # fmt: skip
+        tokenizer=TokenizerStage(vocab_size=2048, scale=10.0, normalize="quantile"),
+        train=TrainStage(
+            model=ModelConfig(
+                backbone="qwen",
+                qwen_path="Qwen/Qwen2.5-VL-3B-Instruct",
+                obs_mode="rgb",
+                image_size=224,
+                clip_layout="separate",
+                n_context=5,
+                chunk=5,
+                max_action_tokens=64,
+            ),
+            steps=30_000,
+            batch_size=32,
+            lr=5e-5,
+            warmup_steps=1000,
+            mixed_precision="bf16",
+            context_source="segments",
+            encoder_pretrain_steps=0,
+            num_workers=8,
+            ckpt_every=2000,
+        ),  # fmt: skip
+        eval=EvalStage(episodes=50, execute_steps=0, workers=16),
+        preset="libero-paper",
     ),
 }

@@ -49,7 +49,13 @@ def write_report(cfg: PipelineConfig, runner: StageRunner, lay: Layout, show: bo
 
 
 def run_pipeline(cfg: PipelineConfig) -> Path:
-    """Run (or resume) every stage of ``cfg`` and write the report; returns report.md."""
+    """Run (or resume) every stage of ``cfg`` and write the report; returns report.md.
+    ``cfg.dry_run``: print the stages with their estimated costs instead; nothing runs."""
+    if cfg.dry_run:
+        from icwm.pipeline.dryrun import print_dry_run
+
+        print_dry_run(cfg)
+        return Path(cfg.out) / "report.md"
     lay = Layout(Path(cfg.out))
     lay.root.mkdir(parents=True, exist_ok=True)
     write_json_atomic(lay.root / "config.json", dataclasses.asdict(cfg))

@@ -166,6 +166,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str):
 EVAL_BACKENDS = {
     "box": "icwm.eval.backend:TabletopBackend",
     "disc": "icwm.eval.backend:TabletopDiscBackend",
+    "libero": "icwm.eval.libero_backend:LiberoBackend",
 }
 
 
@@ -181,7 +182,7 @@ def eval_config(cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = 
         fovy_deg=cfg.data.fovy_deg,
         n_probes=e.n_probes, label=variant, out=str(lay.results(variant, ablation)),
         workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
-        backend=EVAL_BACKENDS[cfg.data.layout],
+        backend=EVAL_BACKENDS["libero" if cfg.data.env == "libero" else cfg.data.layout],
     )  # fmt: skip
 
 
@@ -238,11 +239,19 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     from icwm.tokenizers.commands import fit
 
     stages: list[Stage] = []
-    c_cfg = collect_config(cfg, lay)
-    h_collect = config_hash("collect", _hashed(c_cfg, *_SPEED))
-    stages.append(
-        Stage("collect", h_collect, lambda: collect(c_cfg), _rm(lay.dataset, lay.tokenizer))
-    )
+    if cfg.data.env == "libero":  # expert demos (or official files) -> replayed dataset
+        from icwm.pipeline import libero
+
+        h_collect = config_hash("collect", libero.collect_digest_parts(cfg))
+        work = lambda: libero.collect_and_replay(cfg, lay.root)  # noqa: E731
+        clear = _rm(lay.dataset, lay.tokenizer, libero.hdf5_dir(lay.root))
+        stages.append(Stage("collect", h_collect, work, clear))
+    else:
+        c_cfg = collect_config(cfg, lay)
+        h_collect = config_hash("collect", _hashed(c_cfg, *_SPEED))
+        stages.append(
+            Stage("collect", h_collect, lambda: collect(c_cfg), _rm(lay.dataset, lay.tokenizer))
+        )
 
     r_cfg = render_config(cfg, lay)
     h_data = config_hash("render", h_collect, _hashed(r_cfg, *_SPEED))

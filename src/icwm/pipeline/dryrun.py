@@ -1,0 +1,181 @@
+"""``icwm run --preset NAME --dry-run``: every stage of a pipeline with its inputs, outputs,
+amount of work and estimated wall time on this machine (2 CPU cores) and on one GPU.
+Nothing runs, nothing is imported beyond the configs, nothing is written.
+
+The estimates are a cost model, not measurements of this run: per-unit costs measured
+on this project's 2-core CPU when idle (``benchmarks/bench_libero.py``, the quickstart's
+stage times; see ``UNIT_COSTS``) and assumed GPU figures (rendering on the GPU through
+EGL, bf16 training). They say which stage dominates and whether a run fits a machine,
+to within a factor of ~2; a busy machine is slower.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from icwm.envs.psi import resolve_azimuths
+from icwm.pipeline.config import PipelineConfig
+
+# Seconds per unit: (this CPU, one GPU). Render: one frame at <= 256 px; physics: one
+# control step; reset: one episode reset with its settle steps; build: one scene.
+UNIT_COSTS: dict[str, dict[str, tuple[float, float]]] = {
+    "libero": {
+        "render": (0.09, 0.002),  # llvmpipe ~90-100 ms/frame (bench_libero, idle)
+        "physics": (0.010, 0.004),  # GPU machines have faster cores; physics stays on CPU
+        "reset": (1.0, 0.4),
+        "build": (20.0, 10.0),
+    },
+    "tabletop": {
+        "render": (0.003, 0.001),
+        "physics": (0.002, 0.001),
+        "reset": (0.05, 0.03),
+        "build": (0.5, 0.3),
+    },
+}
+# Training: seconds per sample (forward + backward) for the small backbone at d_model 64,
+# 2 layers (~15k tokens/s on the 2 cores, MISSION.md), scaled by d_model^2 x layers; the
+# 3B Qwen2.5-VL: ~4.5e13 FLOP per sample of 11 images at 224 px, at ~160 TFLOP/s on an
+# H100 (bf16, 40% utilisation); a CPU cannot train it (~1e11 FLOP/s: hours per sample).
+SMALL_SAMPLE_S = (1.5e-3, 5e-5)
+QWEN_SAMPLE_S = (450.0, 0.28)
+QWEN_INFER_S = (30.0, 0.185)  # per replanning step with N=5 clips (paper: 0.185 s, 4090)
+SMALL_INFER_S = (0.01, 0.003)
+# Typical demo length (steps) and a failed evaluation episode's length (the step limit).
+LIBERO_DEMO_STEPS = {"libero_spatial": 110, "libero_object": 135, "libero_goal": 110,
+                     "libero_10": 280}  # fmt: skip
+LIBERO_LIMIT = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
+ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal",
+           "long": "libero_10", "libero_long": "libero_10"}  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class StagePlan:
+    name: str
+    inputs: str
+    outputs: str
+    work: str
+    cpu_s: float
+    gpu_s: float
+
+
+def _tasks(cfg: PipelineConfig) -> list[tuple[str, int, int]]:
+    """[(task or suite, demo steps, step limit)] with one entry per task (no imports)."""
+    out = []
+    for tok in (t.strip() for t in cfg.data.tasks.split(",") if t.strip()):
+        if cfg.data.env == "libero":
+            suite = ALIASES.get(tok.split(":")[0], tok.split(":")[0])
+            n = 1 if ":" in tok else 10
+            demo, limit = LIBERO_DEMO_STEPS.get(suite, 150), LIBERO_LIMIT.get(suite, 300)
+            out += [(tok, demo, limit)] * n
+        else:
+            from icwm.envs.tasks import resolve_tasks
+
+            out += [(t, 25, 60) for t in resolve_tasks(tok)]
+    return out
+
+
+def _train_sample_s(cfg: PipelineConfig) -> tuple[float, float]:
+    m = cfg.train.model
+    if m.backbone == "qwen":
+        return QWEN_SAMPLE_S
+    scale = (m.d_model / 64) ** 2 * m.n_layer / 2
+    return SMALL_SAMPLE_S[0] * scale, SMALL_SAMPLE_S[1] * scale
+
+
+def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
+    """The stages ``icwm.pipeline.steps.plan`` would run, in its order, with costs."""
+    d, t, e = cfg.data, cfg.train, cfg.eval
+    u = UNIT_COSTS["libero" if d.env == "libero" else "tabletop"]
+    tasks = _tasks(cfg)
+    n_tasks, views = len(tasks), len(resolve_azimuths(d.azimuths))
+    demos = n_tasks * d.episodes
+    demo_steps = sum(s for _, s, _ in tasks) * d.episodes
+    both = lambda k, n: (u[k][0] * n, u[k][1] * n)  # noqa: E731
+    plans = []
+
+    def add(name, inputs, outputs, work, *costs):
+        plans.append(StagePlan(name, inputs, outputs, work, sum(c[0] for c in costs),
+                               sum(c[1] for c in costs)))  # fmt: skip
+
+    root = cfg.out
+    if d.env == "libero" and d.libero_hdf5:
+        add("collect", f"official demos {d.libero_hdf5}", f"{root}/dataset (states)",
+            f"replay <= {demos} demos ({demo_steps} steps)", both("build", n_tasks),
+            both("physics", demo_steps), both("reset", demos))  # fmt: skip
+    else:
+        src = "LIBERO scripted experts" if d.env == "libero" else "tabletop scripted experts"
+        out = f"{root}/dataset" + (" (+ libero_hdf5/)" if d.env == "libero" else "")
+        add("collect", f"{src}, {d.tasks}", out, f"{demos} demos (~{demo_steps} steps)",
+            both("build", n_tasks), both("physics", 2 * demo_steps),
+            both("reset", 2 * demos))  # fmt: skip
+    frames = demo_steps * views
+    add("render", f"{root}/dataset states", f"views/ x {views} azimuths ({d.azimuths}), "
+        f"{d.image_size} px", f"{frames} frames", both("render", frames),
+        both("build", n_tasks))  # fmt: skip
+    if t.context_source == "probes":
+        scenes = -(-d.train_probes // d.train_probes_per_scene)
+        renders = 2 * d.train_probes * views
+        add("probe", "the dataset's first task", f"probes/random x {views} pools of "
+            f"{d.train_probes} clips", f"{scenes} scenes, {renders} frames",
+            both("render", renders), both("reset", scenes),
+            both("physics", d.train_probes * t.model.clip_steps))  # fmt: skip
+    add("tokenizer", "demo actions", f"{root}/tokenizer ({cfg.tokenizer.kind}, vocab "
+        f"{cfg.tokenizer.vocab_size})", f"{demo_steps} actions", (10.0, 10.0))  # fmt: skip
+    if t.encoder_pretrain_steps:
+        n = t.encoder_pretrain_steps * 128
+        add("encoder", "rendered keypoints", f"{root}/encoder", f"{t.encoder_pretrain_steps}"
+            " steps", (n * 5e-4, n * 2e-5))  # fmt: skip
+    per_sample = _train_sample_s(cfg)
+    infer = QWEN_INFER_S if t.model.backbone == "qwen" else SMALL_INFER_S
+    eval_views = len(resolve_azimuths(e.azimuths))
+    abl_views = len(resolve_azimuths(e.ablation_azimuths))
+    # a failed episode runs to its task's limit: the step counts are upper bounds
+    limits = [e.max_steps or lim for _, _, lim in tasks]
+    chunk = e.execute_steps or t.model.chunk
+    for v in t.variants:
+        n = t.steps * t.batch_size
+        add(f"train_{v}", "dataset, tokenizer" + (", probe pools" if v == "icwm" else ""),
+            f"{root}/checkpoints/{v}", f"{t.steps} steps x batch {t.batch_size} "
+            f"({t.model.backbone})", (n * per_sample[0], n * per_sample[1]))  # fmt: skip
+        runs = [("none", eval_views)] + [(a, abl_views) for a in e.ablations if v == "icwm"]
+        for ablation, nv in runs:
+            eps, per_task = n_tasks * nv * e.episodes, nv * e.episodes
+            probing = v == "icwm" and ablation != "no_context"
+            probe_steps = e.n_probes * t.model.clip_steps if probing else 0
+            steps = per_task * sum(lim + probe_steps for lim in limits)
+            replans = per_task * sum(-(-lim // chunk) for lim in limits)
+            renders = replans + eps * (2 * e.n_probes if probing else 0)
+            name = f"eval_{v}" if ablation == "none" else f"ablation_{ablation}"
+            add(name, f"checkpoints/{v}", f"results/{name.removeprefix('eval_')}.jsonl",
+                f"{eps} episodes ({n_tasks} tasks x {nv} views x {e.episodes}), <= {steps} "
+                f"steps, {renders} frames", both("physics", steps), both("render", renders),
+                both("reset", 2 * eps), (replans * infer[0], replans * infer[1]))  # fmt: skip
+    add("report", "results/*.jsonl", f"{root}/report.md", "tables with intervals", (5.0, 5.0))
+    workers = max(1, d.workers or 2)
+    return [dataclasses.replace(p, cpu_s=p.cpu_s / workers if p.name.startswith(
+        ("render", "probe", "eval", "ablation")) else p.cpu_s) for p in plans]  # fmt: skip
+
+
+def _fmt(s: float) -> str:
+    if s >= 86400 * 2:
+        return f"{s / 86400:.0f} d"
+    if s >= 3600:
+        return f"{s / 3600:.1f} h"
+    return f"{s / 60:.1f} min" if s >= 60 else f"{s:.0f} s"
+
+
+def print_dry_run(cfg: PipelineConfig) -> list[StagePlan]:
+    """Print the plan table and the totals; returns the plans."""
+    plans = plan_costs(cfg)
+    print(f"icwm run --dry-run ({cfg.preset}): {len(plans)} stages into {cfg.out}; nothing runs")
+    print(f"env {cfg.data.env}, tasks {cfg.data.tasks}, backbone {cfg.train.model.backbone}")
+    for i, p in enumerate(plans, 1):
+        print(f"\n{i:2d}. {p.name}\n    in:   {p.inputs}\n    out:  {p.outputs}\n"
+              f"    work: {p.work}\n    cost: {_fmt(p.cpu_s)} here (2 CPU cores), "
+              f"{_fmt(p.gpu_s)} on one GPU")  # fmt: skip
+    cpu, gpu = sum(p.cpu_s for p in plans), sum(p.gpu_s for p in plans)
+    print(
+        f"\ntotal: {_fmt(cpu)} here, {_fmt(gpu)} on one GPU (cost model: "
+        "icwm.pipeline.dryrun.UNIT_COSTS; a busy machine is slower)"
+    )
+    return plans
