@@ -216,6 +216,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
 EVAL_BACKENDS = {
     "box": "icwm.eval.backend:TabletopBackend",
     "disc": "icwm.eval.backend:TabletopDiscBackend",
+    "libero": "icwm.eval.libero_backend:LiberoBackend",
 }
 
 
@@ -243,7 +244,7 @@ def eval_config(
         execute_steps=e.execute_steps, **camera,
         n_probes=e.n_probes, label=variant, out=str(out),
         workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
-        backend=EVAL_BACKENDS[cfg.data.layout],
+        backend=EVAL_BACKENDS["libero" if cfg.data.env == "libero" else cfg.data.layout],
     )  # fmt: skip
 
 
@@ -300,11 +301,19 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     from icwm.tokenizers.commands import fit
 
     stages: list[Stage] = []
-    c_cfg = collect_config(cfg, lay)
-    h_collect = config_hash("collect", _hashed(c_cfg, *_SPEED))
-    stages.append(
-        Stage("collect", h_collect, lambda: collect(c_cfg), _rm(lay.dataset, lay.tokenizer))
-    )
+    if cfg.data.env == "libero":  # expert demos (or official files) -> replayed dataset
+        from icwm.pipeline import libero
+
+        h_collect = config_hash("collect", libero.collect_digest_parts(cfg))
+        work = lambda: libero.collect_and_replay(cfg, lay.root)  # noqa: E731
+        clear = _rm(lay.dataset, lay.tokenizer, libero.hdf5_dir(lay.root))
+        stages.append(Stage("collect", h_collect, work, clear))
+    else:
+        c_cfg = collect_config(cfg, lay)
+        h_collect = config_hash("collect", _hashed(c_cfg, *_SPEED))
+        stages.append(
+            Stage("collect", h_collect, lambda: collect(c_cfg), _rm(lay.dataset, lay.tokenizer))
+        )
 
     # One render (and probe) stage per training camera setting; with one setting the names
     # are the quickstart's. Each clears only its own views when it has to redo them.
