@@ -29,6 +29,9 @@ class EvalConfig:
     # Actions of each predicted chunk executed before replanning; 0: the whole chunk.
     execute_steps: int = 0
     ablation: str = "none"  # none | no_actions | no_images | no_context | false_context
+    # no_actions / no_images: left out of the prompt (omit; Qwen, the paper) or zeroed
+    # (zero); auto: omit where the model can (Qwen), else zero (the small backbone)
+    ablation_mode: Literal["auto", "omit", "zero"] = "auto"
     strategy: str = "random"  # probing strategy: random | xy | z | r
     n_probes: int = 20  # probing actions per episode (the pool the context is drawn from)
     n_context: int | None = None  # clips in context; None: what the model was trained with

@@ -44,6 +44,7 @@ def build_policy(cfg: EvalConfig, backend):
         n_context=cfg.n_context,
         context_sampling=cfg.context_sampling,
         ablation=cfg.ablation,
+        ablation_mode=cfg.ablation_mode,
     )
 
 

@@ -17,7 +17,7 @@ import dataclasses
 
 import torch
 
-from icwm.models.transformer import KV
+from icwm.models.transformer import KV, concat_kv
 
 
 @dataclasses.dataclass
@@ -60,6 +60,22 @@ class ContextCache:
         per_clip = x.view(b, h, self.n_clips, tpc, hd)
         index = clip_index[:, None, :, None, None].expand(b, h, n, tpc, hd)
         return per_clip.gather(2, index).reshape(b, h, n * tpc, hd)
+
+    @classmethod
+    def concat(cls, parts: list[ContextCache]) -> ContextCache | None:
+        """Caches of consecutive clip slices joined into one (exact with per-clip attention
+        only: a causal prefix depends on the clips before it, so None then)."""
+        if not all(p.per_clip and p.kv is not None for p in parts):
+            return None
+        kv = parts[0].kv
+        for part in parts[1:]:
+            kv = concat_kv(kv, part.kv)
+        return cls(
+            torch.cat([p.clip_tokens for p in parts], 1),
+            torch.cat([p.clip_valid for p in parts], 1),
+            kv,
+            True,
+        )
 
     def expand(self, batch_size: int) -> ContextCache:
         """A batch-1 cache broadcast to ``batch_size`` rows (one deployment, many queries)."""

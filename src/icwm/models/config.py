@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from icwm.models.qwen.config import QwenConfig
+
 VARIANTS = ("mv", "exp", "icwm")
 BACKBONES = ("small", "qwen")
 OBS_MODES = ("rgb", "keypoints")
@@ -130,6 +132,9 @@ class ModelConfig:
 
     # Qwen2.5-VL backbone (owned by icwm.models.qwen).
     qwen_path: str | None = None
+    # Its settings (LoRA rank, dtype, frozen vision tower, gradient checkpointing, image
+    # size, ...), e.g. --model.qwen.lora-rank 16; saved with the run, restored by load_model.
+    qwen: QwenConfig = QwenConfig()
 
     def __post_init__(self) -> None:
         for name, valid in (

@@ -26,6 +26,11 @@ from icwm.models.base import ActionModel
 from icwm.types import ACTION_DIM, ClipPool
 
 ContextSampling = Literal["per_step", "per_episode"]
+# How no_actions / no_images are applied: left out of the model's sequence ("omit", the
+# paper's, where the model can: model.omitted_ablations) or zeroed ("zero"); "auto" omits
+# where the model can and zeroes otherwise. no_context always removes the clips (N = 0).
+AblationMode = Literal["auto", "omit", "zero"]
+ABLATION_MODES = ("auto", "omit", "zero")
 POLICY_ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
 
 
@@ -53,6 +58,8 @@ class ModelPolicy:
     n_context: clips per step (None: what the model was trained with).
     ablation: context ablation at test time. ``false_context`` is data-side: give
       ``set_context`` a pool recorded under psi rotated 180 degrees (the harness does).
+    ablation_mode: no_actions / no_images left out of the sequence ("omit", the paper's
+      for Qwen) or zeroed ("zero"); "auto": omit where the model can (AblationMode).
     """
 
     def __init__(
@@ -64,9 +71,14 @@ class ModelPolicy:
         ablation: str = "none",
         use_cache: bool = True,
         seed: int = 0,
+        ablation_mode: AblationMode = "auto",
     ) -> None:
         if ablation not in POLICY_ABLATIONS:
             raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(POLICY_ABLATIONS)}")
+        if ablation_mode not in ABLATION_MODES:
+            raise ValueError(
+                f"unknown ablation_mode {ablation_mode!r}; valid: {', '.join(ABLATION_MODES)}"
+            )
         if context_sampling not in ("per_step", "per_episode"):
             raise ValueError(
                 f"unknown context_sampling {context_sampling!r}; valid: per_step, per_episode"
@@ -78,6 +90,10 @@ class ModelPolicy:
             raise ValueError(f"n_context={n} must be in [0, max_context={self.cfg.max_context}]")
         self.n_context = n if self.variant == "icwm" else 0
         self.context_sampling, self.ablation, self.use_cache = context_sampling, ablation, use_cache
+        self.ablation_mode = self._resolve_mode(ablation, ablation_mode)
+        # What the model leaves out of its sequence itself (the rest is zeroed here).
+        omit = self.ablation_mode == "omit" and ablation in ("no_actions", "no_images")
+        self._model_ablation = ablation if omit else "none"
         self.rng = np.random.default_rng(seed)
         self._strict_kw = "strict" in inspect.signature(tokenizer.decode).parameters
         self.decode_failures = 0  # chunks whose ids decoded to the wrong length
@@ -86,6 +102,18 @@ class ModelPolicy:
         self._pool_batch: dict[str, torch.Tensor] | None = None
         self._pool_cache = None
         self._held: np.ndarray | None = None
+
+    def _resolve_mode(self, ablation: str, mode: str) -> str:
+        omissible = ablation in self.model.omitted_ablations
+        if mode == "auto":
+            return "omit" if omissible else "zero"
+        if mode == "omit" and ablation in ("no_actions", "no_images") and not omissible:
+            raise ValueError(
+                f"{type(self.model).__name__} cannot leave {ablation!r} out of its sequence "
+                f"(it omits only {list(self.model.omitted_ablations)}); use ablation_mode "
+                "'zero' or 'auto'"
+            )
+        return mode
 
     # ---- what the harness / server calls -----------------------------------------------
     @property
@@ -150,39 +178,15 @@ class ModelPolicy:
             "context_end": to_model_obs(pool.end_obs, self.cfg.obs_mode)[None],
             "context_mask": torch.ones(1, len(pool), dtype=torch.bool),
         }
-        if self.ablation in ("no_actions", "no_images"):
+        if self.ablation in ("no_actions", "no_images") and self.ablation_mode == "zero":
             # Ablating the pool = ablating every sample drawn from it (element-wise zeros).
             batch = apply_context_ablation(batch, self.ablation)
         self._pool_batch = batch
         if self.use_cache:
-            self._pool_cache = self._encode_pool(batch)
-
-    @torch.no_grad()
-    def _encode_pool(self, batch: dict[str, torch.Tensor]):
-        """The pool's ContextCache, or None when it cannot be cached (then every step
-        encodes its own N clips). A pool larger than the model's max_context is encoded
-        in slices and joined: with per-clip attention a clip's encoding and key/values
-        depend on that clip alone, so the slices are exactly the whole."""
-        m, limit = batch["context_actions"].shape[1], self.cfg.max_context
-        if m <= limit:
-            return self.model.encode_context(batch)
-        if getattr(self.cfg, "context_attention", "causal") != "per_clip":
-            return None
-        parts = [
-            self.model.encode_context({k: v[:, i : i + limit] for k, v in batch.items()})
-            for i in range(0, m, limit)
-        ]
-        from icwm.models.transformer import concat_kv
-
-        kv = parts[0].kv
-        for part in parts[1:]:
-            kv = concat_kv(kv, part.kv)
-        return type(parts[0])(
-            torch.cat([p.clip_tokens for p in parts], 1),
-            torch.cat([p.clip_valid for p in parts], 1),
-            kv,
-            parts[0].per_clip,
-        )
+            # The pool's cache, or None when the model cannot cache it (every step then
+            # encodes its own N clips). Built under this policy's ablation.
+            self.model.set_ablation(self._model_ablation)
+            self._pool_cache = self.model.encode_pool(batch)
 
     def predict_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         """obs (env layout) -> actions [T, 7] in [-1, 1]."""
@@ -202,6 +206,7 @@ class ModelPolicy:
         if self.cfg.use_proprio:
             batch["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
         cache = self._context(batch)
+        self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
         ids = self.model.generate(batch, context_cache=cache)[0]
         return self._decode(ids)
 
@@ -215,7 +220,8 @@ class ModelPolicy:
             "obs_shape": shape, "image_size": cfg.image_size, "num_keypoints": cfg.n_keypoints,
             "chunk_size": cfg.chunk, "context_size": self.n_context, "n_context": self.n_context,
             "clip_steps": cfg.clip_steps, "context_sampling": self.context_sampling,
-            "ablation": self.ablation, "use_proprio": cfg.use_proprio,
+            "ablation": self.ablation, "ablation_mode": self.ablation_mode,
+            "use_proprio": cfg.use_proprio,
         }  # fmt: skip
 
     # ---- internals ------------------------------------------------------------------------

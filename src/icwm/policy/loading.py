@@ -16,6 +16,7 @@ def load_policy(
     use_cache: bool = True,
     seed: int = 0,
     device: str = "cpu",
+    ablation_mode: str = "auto",
     **unknown: Any,
 ) -> ModelPolicy:
     """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint
@@ -23,12 +24,12 @@ def load_policy(
     if unknown:
         raise TypeError(
             f"load_policy got unknown options {sorted(unknown)}; valid: n_context, "
-            "context_sampling, ablation, use_cache, seed, device"
+            "context_sampling, ablation, use_cache, seed, device, ablation_mode"
         )
     from icwm.train.checkpoint import load_model
 
     model, tokenizer, _cfg = load_model(checkpoint_dir, device=device)
     return ModelPolicy(
         model, tokenizer, n_context=n_context, context_sampling=context_sampling,
-        ablation=ablation, use_cache=use_cache, seed=seed,
+        ablation=ablation, use_cache=use_cache, seed=seed, ablation_mode=ablation_mode,
     )  # fmt: skip

@@ -8,6 +8,7 @@ for ``backbone="qwen"``. Needs ``pip install -e '.[qwen]'`` (transformers >= 5, 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from icwm.models.qwen.config import QwenConfig
@@ -26,7 +27,8 @@ def build_qwen_model(model_cfg: Any, tokenizer: Any, qwen_cfg: QwenConfig | None
     from icwm.models.qwen.loading import load_backbone
 
     _check_obs_mode(model_cfg)
-    qcfg = qwen_cfg or getattr(model_cfg, "qwen", None) or _default_qwen_config(model_cfg)
+    qcfg = qwen_cfg or getattr(model_cfg, "qwen", None) or QwenConfig()
+    qcfg = resolve_image_size(qcfg, model_cfg)
     path = getattr(model_cfg, "qwen_path", None) or qcfg.path
     backbone, hf_tokenizer, spec = load_backbone(qcfg, path)
     return assemble_qwen_model(backbone, hf_tokenizer, spec, tokenizer, model_cfg, qcfg)
@@ -41,6 +43,7 @@ def assemble_qwen_model(
     from icwm.models.qwen.model import QwenActionModel
 
     _check_obs_mode(model_cfg)
+    qcfg = resolve_image_size(qcfg, model_cfg)
     vocab = add_action_vocab(backbone, hf_tokenizer, tokenizer.vocab_size)
     backbone = apply_training_hooks(backbone, qcfg, vocab)
     return QwenActionModel(
@@ -53,6 +56,8 @@ def assemble_qwen_model(
         qcfg=qcfg,
         max_context=getattr(model_cfg, "max_context", 16),
         max_action_tokens=getattr(model_cfg, "max_action_tokens", 64),
+        # The ModelConfig as built (with these Qwen settings), what a checkpoint restores.
+        cfg=dataclasses.replace(model_cfg, qwen=qcfg),
     )
 
 
@@ -64,14 +69,18 @@ def _check_obs_mode(model_cfg: Any) -> None:
         )
 
 
-def _default_qwen_config(model_cfg: Any) -> QwenConfig:
+def resolve_image_size(qcfg: QwenConfig, model_cfg: Any) -> QwenConfig:
+    """``qcfg`` with image_size 0 replaced by the ModelConfig's (a multiple of 28)."""
+    if qcfg.image_size:
+        return qcfg
     size = getattr(model_cfg, "image_size", 224)
     if size % 28:
         raise ValueError(
             f"ModelConfig.image_size={size}: the qwen backbone needs a multiple of 28 "
-            "(patch 14 x merge 2), e.g. 224 as in the paper"
+            "(patch 14 x merge 2), e.g. 224 as in the paper, or set model.qwen.image_size "
+            "(the env's images are then resized to it)"
         )
-    return QwenConfig(image_size=size)
+    return dataclasses.replace(qcfg, image_size=size)
 
 
 def _check_transformers() -> None:

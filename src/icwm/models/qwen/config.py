@@ -29,7 +29,9 @@ class QwenConfig:
     # A local directory holding a Qwen2.5-VL checkpoint (config.json, weights, tokenizer,
     # preprocessor_config.json), e.g. a copy of Qwen2.5-VL-3B-Instruct. No hub access.
     path: str | None = None
-    image_size: int = 224  # square side fed to the vision tower (a multiple of 28)
+    # Square side fed to the vision tower (a multiple of 28; the paper: 224). 0: the
+    # ModelConfig's image_size (the env's), which must then be a multiple of 28.
+    image_size: int = 0
     dtype: Literal["bfloat16", "float16", "float32"] = "bfloat16"
     attn_implementation: Literal["sdpa", "eager", "flash_attention_2"] = "sdpa"
     gradient_checkpointing: bool = False
@@ -56,10 +58,10 @@ class QwenConfig:
         ):
             if getattr(self, name) not in valid:
                 raise ValueError(f"QwenConfig.{name}={getattr(self, name)!r} is not one of {valid}")
-        if self.image_size < 28 or self.image_size % 28:
+        if self.image_size != 0 and (self.image_size < 28 or self.image_size % 28):
             raise ValueError(
                 f"QwenConfig.image_size={self.image_size} must be a positive multiple of 28 "
-                "(patch 14 x merge 2), e.g. 224"
+                "(patch 14 x merge 2), e.g. 224, or 0 for the ModelConfig's image_size"
             )
         if self.lora_rank < 0:
             raise ValueError(f"QwenConfig.lora_rank must be >= 0, got {self.lora_rank}")

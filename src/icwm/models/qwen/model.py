@@ -27,7 +27,6 @@ import torch.nn.functional as F
 from icwm.models.base import ActionModel, action_token_batch
 from icwm.models.qwen.config import QwenConfig
 from icwm.models.qwen.sequence import (
-    ABLATIONS,
     EncodedPrompt,
     PatchSpec,
     PromptBuilder,
@@ -44,11 +43,13 @@ class PrefixCache:
     ids:           [P] the prefix token ids (system prompt, clips, "Current view: ")
     cache:         the transformers key/value cache after the prefix (copied per use)
     next_position: the M-RoPE position the first query token takes
+    ablation:      the model's ablation when the prefix was built (it must match at use)
     """
 
     ids: list[int]
     cache: Any
     next_position: int
+    ablation: str = "none"
 
 
 CONTEXT_KEYS = ("context_start", "context_actions", "context_end", "context_mask")
@@ -56,7 +57,8 @@ CONTEXT_KEYS = ("context_start", "context_actions", "context_end", "context_mask
 
 class QwenContextCache:
     """What ``encode_context`` returns: the context clips of B rows and, computed on first
-    use, one PrefixCache per row.
+    use, one PrefixCache per row for each ablation the model is used with (keyed by it: a
+    prefix built without the clip images is not the full context's).
 
     ``select(index)`` picks clips (e.g. N of a 20-clip probe pool). A causal prefix cannot
     be gathered from a longer one, so a selection computes its own prefix, memoised by the
@@ -68,7 +70,7 @@ class QwenContextCache:
 
     def __init__(self, model: QwenActionModel, batch: dict[str, Any]) -> None:
         self.model, self.batch = model, batch
-        self._prefixes: list[PrefixCache] | None = None
+        self._prefixes: dict[str, list[PrefixCache]] = {}
         self._memo: collections.OrderedDict[tuple, QwenContextCache] = collections.OrderedDict()
 
     def __len__(self) -> int:
@@ -76,9 +78,11 @@ class QwenContextCache:
         return len(first)
 
     def prefixes(self) -> list[PrefixCache]:
-        if self._prefixes is None:
-            self._prefixes = self.model.encode_prefixes(self.batch)
-        return self._prefixes
+        """The rows' prefixes under the model's current ablation."""
+        key = self.model.ablation
+        if key not in self._prefixes:
+            self._prefixes[key] = self.model.encode_prefixes(self.batch)
+        return self._prefixes[key]
 
     def select(self, clip_index: torch.Tensor) -> QwenContextCache:
         """Clips ``clip_index`` [n] (shared by all rows) or [B, n] of this context."""
@@ -102,6 +106,9 @@ class QwenContextCache:
 
 
 class QwenActionModel(ActionModel):
+    # The paper's ablations: clip images or actions left out of the prompt (``set_ablation``).
+    omitted_ablations = ("no_actions", "no_images", "no_context")
+
     def __init__(
         self,
         backbone: Any,
@@ -113,8 +120,10 @@ class QwenActionModel(ActionModel):
         qcfg: QwenConfig,
         max_context: int,
         max_action_tokens: int,
+        cfg: Any = None,
     ) -> None:
         super().__init__()
+        self.cfg = cfg  # the ModelConfig (ModelPolicy reads obs_mode, clip_steps, ...)
         self.backbone = backbone  # Qwen2_5_VLForConditionalGeneration
         self.tokenizer, self.vocab, self.spec, self.qcfg = tokenizer, vocab, spec, qcfg
         self.variant = variant
@@ -127,9 +136,16 @@ class QwenActionModel(ActionModel):
         self.pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
 
     def set_ablation(self, name: str) -> None:
-        if name not in ABLATIONS:
-            raise ValueError(f"unknown ablation {name!r}: valid are {ABLATIONS}")
+        """Leave the clips' images / actions / the clips out of every later prompt."""
+        valid = ("none", *self.omitted_ablations)
+        if name not in valid:
+            raise ValueError(f"unknown ablation {name!r}: valid are {valid}")
         self.ablation = name
+
+    def encode_pool(self, batch: dict[str, Any]) -> QwenContextCache:
+        """The probe pool; each selection's prefix is computed on first use (see
+        QwenContextCache.select)."""
+        return self.encode_context(batch)
 
     @property
     def device(self) -> torch.device:
@@ -137,11 +153,14 @@ class QwenActionModel(ActionModel):
 
     # --- shared pieces --------------------------------------------------------------------
 
-    def _vision(self, images: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """[M, 3, H, W] uint8 -> (pixel_values, image_grid_thw) on the model's device."""
+    def _vision(
+        self, images: torch.Tensor | list[torch.Tensor]
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """[M, 3, H, W] uint8 (or M [3, H, W] of any sizes) -> (pixel_values,
+        image_grid_thw) on the model's device."""
         if len(images) == 0:
             return None, None
-        return pixel_values(images.to(self.device), self.qcfg.image_size, self.spec)
+        return pixel_values(images, self.qcfg.image_size, self.spec, self.device)
 
     def _positions(
         self, ids: torch.Tensor, grid: torch.Tensor | None, attention_mask: torch.Tensor | None
@@ -165,7 +184,7 @@ class QwenActionModel(ActionModel):
             ids[b, : len(e.ids)] = torch.tensor(e.ids)
             mask[b, : len(e.ids)] = 1
             labels[b, : len(e.ids)] = torch.tensor(e.labels())
-        images = torch.cat([e.images for e in encoded])  # row-major, as the placeholders
+        images = [im for e in encoded for im in e.images]  # row-major, as the placeholders
         return {"input_ids": ids, "attention_mask": mask, "labels": labels, "images": images}
 
     def loss(self, batch: dict[str, Any]) -> torch.Tensor:
@@ -175,7 +194,8 @@ class QwenActionModel(ActionModel):
                 "action_tokens": action_token_batch(self.action_tokenizer, batch["actions"]),
             }
         encoded = [self.builder.encode(r, True, self.ablation) for r in batch_rows(batch)]
-        inputs = {k: v.to(self.device) for k, v in self.collate(encoded).items()}
+        inputs = self.collate(encoded)
+        inputs = {k: v if k == "images" else v.to(self.device) for k, v in inputs.items()}
         pixels, grid = self._vision(inputs["images"])
         positions = self._positions(inputs["input_ids"], grid, inputs["attention_mask"])
         hidden = self.backbone.model(
@@ -233,7 +253,7 @@ class QwenActionModel(ActionModel):
             enc = self.builder.encode(row, False, self.ablation)
             prefix_ids = enc.ids[: enc.prefix_len]
             _, cache, next_pos = self._prefill(prefix_ids, enc.images[:-1], 0, None)
-            caches.append(PrefixCache(prefix_ids, cache, next_pos))
+            caches.append(PrefixCache(prefix_ids, cache, next_pos, self.ablation))
         return caches
 
     @torch.no_grad()
@@ -267,6 +287,11 @@ class QwenActionModel(ActionModel):
                 logits, cache, pos = self._prefill(enc.ids, enc.images, 0, None)
             else:
                 prefix = context_cache[b if len(context_cache) > 1 else 0]
+                if prefix.ablation != self.ablation:
+                    raise ValueError(
+                        f"the context cache was built with ablation {prefix.ablation!r}, the "
+                        f"model now applies {self.ablation!r}: re-encode the context"
+                    )
                 suffix, query_image = enc.ids[enc.prefix_len :], enc.images[-1:]
                 cache = copy.deepcopy(prefix.cache)  # the prefix stays reusable
                 logits, cache, pos = self._prefill(suffix, query_image, prefix.next_position, cache)
@@ -299,8 +324,9 @@ def _with_placeholder_query(batch: dict[str, Any]) -> dict[str, Any]:
     if "query_obs" in batch:
         return batch
     n = len(batch["context_start"])
-    filled = {
-        "query_obs": torch.zeros(n, 3, 28, 28, dtype=torch.uint8),  # never part of the prefix
+    size = tuple(torch.as_tensor(batch["context_start"]).shape[-2:]) if n else (28, 28)
+    filled = {  # the clips' own size: the query image is never part of the prefix
+        "query_obs": torch.zeros(n, 3, *size, dtype=torch.uint8),
         "instruction": [""] * n,
         "camera": batch.get("camera", torch.zeros(n, 2)),
     }

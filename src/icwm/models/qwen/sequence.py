@@ -55,20 +55,27 @@ class PatchSpec:
 
 
 def pixel_values(
-    images: torch.Tensor, size: int, spec: PatchSpec
+    images: torch.Tensor | list[torch.Tensor],
+    size: int,
+    spec: PatchSpec,
+    device: torch.device | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Qwen2-VL patches of square images, computed in torch on the images' device.
+    """Qwen2-VL patches of square images, computed in torch on ``device``.
 
-    images: [M, 3, H, W] uint8 -> (pixel_values [M * g * g, 3 * tp * p * p] float32,
-    image_grid_thw [M, 3] long) with g = size / patch. Same layout and normalisation as
-    transformers' Qwen2VLImageProcessor (checked in the tests) without its PIL round trip.
+    images: [M, 3, H, W] uint8, or a list of M [3, H, W] uint8 images of any sizes ->
+    (pixel_values [M * g * g, 3 * tp * p * p] float32, image_grid_thw [M, 3] long) with
+    g = size / patch. Same layout and normalisation as transformers' Qwen2VLImageProcessor
+    (checked in the tests) without its PIL round trip. Every image is resized on its own
+    (the same op whatever else is in the batch), so a prompt's pixels do not depend on
+    how its images are grouped: the cached and the uncached paths see the same values.
     """
-    if images.ndim != 4 or images.shape[1] != 3:
-        raise ValueError(f"images must be [M, 3, H, W], got {tuple(images.shape)}")
-    x = images.float() / 255.0
-    if x.shape[-2:] != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False)
-        x = x.clamp(0.0, 1.0)
+    if isinstance(images, torch.Tensor):
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be [M, 3, H, W], got {tuple(images.shape)}")
+        groups = [images]
+    else:
+        groups = _same_size_runs(images)
+    x = torch.cat([_unit_square(g.to(device or g.device), size) for g in groups])
     mean = torch.tensor(spec.mean, device=x.device).view(1, 3, 1, 1)
     std = torch.tensor(spec.std, device=x.device).view(1, 3, 1, 1)
     x = (x - mean) / std
@@ -81,19 +88,42 @@ def pixel_values(
     return x.reshape(m * g * g, 3 * tp * p * p), grid
 
 
+def _same_size_runs(images: list[torch.Tensor]) -> list[torch.Tensor]:
+    """[3, H, W] images -> consecutive runs of one size, each stacked [m, 3, H, W]."""
+    runs: list[list[torch.Tensor]] = []
+    for im in images:
+        if im.ndim != 3 or im.shape[0] != 3:
+            raise ValueError(f"each image must be [3, H, W], got {tuple(im.shape)}")
+        if runs and runs[-1][0].shape == im.shape:
+            runs[-1].append(im)
+        else:
+            runs.append([im])
+    return [torch.stack(r) for r in runs]
+
+
+def _unit_square(images: torch.Tensor, size: int) -> torch.Tensor:
+    """[m, 3, H, W] uint8 -> [m, 3, size, size] float in [0, 1] (bicubic, antialiased)."""
+    x = images.float() / 255.0
+    if x.shape[-2:] != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False)
+        x = x.clamp(0.0, 1.0)
+    return x
+
+
 @dataclasses.dataclass
 class EncodedPrompt:
     """One row's token ids and images.
 
     ids:          [L] token ids, image pads expanded to tokens_per_image each
-    images:       [M, 3, H, W] uint8, in order of appearance (the query image last)
+    images:       [M, 3, H, W] uint8 in order of appearance (the query image last); a list
+                  of [3, H, W] where the sizes differ
     prefix_len:   tokens before the query image (the cacheable context prefix)
     target_start: index of the first action token of the answer (None: prompt only)
     target_len:   answer tokens that carry a label (action tokens + end token)
     """
 
     ids: list[int]
-    images: torch.Tensor
+    images: torch.Tensor | list[torch.Tensor]
     prefix_len: int
     target_start: int | None = None
     target_len: int = 0
@@ -220,18 +250,12 @@ class PromptBuilder:
             enc.target_len = len(target)
         return enc
 
-    def _stack(self, images: list[torch.Tensor]) -> torch.Tensor:
-        """[M, 3, H, W] uint8; images of other sizes than the first are resized to the model's."""
+    def _stack(self, images: list[torch.Tensor]) -> torch.Tensor | list[torch.Tensor]:
+        """[M, 3, H, W] uint8 when all images have one size, else the list itself: images
+        are resized to the model's size only in ``pixel_values``, each on its own."""
         if all(im.shape == images[0].shape for im in images):
             return torch.stack(images)
-        size = (self.qcfg.image_size,) * 2
-        resized = [
-            F.interpolate(im[None].float(), size=size, mode="bilinear", antialias=True)[0]
-            if im.shape[-2:] != size
-            else im.float()
-            for im in images
-        ]
-        return torch.stack(resized).round().clamp(0, 255).to(torch.uint8)
+        return list(images)
 
     def _expand_images(self, raw: list[int], n_images: int) -> list[int]:
         if sum(t == self.image_pad_id for t in raw) != n_images:
