@@ -320,3 +320,63 @@ def test_weights_round_trip_through_safetensors_like_a_training_checkpoint(
     safetensors.torch.load_model(fresh, str(tmp_path / "model.safetensors"))
     expected = trained.generate(batch, max_new_tokens=6)
     assert fresh.generate(batch, max_new_tokens=6) == expected
+
+
+# --- cached == uncached for any image size and every ablation -----------------------------
+
+PROMPT_ABLATIONS = ("none", "no_actions", "no_images", "no_context")
+
+
+@pytest.mark.parametrize("size", [64, IMAGE])  # the env's 64 px (resized) and the model's
+def test_cached_equals_uncached_for_every_ablation(trained, action_tokenizer, size):
+    """Same pixel values fed to the vision tower, first-step logits within 1e-4 and the same
+    generated ids, with one context cache reused across ablations (keyed by them)."""
+    batch = make_batch(action_tokenizer, b=1, n=3, seed=11, size=size)
+    query = {k: batch[k] for k in ("query_obs", "instruction", "camera")}
+    seen: list[torch.Tensor] = []
+    vision = trained._vision
+
+    def recording(images):
+        out = vision(images)
+        if out[0] is not None:
+            seen.append(out[0])
+        return out
+
+    context = trained.encode_pool(batch)  # built under "none"; others built on first use
+    try:
+        trained._vision = recording
+        for ablation in PROMPT_ABLATIONS:
+            trained.set_ablation(ablation)
+            seen.clear()
+            uncached = trained.generate(batch, max_new_tokens=8)
+            full_pixels = torch.cat(seen)
+            seen.clear()
+            cached = trained.generate(query, context_cache=context, max_new_tokens=8)
+            assert cached == uncached, ablation
+            # The prefix's images were patched in encode_prefixes; re-encode to record them.
+            seen.clear()
+            prefix = trained.encode_prefixes(batch)[0]
+            enc = trained.builder.encode(row(batch), False, ablation)
+            suffix, query_image = enc.ids[enc.prefix_len :], enc.images[-1:]
+            start, kv = prefix.next_position, copy.deepcopy(prefix.cache)
+            first, _, _ = trained._prefill(suffix, query_image, start, kv)
+            assert torch.equal(torch.cat(seen), full_pixels), ablation
+            full_logits, _, _ = trained._prefill(enc.ids, enc.images, 0, None)
+            torch.testing.assert_close(first, full_logits, atol=1e-4, rtol=0)
+    finally:
+        del trained._vision
+        trained.set_ablation("none")
+    assert set(context._prefixes) == set(PROMPT_ABLATIONS)  # one prefix per ablation
+
+
+def test_a_prefix_of_another_ablation_is_refused(trained, action_tokenizer):
+    batch = make_batch(action_tokenizer, b=1, seed=12)
+    prefixes = trained.encode_context(batch).prefixes()  # "none"
+    trained.set_ablation("no_images")
+    try:
+        with pytest.raises(ValueError, match="built with ablation 'none'"):
+            trained.generate(batch, context_cache=prefixes, max_new_tokens=2)
+    finally:
+        trained.set_ablation("none")
+    with pytest.raises(ValueError, match="valid are"):
+        trained.set_ablation("false_context")  # data-side: the policy swaps the pool
