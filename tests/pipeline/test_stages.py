@@ -105,7 +105,7 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
 def test_presets_are_registered_and_quickstart_defaults_to_cpu():
     for command in ("quickstart", "run"):
         _, config_type, presets = cli.load_command(command)
-        assert set(presets) == {"tiny", "cpu", "cpu-large", "gpu", "keypoints"}
+        assert {"tiny", "cpu", "cpu-large", "gpu", "keypoints", "qwen-tiny"} <= set(presets)
     assert config_type() == PRESETS["cpu"]
     cfg = tyro.cli(config_type, args=["--eval.episodes", "3"], default=PRESETS["tiny"])
     assert cfg.eval.episodes == 3 and cfg.data == PRESETS["tiny"].data

@@ -15,6 +15,7 @@ from typing import Literal
 
 from icwm.envs.psi import CameraConfig
 from icwm.models.config import ModelConfig
+from icwm.models.qwen.config import QwenConfig
 
 VARIANTS = ("mv", "exp", "icwm")
 ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
@@ -106,6 +107,9 @@ class TrainStage:
     # machine shared with other jobs (measured), the default is faster alone. (not hashed)
     threads: int = 0
     ckpt_every: int = 200  # (not hashed) a killed run resumes from the last one
+    # Write the tiny randomly initialised Qwen2.5-VL (icwm.models.qwen.tiny, no download)
+    # under <out>/qwen-tiny and train model.backbone="qwen" on it (the qwen-tiny preset).
+    qwen_tiny: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +158,8 @@ class PipelineConfig:
             raise ValueError(
                 "train.model.freeze_image_encoder needs train.encoder_pretrain_steps > 0"
             )
+        if self.train.qwen_tiny and self.train.model.backbone != "qwen":
+            raise ValueError("train.qwen_tiny writes a Qwen checkpoint: model.backbone='qwen'")
         if self.train.model.use_proprio:
             raise ValueError("no proprio: with it one image reveals the azimuth (MISSION.md)")
 
@@ -178,6 +184,40 @@ _TINY_MODEL = ModelConfig(
 )
 
 PRESETS: dict[str, PipelineConfig] = {
+    # The paper's backbone end to end on a CPU: the tiny random Qwen2.5-VL (2 layers, 64
+    # wide), 64 px renders resized to 56 px (4 tokens per image), N=5, a few steps per
+    # variant, probing on two seen and two unseen views. Checks the path, not success.
+    "qwen-tiny": PipelineConfig(
+        out="runs/qwen-tiny",
+        data=DataStage(episodes=8, train_probes=10, train_probes_per_scene=5, workers=1),
+        train=TrainStage(
+            model=ModelConfig(
+                backbone="qwen",
+                obs_mode="rgb",
+                n_context=5,
+                max_action_tokens=12,
+                qwen=QwenConfig(dtype="float32", image_size=56),
+            ),
+            steps=4,
+            batch_size=4,
+            lr=1e-3,
+            warmup_steps=1,
+            ckpt_every=4,
+            encoder_pretrain_steps=0,
+            threads=1,
+            qwen_tiny=True,
+        ),
+        eval=EvalStage(
+            azimuths="30,60,45,135",
+            episodes=1,
+            max_steps=10,
+            n_probes=20,
+            ablations=("no_images",),
+            ablation_azimuths="45",
+            workers=1,
+        ),
+        preset="qwen-tiny",
+    ),  # fmt: skip
     # CI: every stage on a handful of episodes; asserts structure, not success.
     "tiny": PipelineConfig(
         out="runs/quickstart-tiny",

@@ -37,6 +37,10 @@ class Layout:
     def encoder(self) -> Path:
         return self.root / "encoder"
 
+    @property
+    def qwen_tiny(self) -> Path:
+        return self.root / "qwen-tiny"
+
     def run_dir(self, variant: str) -> Path:
         return self.root / "checkpoints" / variant
 
@@ -152,8 +156,11 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str):
         path=str(lay.dataset), views=cfg.data.azimuths, obs_mode=t.model.obs_mode,
         context_source=t.context_source, in_memory=True, seed=t.seed,
     )  # fmt: skip
+    model = cfg.model_for(variant)
+    if t.qwen_tiny:
+        model = dataclasses.replace(model, qwen_path=str(lay.qwen_tiny))
     return TrainConfig(
-        model=cfg.model_for(variant), data=data, tokenizer=str(lay.tokenizer),
+        model=model, data=data, tokenizer=str(lay.tokenizer),
         out=str(lay.run_dir(variant)), steps=t.steps, batch_size=t.batch_size, lr=t.lr,
         warmup_steps=t.warmup_steps, seed=t.seed, mixed_precision=t.mixed_precision,
         context_pool_per_view=t.context_pool_per_view if variant == "icwm" else 0,
@@ -261,6 +268,16 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
         enc_cfg = encoder_config(cfg, lay)
         h_data = config_hash("encoder", h_data, _hashed(enc_cfg, *_SPEED))
         stages.append(Stage("encoder", h_data, lambda: pretrain_encoder(enc_cfg), _rm(lay.encoder)))
+
+    if cfg.train.qwen_tiny:
+        from icwm.models.qwen.tiny import write_tiny_checkpoint
+
+        seed = cfg.train.seed
+        h_tok = config_hash("qwen_tiny", h_tok, seed)
+        stages.append(
+            Stage("qwen_tiny", h_tok, lambda: write_tiny_checkpoint(lay.qwen_tiny, seed=seed),
+                  _rm(lay.qwen_tiny))
+        )  # fmt: skip
 
     # Each model is evaluated right after it is trained, so a long run shows its first
     # numbers early; the ablations (of icwm) come last.

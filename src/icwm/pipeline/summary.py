@@ -44,8 +44,15 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         f"- preset `{cfg.preset}`; output `{cfg.out}`",
         f"- tasks `{d.tasks}`: {d.episodes} expert demos per task, replayed and rendered "
         f"from the `{d.azimuths}` azimuths {seen}",
-        f"- model: small backbone, {encoder}, {m.clip_layout} clip tokens, d_model {m.d_model}, "
-        f"{m.n_layer} layers ({size}); icwm reads N={m.n_context} clips of {m.clip_steps} "
+        (
+            f"- model: small backbone, {encoder}, {m.clip_layout} clip tokens, d_model "
+            f"{m.d_model}, {m.n_layer} layers ({size})"
+            if m.backbone == "small"
+            else f"- model: Qwen2.5-VL ({'tiny, random' if t.qwen_tiny else m.qwen_path}), "
+            f"images resized to {m.qwen.image_size or d.image_size} px, FAST action tokens "
+            f"({size})"
+        )
+        + f"; icwm reads N={m.n_context} clips of {m.clip_steps} "
         f"steps from `{t.context_source}`"
         + (f" ({d.train_probes} per training view)" if t.context_source == "probes" else "")
         + ("; clip encoder with action x motion products" if m.clip_bilinear else ""),
