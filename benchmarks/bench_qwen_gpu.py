@@ -1,6 +1,8 @@
 """Inference latency of the Qwen2.5-VL backbone: ms per inference step (one action chunk:
 prefill + greedy decoding) for MV and ICWM with N=3 and N=5 clips, with and without the
-context key/value prefix cache, at the paper's image size (224 px).
+context key/value prefix cache, at the paper's image size (224 px): uncached, a sample of
+N clips held for the episode (its prefix cached), and N clips resampled from a 20-clip probe
+pool at every step (the paper's deployment).
 
 The model is randomly initialised with the published Qwen2.5-VL-3B dimensions (nothing is
 downloaded), so only timings mean anything. A random model would stop or ramble at random,
@@ -43,6 +45,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=None, help="timed steps (default 20, tiny 3)")
     p.add_argument("--warmup", type=int, default=None, help="untimed steps (default 3, tiny 1)")
     p.add_argument("--contexts", default="3,5", help="ICWM clip counts, comma-separated")
+    p.add_argument("--pool", type=int, default=20, help="probe pool size (resampled from)")
     p.add_argument("--action-tokens", type=int, default=20, help="tokens decoded per step")
     p.add_argument("--clip-tokens", type=int, default=20, help="action tokens per clip")
     p.add_argument("--image-size", type=int, default=None, help="default 224 (tiny: 56)")
@@ -147,19 +150,30 @@ def main(argv: list[str] | None = None) -> list[dict]:
     )
     rows = []
     for n in [0, *args.contexts]:
-        batch = make_batch(n, args.image_size, rng)
+        pool = make_batch(args.pool if n else 0, args.image_size, rng)  # the probe pool
+        query = {k_: pool[k_] for k_ in ("query_obs", "instruction", "camera")}
+        held_index = torch.arange(n)
+        batch = {**query, **{k_: v[:, held_index] for k_, v in pool.items() if k_ not in query}}
         prompt_len = len(model.builder.encode({k_: v[0] for k_, v in batch.items()}, False).ids)
         sync()
         start = time.perf_counter()
-        context = model.encode_context(batch)  # the prefix, once per fixed context
+        context = model.encode_pool(pool)  # once per deployment
+        held = context.select(held_index)
+        held.prefixes()  # the held sample's prefix, once per episode
         sync()
         prefix_ms = (time.perf_counter() - start) * 1e3
+        draws = np.random.default_rng(1)
 
         def uncached(batch=batch):
             model.generate(batch, max_new_tokens=k, min_new_tokens=k)
 
-        def cached(batch=batch, context=context):
-            model.generate(batch, context_cache=context, max_new_tokens=k, min_new_tokens=k)
+        def held_step(held=held, query=query):
+            model.generate(query, context_cache=held, max_new_tokens=k, min_new_tokens=k)
+
+        def resampled(context=context, n=n, query=query, draws=draws):
+            index = torch.as_tensor(draws.choice(args.pool, size=n, replace=False))
+            chosen = context.select(index) if n else context
+            model.generate(query, context_cache=chosen, max_new_tokens=k, min_new_tokens=k)
 
         rows.append(
             {
@@ -167,19 +181,24 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "prompt_tokens": prompt_len,
                 "prefix_ms": prefix_ms,
                 "uncached_ms": time_steps(uncached, args.steps, args.warmup, sync),
-                "cached_ms": time_steps(cached, args.steps, args.warmup, sync),
+                "held_ms": time_steps(held_step, args.steps, args.warmup, sync),
+                "resampled_ms": time_steps(resampled, args.steps, args.warmup, sync),
             }
         )
     base = rows[0]["uncached_ms"]
-    print(f"{'':12} {'prompt':>7} {'no cache':>10} {'x MV':>6} {'cache':>10} {'x MV':>6} "
-          f"{'prefix once':>12}")  # fmt: skip
+    print(f"{'':12} {'prompt':>7} {'no cache':>10} {'x MV':>6} {'held':>10} {'x MV':>6} "
+          f"{'resampled':>10} {'x MV':>6} {'prefix once':>12}")  # fmt: skip
     for r in rows:
         print(
             f"{r['name']:12} {r['prompt_tokens']:7d} {r['uncached_ms']:8.1f}ms "
-            f"{r['uncached_ms'] / base:6.2f} {r['cached_ms']:8.1f}ms {r['cached_ms'] / base:6.2f} "
-            f"{r['prefix_ms']:10.1f}ms"
+            f"{r['uncached_ms'] / base:6.2f} {r['held_ms']:8.1f}ms {r['held_ms'] / base:6.2f} "
+            f"{r['resampled_ms']:8.1f}ms {r['resampled_ms'] / base:6.2f} {r['prefix_ms']:10.1f}ms"
         )
-    print("ratios are against MV without cache, measured in this run")
+    print(
+        f"held: one sample of N clips per episode (its prefix cached); resampled: N of a "
+        f"{args.pool}-clip pool drawn every step (the paper); ratios are against MV without "
+        "cache, measured in this run"
+    )
     return rows
 
 

@@ -30,12 +30,13 @@ def test_refuses_the_3b_shape_without_a_gpu(monkeypatch):
 
 def test_tiny_run_prints_each_setting_and_its_ratio_to_mv(capsys):
     bench = load_bench()
-    argv = ["--tiny", "--steps", "1", "--warmup", "0", "--contexts", "1,2"]
+    argv = ["--tiny", "--steps", "1", "--warmup", "0", "--contexts", "1,2", "--pool", "4"]
     rows = bench.main([*argv, "--action-tokens", "2", "--clip-tokens", "3"])
     out = capsys.readouterr().out
     assert [r["name"] for r in rows] == ["mv", "icwm N=1", "icwm N=2"]
     for r in rows:
-        assert r["uncached_ms"] > 0 and r["cached_ms"] > 0 and r["name"] in out
+        assert r["name"] in out
+        assert r["uncached_ms"] > 0 and r["held_ms"] > 0 and r["resampled_ms"] > 0
     # Each clip adds two images (4 tokens + vision start/end each at 56 px) and 3 actions.
     per_clip = rows[2]["prompt_tokens"] - rows[1]["prompt_tokens"]
     assert per_clip >= 2 * 6 + 3 and rows[1]["prompt_tokens"] - rows[0]["prompt_tokens"] > per_clip

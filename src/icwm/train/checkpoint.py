@@ -7,8 +7,10 @@ Layout of a run directory::
     <run>/tb/                         TensorBoard events
     <run>/checkpoints/latest          text file naming the newest complete checkpoint
     <run>/checkpoints/step_00001000/
-        model.safetensors             weights (tied tensors stored once)
-        optimizer.pt  scheduler.pt    torch state dicts
+        model.safetensors             weights (tied tensors stored once), gathered from every
+                                      process by accelerate (DDP, FSDP full state dict, ZeRO)
+        optimizer.pt  scheduler.pt    torch state dicts (optimizer_rank{r}.pt per process
+                                      where the optimizer is sharded: FSDP, DeepSpeed)
         rng_rank{r}.pt                python / numpy / torch (/ cuda) RNG states per process
         trainer_state.json            step, epoch, samples seen, world size
         config.json  tokenizer/       so one checkpoint directory is self-contained
@@ -107,11 +109,13 @@ def save_checkpoint(
     config_json: str,
     tokenizer_dir: Path,
     keep: int,
+    state_dict: dict[str, torch.Tensor] | None = None,
 ) -> Path:
     """Write checkpoint ``step`` under ``ckpt_root`` (every process calls this; ``model`` is
-    the unwrapped model). Returns the final directory."""
-    import safetensors.torch
-
+    the unwrapped model). ``state_dict``: its full weights as the main process holds them
+    after ``accelerator.get_state_dict`` (which every process must call: under FSDP or
+    ZeRO-3 it gathers the shards); None: ``model.state_dict()`` (one process, DDP).
+    Returns the final directory."""
     name = step_name(step)
     tmp, final = ckpt_root / f".tmp-{name}", ckpt_root / name
     if accelerator.is_main_process:
@@ -120,9 +124,12 @@ def save_checkpoint(
         tmp.mkdir()
     accelerator.wait_for_everyone()
     torch.save(rng_state(), tmp / f"rng_rank{accelerator.process_index}.pt")
+    if optimizer_sharded(accelerator):
+        torch.save(optimizer.state_dict(), tmp / f"optimizer_rank{accelerator.process_index}.pt")
     if accelerator.is_main_process:
-        safetensors.torch.save_model(model, str(tmp / MODEL_FILE))
-        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+        save_weights(model, state_dict, tmp / MODEL_FILE)
+        if not optimizer_sharded(accelerator):
+            torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
         torch.save(scheduler.state_dict(), tmp / "scheduler.pt")
         scaler = getattr(accelerator, "scaler", None)
         if scaler is not None:
@@ -145,6 +152,32 @@ def save_checkpoint(
         _prune(ckpt_root, keep)
     accelerator.wait_for_everyone()
     return final
+
+
+def optimizer_sharded(accelerator: Any) -> bool:
+    """Whether each process holds only its own shard of the optimizer state."""
+    kind = str(getattr(accelerator, "distributed_type", ""))
+    return "FSDP" in kind or "DEEPSPEED" in kind
+
+
+def save_weights(
+    model: torch.nn.Module, state_dict: dict[str, torch.Tensor] | None, path: Path
+) -> None:
+    """``state_dict`` (default ``model.state_dict()``) as safetensors, tied tensors once
+    (the names ``safetensors.torch.save_model`` would drop, so ``load_model`` reads it)."""
+    import safetensors.torch
+
+    own = model.state_dict()
+    state = own if state_dict is None else state_dict
+    missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    if missing or extra:
+        raise CheckpointError(
+            f"the gathered state dict does not match the model: missing {missing[:5]}, "
+            f"unexpected {extra[:5]}"
+        )
+    drop = {n for names in safetensors.torch._remove_duplicate_names(own).values() for n in names}
+    tensors = {k: v.detach().cpu().contiguous() for k, v in state.items() if k not in drop}
+    safetensors.torch.save_file(tensors, str(path), metadata={"format": "pt"})
 
 
 def _prune(ckpt_root: Path, keep: int) -> None:
@@ -233,10 +266,17 @@ def load_weights(model: torch.nn.Module, ckpt: Path) -> None:
 
 
 def load_training_state(
-    ckpt: Path, *, accelerator: Any, model: torch.nn.Module, optimizer: Any, scheduler: Any
+    ckpt: Path,
+    *,
+    accelerator: Any,
+    model: torch.nn.Module,
+    optimizer: Any,
+    scheduler: Any,
+    weights: bool = True,
 ) -> dict[str, Any]:
-    """Restore weights, optimizer, scheduler, scaler and this process's RNG states from a
-    verified checkpoint; returns its trainer_state (step, epoch, ...)."""
+    """Restore weights (unless ``weights=False``: the loop loads them into the unwrapped
+    model before ``accelerator.prepare`` shards it), optimizer, scheduler, scaler and this
+    process's RNG states from a verified checkpoint; returns its trainer_state."""
     verify_checkpoint(ckpt)
     state = json.loads((ckpt / STATE_FILE).read_text())
     if state["world_size"] != accelerator.num_processes:
@@ -245,8 +285,14 @@ def load_training_state(
             f"checkpoint {ckpt} was written by {state['world_size']} processes, this run has "
             f"{accelerator.num_processes}; resume with the same number of processes"
         )
-    load_weights(model, ckpt)
-    optimizer.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True))
+    if weights:
+        load_weights(model, ckpt)
+    opt_file = (
+        f"optimizer_rank{accelerator.process_index}.pt"
+        if optimizer_sharded(accelerator)
+        else "optimizer.pt"
+    )
+    optimizer.load_state_dict(torch.load(ckpt / opt_file, weights_only=True))
     scheduler.load_state_dict(torch.load(ckpt / "scheduler.pt", weights_only=True))
     scaler = getattr(accelerator, "scaler", None)
     if scaler is not None and (ckpt / "scaler.pt").exists():

@@ -168,6 +168,9 @@ def fit(
     # The scheduler is stepped by hand, not prepared: accelerate's wrapper would step it
     # once per process per step.
     scheduler = build_scheduler(optimizer, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
+    if resume_from is not None:  # the full weights, before FSDP / ZeRO shard them
+        ckpt_io.verify_checkpoint(resume_from)
+        ckpt_io.load_weights(model, resume_from)
     wrapped, optimizer = accelerator.prepare(LossModule(model), optimizer)
     unwrapped = accelerator.unwrap_model(wrapped).model
 
@@ -179,6 +182,7 @@ def fit(
             model=unwrapped,
             optimizer=optimizer,
             scheduler=scheduler,
+            weights=False,
         )
         start_step, samples_seen = state["step"], state["samples_seen"]
         accelerator.print(f"resumed from {resume_from} at step {start_step}")
@@ -263,6 +267,13 @@ def fit(
         if done % cfg.ckpt_every == 0 or done == cfg.steps:
             _, epochs = global_batch(step, len(dataset), cfg.batch_size, cfg.seed)
             epoch = int(epochs[-1])
+            # Every process takes part (FSDP / ZeRO-3 gather the shards); keys of LossModule.
+            full = accelerator.get_state_dict(wrapped)
+            state_dict = (
+                None
+                if full is None or not accelerator.is_main_process
+                else {k.removeprefix("model."): v for k, v in full.items()}
+            )
             ckpt_io.save_checkpoint(
                 run_dir / "checkpoints",
                 done,
@@ -280,6 +291,7 @@ def fit(
                 config_json=_config_json(cfg),
                 tokenizer_dir=run_dir / "tokenizer",
                 keep=cfg.keep_checkpoints,
+                state_dict=state_dict,
             )
     bar.close()
     if writer is not None:
