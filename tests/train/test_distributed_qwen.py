@@ -59,10 +59,10 @@ def _torchrun(root: Path, name: str, stop_after: int) -> None:
     script.write_text(SCRIPT)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone"]
     cmd += [str(script), str(root), str(root / name), str(stop_after)]
-    subprocess.run(cmd, check=True, timeout=600)
+    subprocess.run(cmd, check=True, timeout=1800)  # startup alone took 6 min at load 13
 
 
-@pytest.mark.slow  # two torchrun launches of two processes each: ~1-3 min here
+@pytest.mark.slow  # three torchrun launches of two processes: 5-20 min on the busy 2 cores
 def test_two_process_qwen_run_gathers_and_resumes_exactly(tmp_path):
     import safetensors.torch
 
