@@ -62,6 +62,7 @@ def _torchrun(root: Path, name: str, stop_after: int) -> None:
     subprocess.run(cmd, check=True, timeout=1800)  # startup alone took 6 min at load 13
 
 
+@pytest.mark.timeout(3000)
 @pytest.mark.slow  # three torchrun launches of two processes: 5-20 min on the busy 2 cores
 def test_two_process_qwen_run_gathers_and_resumes_exactly(tmp_path):
     import safetensors.torch
