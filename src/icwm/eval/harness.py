@@ -50,6 +50,7 @@ def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
         context_sampling=cfg.context_sampling,
         ablation=cfg.ablation,
         device=device,
+        ablation_mode=cfg.ablation_mode,
     )
 
 
