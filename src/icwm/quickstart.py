@@ -8,7 +8,8 @@ icwm quickstart --eval.episodes 10     # any stage setting can be overridden
 
 from __future__ import annotations
 
-from icwm.pipeline.config import PRESETS, PipelineConfig
+from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.run import run_pipeline
 
 __all__ = ["PRESETS", "PipelineConfig", "quickstart", "run"]

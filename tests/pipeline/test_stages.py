@@ -10,7 +10,8 @@ import pytest
 import tyro
 
 from icwm import cli
-from icwm.pipeline.config import PRESETS, PipelineConfig
+from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.stages import StageRunner
 from icwm.pipeline.steps import Layout, plan
 

@@ -15,6 +15,7 @@ import dataclasses
 
 from icwm.envs.psi import resolve_azimuths
 from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.steps import runs
 
 # Seconds per unit: (this CPU, one GPU). Render: one frame at <= 256 px; physics: one
 # control step; reset: one episode reset with its settle steps; build: one scene.
@@ -113,12 +114,13 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
         f"{d.image_size} px", f"{frames} frames", both("render", frames),
         both("build", n_tasks))  # fmt: skip
     if t.context_source == "probes":
-        scenes = -(-d.train_probes // d.train_probes_per_scene)
-        renders = 2 * d.train_probes * views
-        add("probe", "the dataset's first task", f"probes/random x {views} pools of "
-            f"{d.train_probes} clips", f"{scenes} scenes, {renders} frames",
+        settings = len(cfg.camera_settings)  # one probe stage per camera setting
+        scenes = -(-d.train_probes // d.train_probes_per_scene) * settings
+        renders = 2 * d.train_probes * views * settings
+        add("probe", "the dataset's first task", f"probes/random x {views * settings} pools "
+            f"of {d.train_probes} clips", f"{scenes} scenes, {renders} frames",
             both("render", renders), both("reset", scenes),
-            both("physics", d.train_probes * t.model.clip_steps))  # fmt: skip
+            both("physics", d.train_probes * t.model.clip_steps * settings))  # fmt: skip
     add("tokenizer", "demo actions", f"{root}/tokenizer ({cfg.tokenizer.kind}, vocab "
         f"{cfg.tokenizer.vocab_size})", f"{demo_steps} actions", (10.0, 10.0))  # fmt: skip
     if t.encoder_pretrain_steps:
@@ -132,22 +134,25 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     # a failed episode runs to its task's limit: the step counts are upper bounds
     limits = [e.max_steps or lim for _, _, lim in tasks]
     chunk = e.execute_steps or t.model.chunk
-    for v in t.variants:
+    shift_views = len(resolve_azimuths(e.shift_azimuths))
+    for v, _, run in runs(cfg):
         n = t.steps * t.batch_size
-        add(f"train_{v}", "dataset, tokenizer" + (", probe pools" if v == "icwm" else ""),
-            f"{root}/checkpoints/{v}", f"{t.steps} steps x batch {t.batch_size} "
+        add(f"train_{run}", "dataset, tokenizer" + (", probe pools" if v == "icwm" else ""),
+            f"{root}/checkpoints/{run}", f"{t.steps} steps x batch {t.batch_size} "
             f"({t.model.backbone})", (n * per_sample[0], n * per_sample[1]))  # fmt: skip
-        runs = [("none", eval_views)] + [(a, abl_views) for a in e.ablations if v == "icwm"]
-        for ablation, nv in runs:
-            eps, per_task = n_tasks * nv * e.episodes, nv * e.episodes
+        evals = [("none", eval_views, e.episodes)]
+        evals += [(a, abl_views, e.episodes) for a in e.ablations if v == "icwm"]
+        evals += [(f"shift {a}={x:g}", shift_views, e.shift_episodes) for a, x in e.shifts]
+        for ablation, nv, n_eps in evals:
+            eps, per_task = n_tasks * nv * n_eps, nv * n_eps
             probing = v == "icwm" and ablation != "no_context"
             probe_steps = e.n_probes * t.model.clip_steps if probing else 0
             steps = per_task * sum(lim + probe_steps for lim in limits)
             replans = per_task * sum(-(-lim // chunk) for lim in limits)
             renders = replans + eps * (2 * e.n_probes if probing else 0)
-            name = f"eval_{v}" if ablation == "none" else f"ablation_{ablation}"
-            add(name, f"checkpoints/{v}", f"results/{name.removeprefix('eval_')}.jsonl",
-                f"{eps} episodes ({n_tasks} tasks x {nv} views x {e.episodes}), <= {steps} "
+            name = f"eval_{run}" if ablation == "none" else f"ablation_{run}_{ablation}"
+            add(name, f"checkpoints/{run}", f"results/{name.removeprefix('eval_')}.jsonl",
+                f"{eps} episodes ({n_tasks} tasks x {nv} views x {n_eps}), <= {steps} "
                 f"steps, {renders} frames", both("physics", steps), both("render", renders),
                 both("reset", 2 * eps), (replans * infer[0], replans * infer[1]))  # fmt: skip
     add("report", "results/*.jsonl", f"{root}/report.md", "tables with intervals", (5.0, 5.0))

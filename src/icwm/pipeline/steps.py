@@ -367,7 +367,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     if cfg.train.qwen_tiny:
         from icwm.models.qwen.tiny import write_tiny_checkpoint
 
-        seed = cfg.train.seed
+        seed = cfg.train.seeds[0]
         h_tok = config_hash("qwen_tiny", h_tok, seed)
         stages.append(
             Stage("qwen_tiny", h_tok, lambda: write_tiny_checkpoint(lay.qwen_tiny, seed=seed),

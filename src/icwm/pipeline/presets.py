@@ -1,0 +1,309 @@
+"""The named presets of ``icwm run --preset NAME`` (``icwm quickstart`` runs ``cpu``).
+
+One registry, each name once: ``tiny`` (CI), ``cpu`` (the quickstart), ``cpu-large``,
+``gpu`` (the paper's scale of data; not runnable here), ``science`` (several seeds and
+camera settings: the benchmark of docs/science.md), ``keypoints`` (perfect keypoints),
+and the LIBERO and Qwen presets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from icwm.models.config import ModelConfig
+from icwm.models.qwen.config import QwenConfig
+from icwm.pipeline.config import DataStage, EvalStage, PipelineConfig, TokenizerStage, TrainStage
+
+_TINY_MODEL = ModelConfig(
+    obs_mode="rgb",
+    clip_layout="fused",
+    d_model=32,
+    n_layer=1,
+    n_head=2,
+    conv_channels=(8, 8),
+    spatial_keypoints=4,
+    n_context=2,
+    freeze_image_encoder=True,
+    clip_bilinear=True,
+)
+
+# LIBERO (DataStage.env="libero"): libero_object's instructions are "pick up the <item>
+# and place it in the basket"; the small backbone's word vocabulary needs those words.
+_LIBERO_WORDS = (
+    "pick", "up", "the", "and", "place", "it", "in", "basket", "alphabet", "soup", "cream",
+    "cheese", "salad", "dressing", "bbq", "sauce", "ketchup", "tomato", "butter", "milk",
+    "chocolate", "pudding", "orange", "juice",
+)  # fmt: skip
+_LIBERO_SMALL = dataclasses.replace(
+    PipelineConfig().train.model,
+    instruction_vocab=ModelConfig().instruction_vocab + _LIBERO_WORDS,
+)
+_LIBERO_TINY_MODEL = dataclasses.replace(
+    _TINY_MODEL, instruction_vocab=_LIBERO_SMALL.instruction_vocab
+)
+
+PRESETS: dict[str, PipelineConfig] = {
+    # The paper's backbone end to end on a CPU: the tiny random Qwen2.5-VL (2 layers, 64
+    # wide), 64 px renders resized to 56 px (4 tokens per image), N=5, a few steps per
+    # variant, probing on two seen and two unseen views. Checks the path, not success.
+    "qwen-tiny": PipelineConfig(
+        out="runs/qwen-tiny",
+        data=DataStage(episodes=8, train_probes=10, train_probes_per_scene=5, workers=1),
+        train=TrainStage(
+            model=ModelConfig(
+                backbone="qwen",
+                obs_mode="rgb",
+                n_context=5,
+                max_action_tokens=12,
+                qwen=QwenConfig(dtype="float32", image_size=56),
+            ),
+            steps=4,
+            batch_size=4,
+            lr=1e-3,
+            warmup_steps=1,
+            ckpt_every=4,
+            encoder_pretrain_steps=0,
+            threads=1,
+            qwen_tiny=True,
+        ),
+        eval=EvalStage(
+            azimuths="30,60,45,135",
+            episodes=1,
+            max_steps=10,
+            n_probes=20,
+            ablations=("no_images",),
+            ablation_azimuths="45",
+            workers=1,
+        ),
+        preset="qwen-tiny",
+    ),  # fmt: skip
+    # CI: every stage on a handful of episodes; asserts structure, not success.
+    "tiny": PipelineConfig(
+        out="runs/quickstart-tiny",
+        data=DataStage(
+            tasks="reach_red_block",
+            episodes=8,
+            train_probes=6,
+            train_probes_per_scene=3,
+            workers=1,
+        ),  # fmt: skip
+        train=TrainStage(
+            model=_TINY_MODEL,
+            steps=6,
+            batch_size=8,
+            warmup_steps=2,
+            ckpt_every=3,
+            encoder_pretrain_steps=5,
+            variants=("mv", "exp", "exp_ray", "icwm"),
+        ),  # fmt: skip
+        eval=EvalStage(episodes=1, max_steps=10, n_probes=3, workers=1),
+        preset="tiny",
+    ),
+    # icwm quickstart: the defaults above (reach_red_block, 1000 spread demos, 64 px, an
+    # encoder pretrained on the rendered keypoints, 2-layer fused model).
+    "cpu": PipelineConfig(),
+    # An hour or two: more demos, longer training, 20 episodes per task x viewpoint, and
+    # the ablations on the seen views too.
+    "cpu-large": PipelineConfig(
+        out="runs/quickstart-large",
+        data=DataStage(tasks="reach", episodes=1000),
+        train=TrainStage(
+            model=dataclasses.replace(PipelineConfig().train.model, n_layer=4),
+            steps=4000,
+            batch_size=64,
+        ),
+        eval=EvalStage(episodes=20, ablation_azimuths="all"),
+        preset="cpu-large",
+    ),
+    # The paper's scale of data: all 11 tasks, 200 demos each, 96 px, 50 episodes per task
+    # x viewpoint (550 per viewpoint), a 6-layer small backbone; a GPU job.
+    "gpu": PipelineConfig(
+        out="runs/quickstart-gpu",
+        data=DataStage(tasks="all", episodes=200, image_size=96),
+        # all tasks move the gripper and rotate: FAST's own scale, a larger vocabulary
+        tokenizer=TokenizerStage(vocab_size=1024, scale=10.0),
+        train=TrainStage(
+            model=ModelConfig(
+                obs_mode="rgb",
+                clip_layout="fused",
+                d_model=256,
+                n_layer=6,
+                n_head=8,
+                conv_channels=(32, 64, 64),
+                spatial_keypoints=32,
+            ),
+            steps=30_000,
+            batch_size=256,
+            lr=5e-4,
+            warmup_steps=1000,
+            mixed_precision="bf16",
+            context_source="segments",  # the paper's; these tasks' demos are long enough
+            num_workers=8,
+            ckpt_every=2000,
+        ),
+        eval=EvalStage(episodes=50, ablation_azimuths="all", workers=16),
+        preset="gpu",
+    ),
+    # The science benchmark (issue 17): the quickstart's recipe on RGB from the third-person
+    # camera, no proprio, the box layout, but trained over a spread of camera settings
+    # (elevation 28-42 deg, distance 1.18-1.42 m, fov 41-49 deg around the nominal 35 deg /
+    # 1.3 m / 45 deg; the azimuths stay the protocol's 8), 3 training seeds per model, and
+    # evaluated also at camera settings outside every trained range (elevation 20 / 50,
+    # distance 1.0 / 1.6) on the training azimuths. The demos are split between the
+    # settings, so rendering costs what the quickstart's does.
+    "science": PipelineConfig(
+        out="runs/science",
+        data=DataStage(
+            camera_settings=(
+                (35.0, 1.30, 45.0),
+                (28.0, 1.18, 41.0),
+                (42.0, 1.42, 49.0),
+                (28.0, 1.42, 45.0),
+                (42.0, 1.18, 45.0),
+            ),
+            train_probes=1000,
+        ),  # fmt: skip
+        train=TrainStage(seeds=(0, 1, 2)),
+        eval=EvalStage(
+            ablations=("no_context", "false_context"),
+            shifts=(
+                ("elevation_deg", 20.0),
+                ("elevation_deg", 50.0),
+                ("camera_distance", 1.0),
+                ("camera_distance", 1.6),
+            ),
+            shift_episodes=5,
+        ),  # fmt: skip
+        preset="science",
+    ),
+    # Perfect keypoints (the TCP and the 8 objects projected into the camera; no robot-base
+    # point, no proprio), so one observation does not reveal the azimuth: MV must fail, EXP
+    # must succeed and ICWM must read the azimuth from its clips. One token per keypoint with
+    # Fourier features, the setting that left the no-information plateau quickest in the
+    # synthetic trials (icwm.models.synthetic); the slow test tests/pipeline/
+    # test_keypoints_learning.py runs this preset.
+    "keypoints": PipelineConfig(
+        out="runs/keypoints",
+        # disc: on the default box layout one frame's keypoints reveal the azimuth
+        # (benchmarks/azimuth_from_one_frame.py), so MV would not be context-free.
+        # One task: with the 4 reach tasks even the oracle did not learn to pick the named
+        # object in 700 steps (held-out action cosine 0.31), with one it did (0.88).
+        data=DataStage(tasks="reach_red_block", episodes=1000, start_spread_m=0.08, layout="disc"),
+        train=TrainStage(
+            model=ModelConfig(
+                obs_mode="keypoints",
+                clip_layout="fused",
+                d_model=64,
+                n_layer=2,
+                n_head=4,
+                keypoint_hidden=64,
+                keypoint_tokens=True,
+                keypoint_frequencies=4,
+                # without the products icwm's loss tracked mv's for all 700 steps (1.25 vs
+                # 1.24 at step 570, probe context); with them it fell below exp's (0.88 vs
+                # 0.94): offline runs of this preset's data, 2026-12-13.
+                clip_bilinear=True,
+            ),
+            steps=700,
+            batch_size=256,
+            lr=2e-3,
+            encoder_pretrain_steps=0,  # no images
+            threads=1,
+        ),
+        eval=EvalStage(episodes=20, ablations=("no_context", "false_context")),
+        preset="keypoints",
+    ),
+    # LIBERO end to end, CI-sized (<= 10 min on 2 idle cores; tests/pipeline/
+    # test_libero_tiny.py, slow): 1 scripted-expert demo of libero_object:0 replayed and
+    # rendered from the 8 training azimuths, probe pools per view, the three tiny models,
+    # closed-loop evaluation with probing at one seen (30) and one unseen (45) azimuth.
+    # Asserts that every stage runs, not success.
+    "libero-tiny": PipelineConfig(
+        out="runs/libero-tiny",
+        data=DataStage(
+            env="libero",
+            tasks="libero_object:0",
+            episodes=1,
+            train_probes=6,
+            train_probes_per_scene=3,
+            workers=1,
+        ),
+        train=TrainStage(
+            model=_LIBERO_TINY_MODEL,
+            steps=6,
+            batch_size=8,
+            warmup_steps=2,
+            ckpt_every=3,
+            encoder_pretrain_steps=5,
+            threads=1,
+        ),  # fmt: skip
+        eval=EvalStage(
+            azimuths="30,45",
+            ablation_azimuths="45",
+            episodes=1,
+            max_steps=10,
+            n_probes=3,
+            ablations=("no_context", "false_context"),
+            workers=1,
+        ),  # fmt: skip
+        preset="libero-tiny",
+    ),
+    # LIBERO on this CPU in <= 90 min (estimate: icwm run --preset libero-cpu --dry-run):
+    # 20 expert demos of libero_object:0 from the 8 training azimuths at 64 px, 400 probe
+    # clips per view from 80 scenes, the quickstart's small model, 3 episodes (fixed init
+    # states 0-2) per viewpoint on all 14 azimuths, ablations on the 6 unseen ones.
+    "libero-cpu": PipelineConfig(
+        out="runs/libero-cpu",
+        data=DataStage(
+            env="libero",
+            tasks="libero_object:0",
+            episodes=20,
+            train_probes=400,
+            train_probes_per_scene=5,
+            workers=2,
+        ),  # fmt: skip
+        train=TrainStage(model=_LIBERO_SMALL, steps=1500, batch_size=64, threads=1),
+        eval=EvalStage(episodes=3, ablations=("no_context", "false_context"), workers=2),
+        preset="libero-cpu",
+    ),
+    # The paper's LIBERO configuration, for a GPU cluster (icwm run --preset libero-paper
+    # --dry-run prints the plan): the 4 suites, the official LIBERO HDF5 demos (50 per
+    # task; download them to data/libero first) replayed from the 8 training azimuths at
+    # 224 px, Qwen2.5-VL-3B with FAST tokens (vocab 2048, scale 10), the paper's optimiser
+    # (AdamW, peak lr 5e-5, cosine), demo segments as training context, 50 trials per task
+    # x 14 views, the four context ablations on the unseen views.
+    "libero-paper": PipelineConfig(
+        out="runs/libero-paper",
+        data=DataStage(
+            env="libero",
+            tasks="libero_spatial,libero_object,libero_goal,libero_10",
+            episodes=50,
+            image_size=224,
+            libero_hdf5="data/libero/*/*_demo.hdf5",
+        ),  # fmt: skip
+        tokenizer=TokenizerStage(vocab_size=2048, scale=10.0, normalize="quantile"),
+        train=TrainStage(
+            model=ModelConfig(
+                backbone="qwen",
+                qwen_path="Qwen/Qwen2.5-VL-3B-Instruct",
+                obs_mode="rgb",
+                image_size=224,
+                clip_layout="separate",
+                n_context=5,
+                chunk=5,
+                max_action_tokens=64,
+            ),
+            steps=30_000,
+            batch_size=32,
+            lr=5e-5,
+            warmup_steps=1000,
+            mixed_precision="bf16",
+            context_source="segments",
+            encoder_pretrain_steps=0,
+            num_workers=8,
+            ckpt_every=2000,
+        ),  # fmt: skip
+        eval=EvalStage(episodes=50, execute_steps=0, workers=16),
+        preset="libero-paper",
+    ),
+}
