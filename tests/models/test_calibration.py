@@ -104,3 +104,18 @@ def test_pool_selection_equals_encoding_the_selected_clips():
     }
     torch.testing.assert_close(icwm(batch, picked)[0], icwm(direct)[0], rtol=1e-5, atol=1e-5)
     assert icwm.generate(batch, picked) == icwm.generate(direct)
+
+
+def test_zero_clips_mask_the_token():
+    """The no_context ablation feeds N=0 clips: the calibration token is masked, not a
+    crash (a reshape of the empty feature motion once failed there)."""
+    icwm = _model("icwm")
+    batch = ENV.batch(2, (30.0, 120.0), np.random.default_rng(5))
+    empty = {
+        k: (torch.as_tensor(v)[:, :0] if k.startswith("context_") else v) for k, v in batch.items()
+    }
+    cache = icwm.encode_context(empty)
+    assert cache.clip_motion.shape[:2] == (2, 0)
+    logits, _ = icwm(empty)
+    assert torch.isfinite(logits).all()
+    assert len(icwm.generate(empty)) == 2

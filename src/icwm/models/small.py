@@ -143,7 +143,9 @@ class SmallICWM(ActionModel):
         clip = clip + self.type_embedding(types) + self.clip_slot.weight
         motion, moves = None, None
         if self.calibration is not None:
-            motion, moves = clip_motion(f_start.view(b, n, -1), f_end.view(b, n, -1), actions)
+            motion, moves = clip_motion(
+                f_start.view(b, n, f_start.shape[-1]), f_end.view(b, n, f_end.shape[-1]), actions
+            )
         return ContextCache(
             clip.view(b, n, self.tokens_per_clip, cfg.d_model),
             valid,
