@@ -14,7 +14,9 @@ from icwm.pipeline.dryrun import plan_costs
 from icwm.pipeline.steps import Layout, plan
 
 
-@pytest.mark.parametrize("preset", ["tiny", "libero-tiny", "libero-cpu", "libero-paper"])
+@pytest.mark.parametrize(
+    "preset", ["tiny", "cpu", "science", "qwen-tiny", "libero-tiny", "libero-cpu", "libero-paper"]
+)
 def test_dry_run_lists_exactly_the_planned_stages(preset):
     cfg = PRESETS[preset]
     names = [s.name for s in plan(cfg, Layout(Path(cfg.out)))] + ["report"]

@@ -109,24 +109,32 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
         add("collect", f"{src}, {d.tasks}", out, f"{demos} demos (~{demo_steps} steps)",
             both("build", n_tasks), both("physics", 2 * demo_steps),
             both("reset", 2 * demos))  # fmt: skip
-    frames = demo_steps * views
-    add("render", f"{root}/dataset states", f"views/ x {views} azimuths ({d.azimuths}), "
-        f"{d.image_size} px", f"{frames} frames", both("render", frames),
-        both("build", n_tasks))  # fmt: skip
+    # one render and one probe stage per training camera setting (the demos split
+    # between the settings), named as icwm.pipeline.steps.plan names them
+    settings = cfg.camera_settings
+    suffixes = [""] if len(settings) == 1 else [f"_{k}" for k in range(len(settings))]
+    frames = demo_steps * views // len(settings)
+    for (el, dist, fov), sfx in zip(settings, suffixes, strict=True):
+        add(f"render{sfx}", f"{root}/dataset states", f"views/ x {views} azimuths "
+            f"({d.azimuths}) at ({el:g} deg, {dist:g} m, {fov:g} deg), {d.image_size} px",
+            f"{frames} frames", both("render", frames), both("build", n_tasks))  # fmt: skip
     if t.context_source == "probes":
-        settings = len(cfg.camera_settings)  # one probe stage per camera setting
-        scenes = -(-d.train_probes // d.train_probes_per_scene) * settings
-        renders = 2 * d.train_probes * views * settings
-        add("probe", "the dataset's first task", f"probes/random x {views * settings} pools "
-            f"of {d.train_probes} clips", f"{scenes} scenes, {renders} frames",
-            both("render", renders), both("reset", scenes),
-            both("physics", d.train_probes * t.model.clip_steps * settings))  # fmt: skip
+        scenes = -(-d.train_probes // d.train_probes_per_scene)
+        renders = 2 * d.train_probes * views
+        for sfx in suffixes:
+            add(f"probe{sfx}", "the dataset's first task", f"probes/random x {views} pools "
+                f"of {d.train_probes} clips", f"{scenes} scenes, {renders} frames",
+                both("render", renders), both("reset", scenes),
+                both("physics", d.train_probes * t.model.clip_steps))  # fmt: skip
     add("tokenizer", "demo actions", f"{root}/tokenizer ({cfg.tokenizer.kind}, vocab "
         f"{cfg.tokenizer.vocab_size})", f"{demo_steps} actions", (10.0, 10.0))  # fmt: skip
     if t.encoder_pretrain_steps:
         n = t.encoder_pretrain_steps * 128
         add("encoder", "rendered keypoints", f"{root}/encoder", f"{t.encoder_pretrain_steps}"
             " steps", (n * 5e-4, n * 2e-5))  # fmt: skip
+    if t.qwen_tiny:
+        add("qwen_tiny", "icwm.models.qwen.tiny", f"{root}/qwen-tiny", "a random tiny "
+            "Qwen2.5-VL", (5.0, 5.0))  # fmt: skip
     per_sample = _train_sample_s(cfg)
     infer = QWEN_INFER_S if t.model.backbone == "qwen" else SMALL_INFER_S
     eval_views = len(resolve_azimuths(e.azimuths))
@@ -150,7 +158,12 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
             steps = per_task * sum(lim + probe_steps for lim in limits)
             replans = per_task * sum(-(-lim // chunk) for lim in limits)
             renders = replans + eps * (2 * e.n_probes if probing else 0)
-            name = f"eval_{run}" if ablation == "none" else f"ablation_{run}_{ablation}"
+            if ablation.startswith("shift "):
+                name = f"shift_{run}@{ablation.removeprefix('shift ')}"
+            elif ablation == "none":
+                name = f"eval_{run}"
+            else:  # the one-seed quickstart's names, as plan() gives them
+                name = f"ablation_{ablation}" if run == v else f"ablation_{run}_{ablation}"
             add(name, f"checkpoints/{run}", f"results/{name.removeprefix('eval_')}.jsonl",
                 f"{eps} episodes ({n_tasks} tasks x {nv} views x {n_eps}), <= {steps} "
                 f"steps, {renders} frames", both("physics", steps), both("render", renders),
