@@ -90,9 +90,14 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     cfg = PRESETS[name]
     stages = plan(cfg, Layout(tmp_path))  # builds every Collect/Render/Fit/Train/EvalConfig
     names = [s.name for s in stages]
-    assert names[:2] == ["collect", "render"]
+    settings = cfg.camera_settings
+    renders = ["render"] if len(settings) == 1 else [f"render_{k}" for k in range(len(settings))]
+    assert names[: 1 + len(renders)] == ["collect", *renders]
     variants = ("mv", "exp", "exp_ray", "icwm") if name == "tiny" else ("mv", "exp", "icwm")
-    assert [f"train_{v}" for v in variants] == [n for n in names if "train" in n]
+    from icwm.pipeline.steps import runs
+
+    assert [v for v, _, _ in runs(cfg)] == [v for v in variants for _ in cfg.train.seeds]
+    assert [f"train_{run}" for _, _, run in runs(cfg)] == [n for n in names if "train" in n]
     assert len(set(s.digest for s in stages)) == len(stages)
     assert not cfg.train.model.use_proprio
     # RGB except the keypoints check of the model issue; the data follow the model's mode.
