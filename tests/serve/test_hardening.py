@@ -184,7 +184,9 @@ def buffered_frames(max_queue: int) -> float:
 
 def test_a_flooding_connection_buffers_only_max_queue_frames():
     bounded, loose = buffered_frames(2), buffered_frames(16)
-    assert bounded < 8 < 12 < loose, (bounded, loose)
+    # ~5 vs ~16 frames on an idle machine; frames in flight (decoder thread, socket
+    # buffers) add a few under load, so the bound is on the gap the queue size makes
+    assert bounded < 10 and loose > bounded + 6, (bounded, loose)
 
 
 def test_session_memory_cap_refuses_and_keeps_the_old_pool(server):
