@@ -17,6 +17,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from icwm.envs.probe_targets import rot_from_rotvec
 from icwm.envs.scene import ARM_JOINTS, FINGER_CLOSED, FINGER_OPEN
 
 
@@ -29,16 +30,6 @@ class ControllerConfig:
     ik_iters: int = 2  # warm-started from the last solution: the step is small
     ik_damping: float = 0.03
     rot_weight: float = 0.3  # metres of error per radian in the IK objective
-
-
-def rot_from_rotvec(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation vector [3] -> matrix [3, 3]."""
-    theta = float(np.linalg.norm(w))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = w / theta
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
 
 
 def rotvec_from_rot(r: np.ndarray) -> np.ndarray:

@@ -325,31 +325,21 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     # One render (and probe) stage per training camera setting; with one setting the names
     # are the quickstart's. Each clears only its own views when it has to redo them.
     settings = cfg.camera_settings
-    h_data = h_collect
-    for k, setting in enumerate(settings):
-        suffix = "" if len(settings) == 1 else f"_{k}"
-        keys = None if len(settings) == 1 else setting_keys(cfg, setting)
-        r_cfg = render_config(cfg, lay, k)
-        h_data = config_hash("render", h_data, _hashed(r_cfg, *_SPEED))
-        stages.append(
-            Stage(
-                f"render{suffix}",
-                h_data,
-                lambda r=r_cfg: render(r),
-                _clear_views(lay.dataset, keys),
-            )
-        )
+    jobs = [("render", render_config, render)]
     if cfg.train.context_source == "probes":
+        jobs.append(("probe", probe_config, probe))
+    h_data = h_collect
+    for name, make_cfg, work in jobs:
         for k, setting in enumerate(settings):
             suffix = "" if len(settings) == 1 else f"_{k}"
             keys = None if len(settings) == 1 else setting_keys(cfg, setting)
-            p_cfg = probe_config(cfg, lay, k)
-            h_data = config_hash("probe", h_data, _hashed(p_cfg, *_SPEED))
+            job_cfg = make_cfg(cfg, lay, k)
+            h_data = config_hash(name, h_data, _hashed(job_cfg, *_SPEED))
             stages.append(
                 Stage(
-                    f"probe{suffix}",
+                    f"{name}{suffix}",
                     h_data,
-                    lambda p=p_cfg: probe(p),
+                    lambda w=work, c=job_cfg: w(c),
                     _clear_views(lay.dataset, keys),
                 )
             )
