@@ -37,6 +37,22 @@ def test_libero_through_gymnasium_make_and_env_checker():
     env.close()
 
 
+def test_libero_seeded_reset_replays_exactly_after_any_episode():
+    """A soft reset must not carry state (the gripper's rate-limited command) over."""
+    env = gymnasium.make("icwm/Libero-v0", task=TASK, image_size=64, render_size=64).unwrapped
+    close = np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32)
+    first = []
+    for previous_steps in (0, 6):
+        env.reset(seed=7)
+        for _ in range(previous_steps):
+            env.step(close)  # ends the "episode" with the gripper closing
+        env.reset(seed=7)
+        first.append(env.step(close)[0])
+    for key in first[0]:
+        np.testing.assert_array_equal(first[0][key], first[1][key], err_msg=key)
+    env.close()
+
+
 def test_libero_keypoints_space_counts_the_task_objects():
     env = gymnasium.make("icwm/Libero-v0", task=TASK, obs_mode="keypoints", image_size=64,
                          render_size=64)  # fmt: skip

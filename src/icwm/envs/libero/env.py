@@ -173,6 +173,11 @@ class LiberoEnv:
             np.random.seed(int(seed) % 2**32)  # noqa: NPY002 - LIBERO's samplers use it
         self._version += 1
         self.env.reset()
+        # robosuite's soft reset keeps the gripper's rate-limited command (current_action)
+        # from the last episode, so the same seed would replay differently; a rebuilt scene
+        # starts it at zero, and so does every reset here.
+        for robot in self.env.env.robots:
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
         if self.cfg.hard_reset:
             self._bind_sim()
         else:
