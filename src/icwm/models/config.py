@@ -197,10 +197,6 @@ class ModelConfig:
             raise ValueError("clip_bilinear feeds the fused clip encoder: clip_layout='fused' only")
         if self.freeze_image_encoder and self.obs_mode != "rgb":
             raise ValueError("freeze_image_encoder freezes the RGB conv stem: obs_mode='rgb' only")
-        if self.variant == "exp_ray" and self.backbone != "small":
-            raise ValueError(
-                "variant='exp_ray' is built on the small backbone (Qwen: icwm.models.qwen.raymap)"
-            )
         if self.obs_mode == "rgb" and self.image_size < 2 ** len(self.conv_channels):
             raise ValueError(
                 f"image_size={self.image_size} too small for {len(self.conv_channels)} conv layers"

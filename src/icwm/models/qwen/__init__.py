@@ -44,7 +44,10 @@ def assemble_qwen_model(
 
     _check_obs_mode(model_cfg)
     qcfg = resolve_image_size(qcfg, model_cfg)
-    vocab = add_action_vocab(backbone, hf_tokenizer, tokenizer.vocab_size)
+    from icwm.models.qwen.raymap import RAY_TOKEN
+
+    extra = (RAY_TOKEN,) if model_cfg.variant == "exp_ray" else ()
+    vocab = add_action_vocab(backbone, hf_tokenizer, tokenizer.vocab_size, extra)
     backbone = apply_training_hooks(backbone, qcfg, vocab)
     return QwenActionModel(
         backbone=backbone,

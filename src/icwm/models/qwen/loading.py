@@ -87,8 +87,11 @@ def load_backbone(qcfg: QwenConfig, path: str | None) -> tuple[Any, Any, PatchSp
     return model, tokenizer, spec
 
 
-def add_action_vocab(model: Any, tokenizer: Any, action_vocab_size: int) -> ActionVocab:
-    """Add the action tokens to ``tokenizer`` and grow ``model``'s embeddings for them."""
+def add_action_vocab(
+    model: Any, tokenizer: Any, action_vocab_size: int, extra_tokens: tuple[str, ...] = ()
+) -> ActionVocab:
+    """Add the action tokens (then ``extra_tokens``, e.g. EXP-ray's placeholder) to
+    ``tokenizer`` and grow ``model``'s embeddings for them."""
     image_id = tokenizer.convert_tokens_to_ids("<|image_pad|>")
     if image_id != model.config.image_token_id:
         raise ValueError(
@@ -96,6 +99,8 @@ def add_action_vocab(model: Any, tokenizer: Any, action_vocab_size: int) -> Acti
             f"{model.config.image_token_id}: tokenizer and weights come from different models"
         )
     vocab = add_action_tokens(tokenizer, action_vocab_size)
+    if extra_tokens:
+        tokenizer.add_tokens(list(extra_tokens), special_tokens=True)
     resize_for_vocab(model, len(tokenizer))
     return vocab
 

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 
 from icwm.models.base import ActionModel, action_token_batch
 from icwm.models.qwen.config import QwenConfig
+from icwm.models.qwen.raymap import RAY_TOKEN, RayMapToken, splice_ray_tokens
 from icwm.models.qwen.sequence import (
     EncodedPrompt,
     PatchSpec,
@@ -134,6 +135,13 @@ class QwenActionModel(ActionModel):
         )
         self.action_tokenizer = action_tokenizer
         self.pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
+        # EXP-ray: the query camera's ray map as one token after the query image.
+        self.ray: RayMapToken | None = None
+        self.ray_token_id = -1
+        if variant == "exp_ray":
+            width = backbone.get_input_embeddings().weight.shape[1]
+            self.ray = RayMapToken(width).to(self.device)
+            self.ray_token_id = int(tokenizer.convert_tokens_to_ids(RAY_TOKEN))
 
     def set_ablation(self, name: str) -> None:
         """Leave the clips' images / actions / the clips out of every later prompt."""
@@ -172,6 +180,21 @@ class QwenActionModel(ActionModel):
         )
         return positions
 
+    def _ray_embeds(self, input_ids: torch.Tensor, ray_map: Any) -> torch.Tensor | None:
+        """exp_ray: the token embeddings of ``input_ids`` [B, L] with each row's ray map
+        (``ray_map`` [B, 6, H, W], one per placeholder, row-major) added at its placeholder;
+        None for the other variants (the backbone then embeds the ids itself)."""
+        if self.ray is None or not bool((input_ids == self.ray_token_id).any()):
+            return None
+        if ray_map is None:
+            raise ValueError(
+                "an exp_ray model needs batch['ray_map'] [B, 6, H, W]: the Plücker ray map "
+                "of each query's camera (icwm.envs.raymap)"
+            )
+        embeds = self.backbone.get_input_embeddings()(input_ids)
+        rays = self.ray(torch.as_tensor(ray_map).to(self.device))
+        return splice_ray_tokens(embeds, input_ids, self.ray_token_id, rays)
+
     # --- training -------------------------------------------------------------------------
 
     def collate(self, encoded: list[EncodedPrompt]) -> dict[str, torch.Tensor]:
@@ -200,6 +223,7 @@ class QwenActionModel(ActionModel):
         positions = self._positions(inputs["input_ids"], grid, inputs["attention_mask"])
         hidden = self.backbone.model(
             input_ids=inputs["input_ids"],
+            inputs_embeds=self._ray_embeds(inputs["input_ids"], batch.get("ray_map")),
             attention_mask=inputs["attention_mask"],
             position_ids=positions,
             pixel_values=pixels,
@@ -216,14 +240,21 @@ class QwenActionModel(ActionModel):
     # --- inference ------------------------------------------------------------------------
 
     def _prefill(
-        self, ids: list[int], images: torch.Tensor, offset: int, cache: Any | None
+        self,
+        ids: list[int],
+        images: torch.Tensor,
+        offset: int,
+        cache: Any | None,
+        ray_map: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, Any, int]:
-        """Run ``ids`` (one row) after ``cache``; returns (last logits [V], cache, next pos)."""
+        """Run ``ids`` (one row) after ``cache``; returns (last logits [V], cache, next pos).
+        ``ray_map`` [1, 6, H, W]: the row's query camera (exp_ray)."""
         input_ids = torch.tensor([ids], dtype=torch.long, device=self.device)
         pixels, grid = self._vision(images)
         positions = self._positions(input_ids, grid, None) + offset
         out = self.backbone(
             input_ids=input_ids,
+            inputs_embeds=self._ray_embeds(input_ids, ray_map),
             position_ids=positions,
             pixel_values=pixels,
             image_grid_thw=grid,
@@ -283,8 +314,9 @@ class QwenActionModel(ActionModel):
         results = []
         for b, row in enumerate(rows):
             enc = self.builder.encode(row, False, self.ablation)
+            rays = row["ray_map"][None] if "ray_map" in row else None
             if context_cache is None:
-                logits, cache, pos = self._prefill(enc.ids, enc.images, 0, None)
+                logits, cache, pos = self._prefill(enc.ids, enc.images, 0, None, rays)
             else:
                 prefix = context_cache[b if len(context_cache) > 1 else 0]
                 if prefix.ablation != self.ablation:
@@ -294,7 +326,9 @@ class QwenActionModel(ActionModel):
                     )
                 suffix, query_image = enc.ids[enc.prefix_len :], enc.images[-1:]
                 cache = copy.deepcopy(prefix.cache)  # the prefix stays reusable
-                logits, cache, pos = self._prefill(suffix, query_image, prefix.next_position, cache)
+                logits, cache, pos = self._prefill(
+                    suffix, query_image, prefix.next_position, cache, rays
+                )
             results.append(self._greedy(logits, cache, pos, max_new, min_new_tokens))
         return results
 

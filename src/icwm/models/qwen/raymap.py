@@ -6,17 +6,11 @@ token ``RAY_TOKEN`` that the prompt puts right after that image. The last layer 
 zero, so at initialisation the ray token is the placeholder's own embedding and the
 pretrained backbone sees an ordinary token; training then writes the geometry into it.
 
-Hooking it into ``QwenActionModel`` (not done here: icwm.models.qwen.model and .sequence
-are being changed for issue 18; three local edits once that lands):
-
-1. ``PromptBuilder``: for variant ``exp_ray`` emit ``RAY_TOKEN`` after the query image
-   (and after each clip image, if clips are ever given), and no camera words;
-2. ``QwenActionModel``: own a ``RayMapToken(backbone.config.hidden_size)``; in ``loss``
-   and ``_prefill`` compute ``embeds = backbone.get_input_embeddings()(input_ids)``, then
-   ``splice_ray_tokens(embeds, input_ids, ray_token_id, ray(batch["ray_map"]))``, and
-   pass ``inputs_embeds=embeds`` instead of ``input_ids`` (the image features are still
-   scattered into the image-pad positions by the backbone);
-3. ``load_qwen``: add ``RAY_TOKEN`` to the tokenizer's special tokens (one new row).
+``QwenActionModel`` owns one ``RayMapToken`` for variant ``exp_ray``: ``PromptBuilder``
+puts ``RAY_TOKEN`` (an added special token, registered by ``build_qwen_model``) right after
+the query image and writes no camera words; the model embeds the prompt itself, adds each
+row's ray-map token at its placeholder and passes ``inputs_embeds`` (with ``input_ids``,
+so the backbone still finds the image placeholders).
 """
 
 from __future__ import annotations

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from icwm.models.qwen.config import ACTION_END_TOKEN, ACTION_TOKEN, QwenConfig
+from icwm.models.qwen.raymap import RAY_TOKEN
 from icwm.models.qwen.vocab import ActionVocab
 
 ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
@@ -204,6 +205,8 @@ class PromptBuilder:
             content.append({"type": "text", "text": "\n"})
         content.append({"type": "text", "text": "Current view: "})
         image(sample["query_obs"])
+        if self.variant == "exp_ray":  # its camera: the ray map's token (no camera words)
+            content.append({"type": "text", "text": RAY_TOKEN})
         task = f"\nTask: {sample.get('instruction', '')}"
         if self.variant == "exp":
             az, el = (float(v) for v in torch.as_tensor(sample["camera"]).tolist())
