@@ -13,6 +13,7 @@ DTYPES = ("bfloat16", "float16", "float32")
 ATTENTIONS = ("sdpa", "eager", "flash_attention_2")
 CLIP_ACTION_FORMATS = ("tokens", "text")
 NO_IMAGE_MODES = ("placeholder", "blank")
+CLIP_WINDOWS = ("causal", "parallel")
 LORA_TARGETS_LM = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 
 ACTION_TOKEN = "<robot_action_{}>"  # FAST id k -> this added special token
@@ -48,6 +49,12 @@ class QwenConfig:
     # black images of the same size ("blank", same token count as the full context).
     no_images: Literal["placeholder", "blank"] = "placeholder"
     system_prompt: str = "You are a robot policy. Answer with action tokens."
+    # How the context clips are laid out. "causal": one causal sequence (clip k sees clips
+    # < k). "parallel": every clip starts at the same M-RoPE position right after the
+    # preamble and attends only to the preamble and itself; the query follows and sees all.
+    # Each pool clip's key/values are then computed once and any N can be concatenated
+    # (training uses the same mask and positions). Needs sdpa or eager attention.
+    clip_windows: Literal["causal", "parallel"] = "causal"
 
     def __post_init__(self) -> None:
         for name, valid in (
@@ -55,6 +62,7 @@ class QwenConfig:
             ("attn_implementation", ATTENTIONS),
             ("clip_actions", CLIP_ACTION_FORMATS),
             ("no_images", NO_IMAGE_MODES),
+            ("clip_windows", CLIP_WINDOWS),
         ):
             if getattr(self, name) not in valid:
                 raise ValueError(f"QwenConfig.{name}={getattr(self, name)!r} is not one of {valid}")
@@ -62,6 +70,11 @@ class QwenConfig:
             raise ValueError(
                 f"QwenConfig.image_size={self.image_size} must be a positive multiple of 28 "
                 "(patch 14 x merge 2), e.g. 224, or 0 for the ModelConfig's image_size"
+            )
+        if self.clip_windows == "parallel" and self.attn_implementation == "flash_attention_2":
+            raise ValueError(
+                "QwenConfig.clip_windows='parallel' needs a custom attention mask: use "
+                "attn_implementation 'sdpa' or 'eager', not 'flash_attention_2'"
             )
         if self.lora_rank < 0:
             raise ValueError(f"QwenConfig.lora_rank must be >= 0, got {self.lora_rank}")

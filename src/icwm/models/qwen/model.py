@@ -35,6 +35,7 @@ from icwm.models.qwen.sequence import (
     pixel_values,
 )
 from icwm.models.qwen.vocab import ActionVocab
+from icwm.models.qwen.windows import ParallelPool, parallel_prefixes, window_inputs
 
 
 @dataclasses.dataclass
@@ -64,13 +65,24 @@ class QwenContextCache:
     ``select(index)`` picks clips (e.g. N of a 20-clip probe pool). A causal prefix cannot
     be gathered from a longer one, so a selection computes its own prefix, memoised by the
     index: holding the same clips for an episode reuses one prefix at every step, while
-    resampling clips every step recomputes it (as the uncached path would).
+    resampling clips every step recomputes it (as the uncached path would). With parallel
+    clip windows (``QwenConfig.clip_windows``) each clip's key/values are computed once
+    (``ParallelPool``) and a selection concatenates them: no prefill per selection.
     """
 
     MEMO_SIZE = 8  # selections kept (each ~28 MB of key/values for 3B, N=5, 224 px)
 
-    def __init__(self, model: QwenActionModel, batch: dict[str, Any]) -> None:
-        self.model, self.batch = model, batch
+    def __init__(
+        self,
+        model: QwenActionModel,
+        batch: dict[str, Any],
+        pool: ParallelPool | None = None,
+        index: torch.Tensor | None = None,
+    ) -> None:
+        self.model, self.batch, self.index = model, batch, index
+        if pool is None and model.qcfg.clip_windows == "parallel" and model.variant == "icwm":
+            pool = ParallelPool(model, batch)
+        self.pool = pool  # parallel windows: the clips' key/values, shared by selections
         self._prefixes: dict[str, list[PrefixCache]] = {}
         self._memo: collections.OrderedDict[tuple, QwenContextCache] = collections.OrderedDict()
 
@@ -82,7 +94,10 @@ class QwenContextCache:
         """The rows' prefixes under the model's current ablation."""
         key = self.model.ablation
         if key not in self._prefixes:
-            self._prefixes[key] = self.model.encode_prefixes(self.batch)
+            found = None
+            if self.pool is not None:
+                found = parallel_prefixes(self.model, self.pool, self.batch, self.index)
+            self._prefixes[key] = found or self.model.encode_prefixes(self.batch)
         return self._prefixes[key]
 
     def select(self, clip_index: torch.Tensor) -> QwenContextCache:
@@ -100,7 +115,10 @@ class QwenContextCache:
         sub = {
             k: torch.as_tensor(v)[rows, index] for k, v in self.batch.items() if k in CONTEXT_KEYS
         }
-        self._memo[key] = QwenContextCache(self.model, sub)
+        if self.pool is not None and self.index is None:
+            self._memo[key] = QwenContextCache(self.model, sub, self.pool, index)
+        else:  # a selection of a selection: its own clips (a causal prefix of its own)
+            self._memo[key] = QwenContextCache(self.model, sub)
         while len(self._memo) > self.MEMO_SIZE:
             self._memo.popitem(last=False)
         return self._memo[key]
@@ -220,11 +238,15 @@ class QwenActionModel(ActionModel):
         inputs = self.collate(encoded)
         inputs = {k: v if k == "images" else v.to(self.device) for k, v in inputs.items()}
         pixels, grid = self._vision(inputs["images"])
-        positions = self._positions(inputs["input_ids"], grid, inputs["attention_mask"])
+        mask: Any = inputs["attention_mask"]
+        if any(e.clip_spans for e in encoded):  # parallel clip windows
+            positions, mask = window_inputs(self, encoded, inputs["input_ids"], grid)
+        else:
+            positions = self._positions(inputs["input_ids"], grid, mask)
         hidden = self.backbone.model(
             input_ids=inputs["input_ids"],
             inputs_embeds=self._ray_embeds(inputs["input_ids"], batch.get("ray_map")),
-            attention_mask=inputs["attention_mask"],
+            attention_mask=mask,
             position_ids=positions,
             pixel_values=pixels,
             image_grid_thw=grid,
@@ -246,15 +268,24 @@ class QwenActionModel(ActionModel):
         offset: int,
         cache: Any | None,
         ray_map: torch.Tensor | None = None,
+        windows: EncodedPrompt | None = None,
     ) -> tuple[torch.Tensor, Any, int]:
         """Run ``ids`` (one row) after ``cache``; returns (last logits [V], cache, next pos).
-        ``ray_map`` [1, 6, H, W]: the row's query camera (exp_ray)."""
+        ``ray_map`` [1, 6, H, W]: the row's query camera (exp_ray). ``windows``: the whole
+        row's EncodedPrompt with parallel clip windows (its positions and mask are used)."""
         input_ids = torch.tensor([ids], dtype=torch.long, device=self.device)
         pixels, grid = self._vision(images)
-        positions = self._positions(input_ids, grid, None) + offset
+        mask = None
+        if windows is not None and windows.clip_spans:
+            if offset or cache is not None:
+                raise ValueError("a windowed prompt is prefilled whole (offset 0, no cache)")
+            positions, mask = window_inputs(self, [windows], input_ids, grid)
+        else:
+            positions = self._positions(input_ids, grid, None) + offset
         out = self.backbone(
             input_ids=input_ids,
             inputs_embeds=self._ray_embeds(input_ids, ray_map),
+            attention_mask=mask,
             position_ids=positions,
             pixel_values=pixels,
             image_grid_thw=grid,
@@ -316,7 +347,7 @@ class QwenActionModel(ActionModel):
             enc = self.builder.encode(row, False, self.ablation)
             rays = row["ray_map"][None] if "ray_map" in row else None
             if context_cache is None:
-                logits, cache, pos = self._prefill(enc.ids, enc.images, 0, None, rays)
+                logits, cache, pos = self._prefill(enc.ids, enc.images, 0, None, rays, enc)
             else:
                 prefix = context_cache[b if len(context_cache) > 1 else 0]
                 if prefix.ablation != self.ablation:

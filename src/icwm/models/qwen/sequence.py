@@ -29,6 +29,8 @@ from icwm.models.qwen.vocab import ActionVocab
 
 ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
 IMAGE_PAD, VISION_START = "<|image_pad|>", "<|vision_start|>"
+IMAGE_TEXT = "<|vision_start|><|image_pad|><|vision_end|>"  # the template's image item
+CLIPS_MARK = "<<icwm-clips>>"  # where the parallel layout's clip windows go
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +123,8 @@ class EncodedPrompt:
     prefix_len:   tokens before the query image (the cacheable context prefix)
     target_start: index of the first action token of the answer (None: prompt only)
     target_len:   answer tokens that carry a label (action tokens + end token)
+    clip_spans:   parallel clip windows only: each clip's [start, end) token range (the
+                  preamble before the first, the query from the last end on); None: causal
     """
 
     ids: list[int]
@@ -128,6 +132,7 @@ class EncodedPrompt:
     prefix_len: int
     target_start: int | None = None
     target_len: int = 0
+    clip_spans: list[tuple[int, int]] | None = None
 
     def labels(self) -> list[int]:
         out = [-100] * len(self.ids)
@@ -171,9 +176,13 @@ class PromptBuilder:
         return "".join(ACTION_TOKEN.format(k) for k in ids)
 
     def conversation(
-        self, sample: dict[str, Any], ablation: str = "none"
+        self, sample: dict[str, Any], ablation: str = "none", windows: list | None = None
     ) -> tuple[list[dict[str, Any]], list[torch.Tensor]]:
-        """Chat messages (user turn only) and the images they reference, in order."""
+        """Chat messages (user turn only) and the images they reference, in order.
+
+        ``windows`` (a list, filled here): the parallel layout. Each clip's content items
+        go to their own list in ``windows`` (unnumbered: a clip reads the same in any slot)
+        and the messages hold CLIPS_MARK where the clips go."""
         if ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {ablation!r}: valid are {ABLATIONS}")
         content: list[dict[str, Any]] = []
@@ -187,9 +196,16 @@ class PromptBuilder:
         if clips:
             content.append({"type": "text", "text": "Interaction clips of this setup:\n"})
         blank = ablation == "no_images" and self.qcfg.no_images == "blank"
+        outer = content
+        if windows is not None and clips:
+            outer.append({"type": "text", "text": CLIPS_MARK})
         for n, i in enumerate(clips):
+            if windows is not None:
+                content = []
+                windows.append(content)
             start, end = sample["context_start"][i], sample["context_end"][i]
-            content.append({"type": "text", "text": f"Clip {n + 1}: start "})
+            label = "Clip" if windows is not None else f"Clip {n + 1}"
+            content.append({"type": "text", "text": f"{label}: start "})
             if ablation == "no_images" and not blank:
                 content.append({"type": "text", "text": "[no image]"})
             else:
@@ -203,6 +219,7 @@ class PromptBuilder:
             else:
                 image(torch.zeros_like(torch.as_tensor(end)) if blank else end)
             content.append({"type": "text", "text": "\n"})
+        content = outer
         content.append({"type": "text", "text": "Current view: "})
         image(sample["query_obs"])
         if self.variant == "exp_ray":  # its camera: the ray map's token (no camera words)
@@ -233,7 +250,8 @@ class PromptBuilder:
     def encode(
         self, sample: dict[str, Any], with_target: bool, ablation: str = "none"
     ) -> EncodedPrompt:
-        messages, images = self.conversation(sample, ablation)
+        windows: list | None = [] if self.qcfg.clip_windows == "parallel" else None
+        messages, images = self.conversation(sample, ablation, windows)
         target: list[int] = []
         if with_target:
             action_ids = [int(t) for t in torch.as_tensor(sample["action_tokens"]) if t >= 0]
@@ -243,11 +261,27 @@ class PromptBuilder:
         text = self.tokenizer.apply_chat_template(
             messages, tokenize=False, add_generation_prompt=not with_target
         )
-        raw = self.tokenizer(text, add_special_tokens=False)["input_ids"]
-        ids = self._expand_images(raw, len(images))
-        starts = [i for i, t in enumerate(ids) if t == self.vision_start_id]
-        prefix_len = starts[-1]  # the query image opens the non-context part
-        enc = EncodedPrompt(ids=ids, images=self._stack(images), prefix_len=prefix_len)
+        spans = None
+        if windows:  # preamble, each clip, the query: tokenized apart, so none depends on
+            head, tail = text.split(CLIPS_MARK)  # its neighbours (any N, any order)
+            parts = [head, *(_render(items) for items in windows), tail]
+            pieces = [
+                self._expand(self.tokenizer(t, add_special_tokens=False)["input_ids"])
+                for t in parts
+            ]
+            ids, spans = list(pieces[0]), []
+            for piece in pieces[1:-1]:
+                spans.append((len(ids), len(ids) + len(piece)))
+                ids.extend(piece)
+            prefix_len = len(ids)  # the query ("Current view: ...") follows the clips
+            ids.extend(pieces[-1])
+            self._check_images(ids, len(images))
+        else:
+            raw = self.tokenizer(text, add_special_tokens=False)["input_ids"]
+            ids = self._expand_images(raw, len(images))
+            starts = [i for i, t in enumerate(ids) if t == self.vision_start_id]
+            prefix_len = starts[-1]  # the query image opens the non-context part
+        enc = EncodedPrompt(ids, self._stack(images), prefix_len, clip_spans=spans)
         if with_target:
             enc.target_start = _find_last(ids, target)
             enc.target_len = len(target)
@@ -266,10 +300,24 @@ class PromptBuilder:
                 f"the chat template rendered {sum(t == self.image_pad_id for t in raw)} image "
                 f"placeholders for {n_images} images; it must emit {IMAGE_PAD} per image"
             )
+        return self._expand(raw)
+
+    def _expand(self, raw: list[int]) -> list[int]:
         out: list[int] = []
         for t in raw:
             out.extend([t] * self.tokens_per_image if t == self.image_pad_id else [t])
         return out
+
+    def _check_images(self, ids: list[int], n_images: int) -> None:
+        if sum(t == self.image_pad_id for t in ids) != n_images * self.tokens_per_image:
+            raise ValueError(
+                f"the parallel prompt's image placeholders do not match {n_images} images"
+            )
+
+
+def _render(items: list[dict[str, Any]]) -> str:
+    """A clip's content items as the Qwen2-VL chat template writes them."""
+    return "".join(IMAGE_TEXT if it["type"] == "image" else it["text"] for it in items)
 
 
 def _chw(img: Any) -> torch.Tensor:
