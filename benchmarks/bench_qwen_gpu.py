@@ -2,7 +2,9 @@
 prefill + greedy decoding) for MV and ICWM with N=3 and N=5 clips, with and without the
 context key/value prefix cache, at the paper's image size (224 px): uncached, a sample of
 N clips held for the episode (its prefix cached), and N clips resampled from a 20-clip probe
-pool at every step (the paper's deployment).
+pool at every step (the paper's deployment). ``--windows`` also times ICWM with parallel clip
+windows (QwenConfig.clip_windows="parallel"): each pool clip's key/values are computed once
+and a resampled step concatenates N of them instead of prefilling the clips.
 
 The model is randomly initialised with the published Qwen2.5-VL-3B dimensions (nothing is
 downloaded), so only timings mean anything. A random model would stop or ramble at random,
@@ -51,16 +53,21 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--image-size", type=int, default=None, help="default 224 (tiny: 56)")
     p.add_argument("--dtype", default=None, choices=["bfloat16", "float16", "float32"])
     p.add_argument("--attn", default="sdpa", choices=["sdpa", "eager", "flash_attention_2"])
+    p.add_argument("--windows", default="causal,parallel", help="clip layouts to time")
     args = p.parse_args(argv)
     args.steps = args.steps if args.steps is not None else (3 if args.tiny else 20)
     args.warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 3)
     args.image_size = args.image_size or (56 if args.tiny else 224)
     args.dtype = args.dtype or ("float32" if args.tiny else "bfloat16")
     args.contexts = [int(n) for n in args.contexts.split(",") if n.strip()]
+    args.windows = [w.strip() for w in args.windows.split(",") if w.strip()]
+    for w in args.windows:
+        if w not in ("causal", "parallel"):
+            p.error(f"--windows: {w!r} is not one of causal, parallel")
     return args
 
 
-def build(args: argparse.Namespace, device: torch.device):
+def build(args: argparse.Namespace, device: torch.device, windows: str = "causal"):
     from transformers import Qwen2_5_VLForConditionalGeneration
 
     from icwm.models.config import ModelConfig
@@ -89,7 +96,12 @@ def build(args: argparse.Namespace, device: torch.device):
         backbone = Qwen2_5_VLForConditionalGeneration._from_config(
             config, dtype=dtype, attn_implementation=args.attn
         )
-    qcfg = QwenConfig(image_size=args.image_size, dtype=args.dtype, attn_implementation=args.attn)
+    qcfg = QwenConfig(
+        image_size=args.image_size,
+        dtype=args.dtype,
+        attn_implementation=args.attn,
+        clip_windows=windows,
+    )
     model_cfg = ModelConfig(
         variant="icwm", backbone="qwen", obs_mode="rgb", image_size=args.image_size, chunk=5
     )
@@ -139,8 +151,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
         )
     device = torch.device("cuda" if torch.cuda.is_available() and not args.tiny else "cpu")
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    model = build(args, device)
-    rng = np.random.default_rng(0)
     k = args.action_tokens
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(
@@ -149,7 +159,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
         f"{args.clip_tokens} action tokens per clip, median of {args.steps} steps"
     )
     rows = []
-    for n in [0, *args.contexts]:
+    for windows in args.windows:
+        model = build(args, device, windows)
+        counts = [0, *args.contexts] if windows == args.windows[0] else args.contexts
+        rows += time_layout(model, args, counts, windows, sync)
+    print_table(rows, args)
+    return rows
+
+
+def time_layout(model, args, counts: list[int], windows: str, sync) -> list[dict]:
+    """One row per clip count (0: MV) for a model of one clip layout."""
+    rng, k, rows = np.random.default_rng(0), args.action_tokens, []
+    for n in counts:
         pool = make_batch(args.pool if n else 0, args.image_size, rng)  # the probe pool
         query = {k_: pool[k_] for k_ in ("query_obs", "instruction", "camera")}
         held_index = torch.arange(n)
@@ -177,7 +198,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
         rows.append(
             {
-                "name": "mv" if n == 0 else f"icwm N={n}",
+                "name": "mv" if n == 0 else f"icwm N={n}" + (" par" if windows != "causal" else ""),
+                "windows": windows,
                 "prompt_tokens": prompt_len,
                 "prefix_ms": prefix_ms,
                 "uncached_ms": time_steps(uncached, args.steps, args.warmup, sync),
@@ -185,6 +207,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "resampled_ms": time_steps(resampled, args.steps, args.warmup, sync),
             }
         )
+    return rows
+
+
+def print_table(rows: list[dict], args) -> None:
     base = rows[0]["uncached_ms"]
     print(f"{'':12} {'prompt':>7} {'no cache':>10} {'x MV':>6} {'held':>10} {'x MV':>6} "
           f"{'resampled':>10} {'x MV':>6} {'prefix once':>12}")  # fmt: skip
@@ -197,9 +223,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(
         f"held: one sample of N clips per episode (its prefix cached); resampled: N of a "
         f"{args.pool}-clip pool drawn every step (the paper); ratios are against MV without "
-        "cache, measured in this run"
+        "cache, measured in this run; 'par': parallel clip windows (prefix once = the pool's "
+        "clips, each computed once)"
     )
-    return rows
 
 
 if __name__ == "__main__":

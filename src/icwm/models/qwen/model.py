@@ -170,8 +170,11 @@ class QwenActionModel(ActionModel):
 
     def encode_pool(self, batch: dict[str, Any]) -> QwenContextCache:
         """The probe pool; each selection's prefix is computed on first use (see
-        QwenContextCache.select)."""
-        return self.encode_context(batch)
+        QwenContextCache.select). Parallel clip windows: every clip's key/values now."""
+        context = self.encode_context(batch)
+        if context.pool is not None:
+            context.pool.compute_all()
+        return context
 
     @property
     def device(self) -> torch.device:

@@ -146,6 +146,15 @@ class ParallelPool:
             raise ValueError("a clip's preamble differs from the row's: the prompt is not windowed")
         return self._preambles[key]
 
+    def compute_all(self) -> None:
+        """Every clip of every row (under the model's ablation), e.g. once per deployment."""
+        if self.model.ablation == "no_context" or "context_start" not in self.batch:
+            return
+        for b, mask in enumerate(torch.as_tensor(self.batch["context_mask"]).tolist()):
+            for c, keep in enumerate(mask):
+                if keep:
+                    self._clip(b, c)
+
     @torch.no_grad()
     def prefix(self, row: int, clips: list[int]) -> PrefixCache:
         """The PrefixCache of ``clips`` (pool indices, in order) of ``row``: concatenated."""
