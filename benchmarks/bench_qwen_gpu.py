@@ -54,6 +54,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--dtype", default=None, choices=["bfloat16", "float16", "float32"])
     p.add_argument("--attn", default="sdpa", choices=["sdpa", "eager", "flash_attention_2"])
     p.add_argument("--windows", default="causal,parallel", help="clip layouts to time")
+    p.add_argument(
+        "--loss-steps", type=int, default=0,
+        help="also train each layout this many steps (same seed, same samples: the answer is a "
+        "context clip's action) and print the loss; random images, not the tabletop",
+    )  # fmt: skip
     args = p.parse_args(argv)
     args.steps = args.steps if args.steps is not None else (3 if args.tiny else 20)
     args.warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 3)
@@ -158,6 +163,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         f"{args.dtype}, {args.image_size} px, {k} tokens decoded per step, "
         f"{args.clip_tokens} action tokens per clip, median of {args.steps} steps"
     )
+    if args.loss_steps:
+        for windows in args.windows:
+            losses = train_losses(build(args, device, windows), args)
+            tail = statistics.mean(losses[-5:])
+            print(f"loss {windows:8} first {losses[0]:.4f} last {losses[-1]:.4f} "
+                  f"mean of last 5 {tail:.4f} ({len(losses)} steps)")  # fmt: skip
     rows = []
     for windows in args.windows:
         model = build(args, device, windows)
@@ -165,6 +176,28 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows += time_layout(model, args, counts, windows, sync)
     print_table(rows, args)
     return rows
+
+
+def train_losses(model, args) -> list[float]:
+    """AdamW on ``args.loss_steps`` random ICWM samples (N = the largest context) whose
+    answer is in the context (the query image is a clip's start, the target its action):
+    the same samples and initial weights for every layout."""
+    model.train()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    rng, losses = np.random.default_rng(5), []
+    n = max(args.contexts)
+    for _ in range(args.loss_steps):
+        batch = make_batch(n, args.image_size, rng)
+        j = int(rng.integers(n))  # the query is clip j's start: its action is the answer
+        batch["query_obs"] = batch["context_start"][:, j].clone()
+        batch["actions"] = batch["context_actions"][:, j].clone()
+        loss = model.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    model.eval()
+    return losses
 
 
 def time_layout(model, args, counts: list[int], windows: str, sync) -> list[dict]:

@@ -49,11 +49,11 @@ class QwenConfig:
     # black images of the same size ("blank", same token count as the full context).
     no_images: Literal["placeholder", "blank"] = "placeholder"
     system_prompt: str = "You are a robot policy. Answer with action tokens."
-    # How the context clips are laid out. "causal": one causal sequence (clip k sees clips
-    # < k). "parallel": every clip starts at the same M-RoPE position right after the
-    # preamble and attends only to the preamble and itself; the query follows and sees all.
-    # Each pool clip's key/values are then computed once and any N can be concatenated
-    # (training uses the same mask and positions). Needs sdpa or eager attention.
+    # How the context clips are laid out. "causal": one causal sequence (each clip sees the
+    # clips before it). "parallel": every clip starts at the same M-RoPE position after the
+    # preamble and sees only the preamble and itself; the query follows and sees all. Each
+    # pool clip's key/values are then computed once and any N are concatenated (training
+    # uses the same mask and positions). Needs sdpa or eager attention.
     clip_windows: Literal["causal", "parallel"] = "causal"
 
     def __post_init__(self) -> None:
