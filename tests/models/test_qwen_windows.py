@@ -190,3 +190,10 @@ def test_training_loss_is_the_nll_of_the_windowed_inference_path(model, action_t
     causal, _, _ = model._prefill(enc.ids[:start], enc.images, 0, None)
     windowed, _, _ = model._prefill(enc.ids[:start], enc.images, 0, None, None, enc)
     assert not torch.allclose(causal, windowed, atol=1e-4)
+
+
+def test_bad_layouts_are_refused_by_name():
+    with pytest.raises(ValueError, match="clip_windows='sideways' is not one of"):
+        QwenConfig(clip_windows="sideways")
+    with pytest.raises(ValueError, match="needs a custom attention mask"):
+        QwenConfig(clip_windows="parallel", attn_implementation="flash_attention_2")
