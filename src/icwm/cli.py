@@ -17,13 +17,13 @@ traceback of input errors too.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import inspect
 import os
 import sys
 import typing
 
 from icwm.errors import UserError
+from icwm.io import load_attr
 
 # "group command" -> ("module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -86,9 +86,8 @@ def _pop_preset(args: list[str]) -> tuple[str | None, list[str]]:
 def load_command(name: str):
     """The command's function, its config type and its module's PRESETS (maybe empty)."""
     target, _ = COMMANDS[name]
-    module_name, fn_name = target.split(":")
-    module = importlib.import_module(module_name)
-    fn = getattr(module, fn_name)
+    fn = load_attr(target, f"command {name!r}", wrap=False)
+    module = sys.modules[target.partition(":")[0]]
     params = list(inspect.signature(fn).parameters.values())
     hints = typing.get_type_hints(fn, include_extras=True)  # keep tyro.conf markers
     if len(params) != 1 or params[0].name not in hints:

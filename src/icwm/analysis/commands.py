@@ -5,7 +5,6 @@ Each analysis lives in its own module and is imported only when its subcommand r
 
 from __future__ import annotations
 
-import importlib
 from typing import Annotated, Union
 
 import tyro
@@ -17,6 +16,7 @@ from icwm.analysis.identifiability import IdentifiabilityConfig
 from icwm.analysis.perturbations import MorphologyConfig, SemanticConfig
 from icwm.analysis.probing import ProbingConfig
 from icwm.analysis.sweep import SweepConfig
+from icwm.io import load_attr
 
 # subcommand -> (config class, "module:function")
 ANALYSES = {
@@ -47,8 +47,7 @@ def analyze(cfg: AnalysisConfig) -> None:
     --out-dir, which ``icwm report`` gathers."""
     for config_type, target in ANALYSES.values():
         if type(cfg) is config_type:
-            module_name, fn_name = target.split(":")
-            getattr(importlib.import_module(module_name), fn_name)(cfg)
+            load_attr(target, "analysis", wrap=False)(cfg)
             return
     valid = ", ".join(ANALYSES)
     raise SystemExit(f"icwm analyze: unknown analysis config {type(cfg).__name__}; valid: {valid}")

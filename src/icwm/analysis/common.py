@@ -20,9 +20,9 @@ from typing import Any
 
 from icwm.envs.psi import resolve_azimuths
 from icwm.eval.config import EvalConfig
-from icwm.eval.report import write_text_atomic
 from icwm.eval.results import EpisodeRecord, ResultStore
 from icwm.eval.stats import Rate, rate
+from icwm.io import write_text_atomic
 
 TINY_CAVEAT = (
     "Numbers from small, briefly trained models on little data mean little: read them as a "

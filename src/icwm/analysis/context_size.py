@@ -29,6 +29,7 @@ from icwm.analysis.common import (
     write_outputs,
 )
 from icwm.envs.psi import camera_rig, resolve_azimuths
+from icwm.io import save_figure
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,11 +94,7 @@ def _figure(sizes, rates, latencies, path: Path) -> None:
     twin = ax.twinx()
     twin.plot(sizes, latencies, "s--", color="C1")
     twin.set_ylabel("ms / step", color="C1")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
 
 
 def context_size(cfg: ContextSizeConfig) -> Path:

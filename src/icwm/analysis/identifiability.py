@@ -16,7 +16,6 @@ Outputs: ``analysis_identifiability.md``, ``identifiability_probe.csv``,
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +32,7 @@ from icwm.analysis.angle_probe import (
 from icwm.analysis.common import csv_text, md_table, provenance, write_outputs
 from icwm.analysis.psi_states import Pooling, context_states
 from icwm.envs.psi import camera_rig, resolve_azimuths
+from icwm.io import atomic_path, save_figure
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,11 +120,7 @@ def tsne_figure(x: np.ndarray, labels: np.ndarray, perplexity: float, seed: int,
     ax.set_xticks([])
     ax.set_yticks([])
     ax.legend(title="azimuth", fontsize=8, markerscale=1.5)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
     return perp
 
 
@@ -157,10 +153,8 @@ def identifiability(cfg: IdentifiabilityConfig) -> Path:
         x, az = saved["x"], saved["azimuth"]
     else:
         x, az = collect_states(cfg, policy, tuple(fit_az) + tuple(test_az))
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = out / f".identifiability_states.tmp{os.getpid()}.npz"
-        np.savez(tmp, x=x, azimuth=az, key=np.array(key))
-        os.replace(tmp, cache)
+        with atomic_path(cache) as tmp, open(tmp, "wb") as f:  # a file: savez adds no suffix
+            np.savez(f, x=x, azimuth=az, key=np.array(key))
     is_fit = np.isin(az, fit_az)
     res = probe_report(x[is_fit], az[is_fit], x[~is_fit], az[~is_fit], cfg.ridge, cfg.seed)
     perp = tsne_figure(x[~is_fit], az[~is_fit], cfg.perplexity, cfg.seed,

@@ -13,7 +13,6 @@ Every (model, perturbation) pair is one condition ``<model>@<perturbation>`` in
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 from icwm.analysis.backends import Perturbation, perturbed_backend
@@ -28,6 +27,7 @@ from icwm.analysis.common import (
     write_outputs,
 )
 from icwm.envs.psi import LINK_SCALE_SPLITS, SPACERS_M
+from icwm.io import save_figure
 
 UNSEEN_TEXTURES = ("unseen_dark", "unseen_blue_checker", "unseen_gradient")
 
@@ -137,11 +137,7 @@ def _figure(results, models, scales, spacers, path: Path) -> None:
     a.invert_xaxis()
     b.set(xlabel="flange spacer (mm, unknown to the controller)")
     a.legend()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
 
 
 def morphology(cfg: MorphologyConfig) -> Path:

@@ -13,13 +13,13 @@ Conditions are labelled ``<model>#<seed index>@<axis>=<value>`` in
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import Literal
 
 from icwm.analysis.backends import perturbed_backend
 from icwm.analysis.common import csv_text, evaluate, md_table, success, write_outputs
 from icwm.eval.config import EvalConfig
+from icwm.io import save_figure
 
 Axis = Literal["azimuth", "elevation", "distance", "fov", "link_scale", "spacer_mm"]
 AXIS_LABELS = {
@@ -130,11 +130,7 @@ def _figure(axis: str, values, rates: dict[str, list], path: Path) -> None:
                         color=f"C{i}", alpha=0.15, linewidth=0)  # fmt: skip
     ax.set(xlabel=AXIS_LABELS[axis], ylabel="success % (95% CI)", ylim=(0, 100))
     ax.legend()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
 
 
 def sweep(cfg: SweepConfig) -> Path:

@@ -14,7 +14,8 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from icwm.data.store import MANIFEST, DatasetError, EpisodeStore, read_json, write_json_atomic
+from icwm.data.store import MANIFEST, TMP_PREFIX, DatasetError, EpisodeStore, read_json
+from icwm.io import write_json_atomic
 
 
 def recorded_settings(store: EpisodeStore, job: str) -> dict[str, Any] | None:
@@ -33,7 +34,7 @@ def record_settings(store: EpisodeStore, job: str, settings: dict[str, Any] | No
         recorded.pop(job, None)
     else:
         recorded[job] = settings
-    write_json_atomic(store.root / MANIFEST, {**manifest, "settings": recorded})
+    write_json_atomic(store.root / MANIFEST, {**manifest, "settings": recorded}, TMP_PREFIX)
 
 
 def settings_diff(recorded: dict[str, Any], now: dict[str, Any], keys=None) -> list[str]:

@@ -33,10 +33,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import shutil
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -46,11 +46,13 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from icwm.errors import UserError
+from icwm.io import temp_beside, write_json_atomic
 
 FORMAT_NAME = "icwm-episodes"
 FORMAT_VERSION = 1
 MANIFEST = "icwm_dataset.json"
 TMP_PREFIX = ".tmp-"
+_write_json = functools.partial(write_json_atomic, prefix=TMP_PREFIX)
 OBS_ARRAYS = {"rgb": "images", "keypoints": "keypoints"}
 
 SCHEMA_MD = f"""# {FORMAT_NAME} v{FORMAT_VERSION}
@@ -129,12 +131,6 @@ def open_array(path: Path) -> zarr.Array:
         raise DatasetError(f"{meta} is damaged ({type(e).__name__}: {e})") from None
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex}")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
-    os.replace(tmp, path)
-
-
 def read_json(path: Path) -> dict[str, Any]:
     """A JSON object from ``path``; DatasetError naming the file if it is anything else."""
     try:
@@ -159,7 +155,7 @@ def atomic_dir(final: Path) -> Iterator[Path]:
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f"{TMP_PREFIX}{final.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+    tmp = temp_beside(final, TMP_PREFIX)
     tmp.mkdir()
     try:
         yield tmp
@@ -215,7 +211,7 @@ class EpisodeStore:
             self.root.mkdir(parents=True, exist_ok=True)
             (self.root / "episodes").mkdir(exist_ok=True)
             (self.root / "SCHEMA.md").write_text(SCHEMA_MD)
-            write_json_atomic(manifest, {"format": FORMAT_NAME, "version": FORMAT_VERSION})
+            _write_json(manifest, {"format": FORMAT_NAME, "version": FORMAT_VERSION})
         meta = read_json(manifest)
         if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
             raise DatasetError(
@@ -275,7 +271,7 @@ class EpisodeStore:
                 source=ep.source,
                 env=ep.env,
             )
-            write_json_atomic(tmp / "meta.json", meta)
+            _write_json(tmp / "meta.json", meta)
 
     def read_episode(self, episode_id: str) -> Episode:
         d, m = self.episode_dir(episode_id), self.meta(episode_id)
@@ -302,9 +298,7 @@ class EpisodeStore:
     # ---- rejected runs (resume must not retry them) -------------------------------------
     def mark_rejected(self, episode_id: str, reason: str, **extra: Any) -> None:
         (self.root / "rejected").mkdir(exist_ok=True)
-        write_json_atomic(
-            self.root / "rejected" / f"{episode_id}.json", {"reason": reason, **extra}
-        )
+        _write_json(self.root / "rejected" / f"{episode_id}.json", {"reason": reason, **extra})
 
     def rejected_ids(self) -> list[str]:
         d = self.root / "rejected"
@@ -356,7 +350,7 @@ class EpisodeStore:
             if keypoints is not None:
                 write_array(tmp / "keypoints", keypoints.astype(np.float32))
                 modes["keypoints"] = list(keypoints.shape[1:])
-            write_json_atomic(tmp / "meta.json", {"psi": psi, "key": key, "modes": modes})
+            _write_json(tmp / "meta.json", {"psi": psi, "key": key, "modes": modes})
 
     def view_array(self, episode_id: str, key: str, obs_mode: str) -> zarr.Array:
         """The (lazy) zarr array of one view's observations: [L,H,W,3] or [L,K,2]."""
@@ -397,7 +391,7 @@ class EpisodeStore:
                 clip_steps=int(first.actions.shape[1]),
                 **meta,
             )
-            write_json_atomic(tmp / "meta.json", info)
+            _write_json(tmp / "meta.json", info)
 
     def read_probes(self, strategy: str, key: str, obs_mode: str = "rgb") -> Any:
         """The probe pool of ``key`` as an ``icwm.types.ClipPool`` in ``obs_mode``."""

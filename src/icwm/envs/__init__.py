@@ -6,9 +6,10 @@ other simulators (LIBERO) register a lazily imported factory in ``ENV_FACTORIES`
 
 from __future__ import annotations
 
-import importlib
 import os
 from typing import Any
+
+from icwm.io import load_attr
 
 # Headless rendering by default; must be set before mujoco is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -30,5 +31,4 @@ def make_env(name: str = "tabletop", **kwargs: Any):
     ``TabletopConfig``)."""
     if name not in ENV_FACTORIES:
         raise ValueError(f"unknown env {name!r}; valid: {', '.join(sorted(ENV_FACTORIES))}")
-    module, fn = ENV_FACTORIES[name].split(":")
-    return getattr(importlib.import_module(module), fn)(**kwargs)
+    return load_attr(ENV_FACTORIES[name], f"env {name!r}", wrap=False)(**kwargs)

@@ -4,8 +4,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +20,7 @@ from icwm.envs.psi import (
     check_view_fields,
 )
 from icwm.errors import check_choice, check_min, check_range
+from icwm.io import atomic_path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,18 +81,6 @@ def grid_image(images: np.ndarray, labels: list[tuple[str, tuple]], columns: int
     return canvas
 
 
-def _save_atomic(img, out: Path) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=out.parent)
-    os.close(fd)
-    try:
-        img.save(tmp, format="PNG")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def render_grid(cfg: RenderGridConfig) -> None:
     """Render one scene (task layout from --seed) from every azimuth of --azimuths and
     write a labelled PNG grid (green: training views, red: held-out views)."""
@@ -118,7 +105,8 @@ def render_grid(cfg: RenderGridConfig) -> None:
     images = env.render_views(rig)
     env.close()
     labels = [_label(p.camera.azimuth_deg) for p in rig]
-    _save_atomic(grid_image(images, labels, cfg.columns), cfg.out)
+    with atomic_path(cfg.out) as tmp:
+        grid_image(images, labels, cfg.columns).save(tmp, format="PNG")
     print(f"wrote {cfg.out} ({len(rig)} views of {cfg.task!r}, seed {cfg.seed})")
 
 

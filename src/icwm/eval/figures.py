@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import matplotlib
@@ -20,16 +19,7 @@ import numpy as np  # noqa: E402
 
 from icwm.eval.aggregate import ABLATION_LABELS, STRATEGY_LABELS, Condition, Summary  # noqa: E402
 from icwm.eval.results import azimuth_split  # noqa: E402
-
-
-def _save(fig, path: Path) -> Path:
-    """Atomic: a reader never sees a half-written PNG."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+from icwm.io import save_figure  # noqa: E402
 
 
 def _errbars(cells) -> tuple[np.ndarray, np.ndarray]:
@@ -61,7 +51,7 @@ def polar_success(summary: Summary, suite: str, path: Path) -> Path:
     ax.set_thetagrids(azimuths, [f"{a:g}°" for a in azimuths])
     ax.set_title(f"{suite}: success % per camera azimuth\n(filled: seen, hollow: unseen)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.05, 1.0), fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def split_bars(summary: Summary, suite: str, path: Path) -> Path:
@@ -80,7 +70,7 @@ def split_bars(summary: Summary, suite: str, path: Path) -> Path:
     ax.set_title(f"{suite}: seen vs unseen viewpoints")
     ax.legend()
     ax.grid(axis="y", alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def factor_bars(
@@ -100,4 +90,4 @@ def factor_bars(
     what = "context ablation" if factor == "ablation" else "probing strategy"
     ax.set_title(f"{c0.suite}: {c0.model}, {what}")
     ax.grid(axis="y", alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)

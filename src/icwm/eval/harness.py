@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
-import importlib
 import multiprocessing as mp
 import os
 from pathlib import Path
@@ -23,18 +22,12 @@ from icwm.errors import UserError
 from icwm.eval.config import EvalConfig
 from icwm.eval.results import EpisodeRecord, ResultStore, episode_key
 from icwm.eval.rollout import EpisodeOutcome, EpisodeSpec, RolloutOptions, run_episode
+from icwm.io import atomic_path, load_attr
 
 
 def load_backend(spec: str):
     """``module:Class`` -> an instance (the env/task source; tests plug in a fake)."""
-    module_name, _, attr = spec.partition(":")
-    if not attr:
-        raise UserError(f"backend must look like 'module:Class', got {spec!r}")
-    try:
-        cls = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as e:
-        raise UserError(f"backend {spec!r} cannot be loaded ({type(e).__name__}: {e})") from e
-    return cls()
+    return load_attr(spec, "backend")()
 
 
 def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
@@ -151,15 +144,19 @@ class _Worker:
             self.env_key = None
         if record_gif and outcome.frames:
             save_gif(outcome.frames, gif_path(self.cfg, self.info, spec))
-        cfg, info = self.cfg, self.info
-        return EpisodeRecord(
-            model=info.model, suite=spec.suite, task=spec.task,
-            azimuth_deg=spec.system.camera.azimuth_deg, psi_key=spec.system.key, psi=spec.psi,
-            episode=spec.episode, seed=spec.seed, success=outcome.success, steps=outcome.steps,
-            decode_failures=outcome.decode_failures, ablation=cfg.ablation,
-            strategy=cfg.strategy, n_context=info.n_context, variant=info.variant,
-            checkpoint=cfg.checkpoint, wall_s=round(outcome.wall_s, 4), error=outcome.error,
-        )  # fmt: skip
+        return _record(self.cfg, self.info, spec, outcome)
+
+
+def _record(cfg: EvalConfig, info: RunInfo, spec: EpisodeSpec, outcome: EpisodeOutcome):
+    """The one place an ``EpisodeRecord`` is built (finished and crashed episodes)."""
+    return EpisodeRecord(
+        model=info.model, suite=spec.suite, task=spec.task,
+        azimuth_deg=spec.system.camera.azimuth_deg, psi_key=spec.system.key, psi=spec.psi,
+        episode=spec.episode, seed=spec.seed, success=outcome.success, steps=outcome.steps,
+        decode_failures=outcome.decode_failures, ablation=cfg.ablation,
+        strategy=cfg.strategy, n_context=info.n_context, variant=info.variant,
+        checkpoint=cfg.checkpoint, wall_s=round(outcome.wall_s, 4), error=outcome.error,
+    )  # fmt: skip
 
 
 def gif_path(cfg: EvalConfig, info: RunInfo, spec: EpisodeSpec) -> Path:
@@ -170,10 +167,8 @@ def gif_path(cfg: EvalConfig, info: RunInfo, spec: EpisodeSpec) -> Path:
 def save_gif(frames, path: Path, fps: int = 10) -> Path:
     import imageio.v2 as imageio
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    imageio.mimsave(tmp, frames, format="GIF", duration=1000 / fps, loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        imageio.mimsave(tmp, frames, format="GIF", duration=1000 / fps, loop=0)
     return path
 
 
@@ -195,13 +190,7 @@ def _run_in_worker(spec: EpisodeSpec) -> EpisodeRecord:
 
 
 def _crash_record(cfg: EvalConfig, info: RunInfo, spec: EpisodeSpec, why: str) -> EpisodeRecord:
-    return EpisodeRecord(
-        model=info.model, suite=spec.suite, task=spec.task,
-        azimuth_deg=spec.system.camera.azimuth_deg, psi_key=spec.system.key, psi=spec.psi,
-        episode=spec.episode, seed=spec.seed, success=False, steps=0, ablation=cfg.ablation,
-        strategy=cfg.strategy, n_context=info.n_context, variant=info.variant,
-        checkpoint=cfg.checkpoint, error=why,
-    )  # fmt: skip
+    return _record(cfg, info, spec, EpisodeOutcome(False, 0, 0, 0.0, why))
 
 
 def _run_batch(cfg, info, specs, n_workers, on_record) -> list[EpisodeSpec]:

@@ -18,6 +18,7 @@ from icwm.errors import UserError
 from icwm.eval import figures, tables
 from icwm.eval.aggregate import Summary, summarize
 from icwm.eval.results import iter_records
+from icwm.io import write_text_atomic
 
 SectionHook = Callable[[Summary, Path], "str | None"]
 _SECTION_HOOKS: list[SectionHook] = []
@@ -28,14 +29,6 @@ def register_section(fn: SectionHook) -> SectionHook:
     if fn not in _SECTION_HOOKS:
         _SECTION_HOOKS.append(fn)
     return fn
-
-
-def write_text_atomic(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
 
 
 def _analysis_files(out_dir: Path, result_paths: Sequence[Path]) -> list[Path]:

@@ -81,7 +81,7 @@ def pretrain_encoder(cfg: EncoderPretrainConfig) -> Path:
     from safetensors.torch import save_file
     from tqdm.auto import tqdm
 
-    from icwm.data.store import write_json_atomic
+    from icwm.io import write_json_atomic
 
     torch.manual_seed(cfg.seed)
     x, y, ep = _frames(cfg)

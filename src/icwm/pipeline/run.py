@@ -10,8 +10,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from icwm.io import write_json_atomic
 from icwm.pipeline.config import PipelineConfig
-from icwm.pipeline.stages import StageRunner, config_hash, write_json_atomic
+from icwm.pipeline.stages import StageRunner, config_hash
 from icwm.pipeline.steps import Layout, plan, result_files, runs
 
 

@@ -152,6 +152,6 @@ def write_section(
         "",
         timing_table(timings),
     ]
-    from icwm.eval.report import write_text_atomic
+    from icwm.io import write_text_atomic
 
     return write_text_atomic(path, "\n".join(lines) + "\n")

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from icwm.errors import UserError
+from icwm.io import write_text_atomic
 
 MODEL_FILE = "model.safetensors"
 STATE_FILE = "trainer_state.json"
@@ -50,12 +51,6 @@ class CheckpointError(UserError, RuntimeError):
 
 def step_name(step: int) -> str:
     return f"step_{step:08d}"
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _sha256(path: Path) -> str:

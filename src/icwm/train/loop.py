@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from icwm.errors import PathExistsError
+from icwm.io import write_text_atomic
 from icwm.train import checkpoint as ckpt_io
 from icwm.train.augment import random_shift, step_generator
 from icwm.train.batches import (
@@ -114,7 +115,7 @@ def _prepare_run_dir(cfg: TrainConfig, accelerator: Any) -> Path | None:
             shutil.copytree(cfg.tokenizer, tmp)
             shutil.rmtree(tok_copy, ignore_errors=True)
             tmp.rename(tok_copy)
-        ckpt_io.write_text_atomic(run_dir / "config.json", _config_json(cfg))
+        write_text_atomic(run_dir / "config.json", _config_json(cfg))
     accelerator.wait_for_everyone()
     return ckpt
 
