@@ -3,7 +3,7 @@ import pytest
 
 from icwm.envs import make_env
 from icwm.envs.controller import rot_from_quat
-from icwm.envs.probe_targets import rot_from_rpy, rpy_from_rot, tool_axis_angle
+from icwm.envs.probe_targets import tool_axis_angle
 from icwm.envs.probing import (
     PROBE_STRATEGIES,
     probe_actions,
@@ -12,6 +12,7 @@ from icwm.envs.probing import (
     strategy_tilt,
 )
 from icwm.envs.psi import Morphology, SystemConfig
+from icwm.geometry import rot_from_rpy, rpy_from_rot
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ import pytest
 
 from icwm.envs.libero import camera as cl
 from icwm.envs.psi import HELDOUT_AZIMUTHS, TRAIN_AZIMUTHS, CameraConfig
+from icwm.geometry import quat_from_rot, rot_from_quat, rot_from_rotvec
 
 # LIBERO's kitchen-table agentview and its scene centre.
 BASE_POS = np.array([0.6586, 0.0, 1.6104])
@@ -17,7 +18,7 @@ PIVOT = np.array([0.0, 0.0, 0.9])
 def test_default_psi_is_liberos_own_camera():
     pos, quat = cl.orbit_pose(BASE_POS, BASE_QUAT, PIVOT, CameraConfig(azimuth_deg=0.0))
     np.testing.assert_allclose(pos, BASE_POS, atol=1e-9)
-    np.testing.assert_allclose(cl.quat_to_mat(quat), cl.quat_to_mat(BASE_QUAT), atol=1e-9)
+    np.testing.assert_allclose(rot_from_quat(quat), rot_from_quat(BASE_QUAT), atol=1e-9)
 
 
 @pytest.mark.parametrize("az", TRAIN_AZIMUTHS + HELDOUT_AZIMUTHS)
@@ -27,8 +28,8 @@ def test_azimuth_rotates_position_and_orientation_about_world_z(az):
     a1, e1, d1 = cl.spherical(pos, PIVOT)
     assert (a1 - a0) % 360 == pytest.approx(az % 360, abs=1e-6)
     assert (e1, d1) == pytest.approx((e0, d0), abs=1e-9)
-    rz = cl.axis_rotation([0, 0, 1], math.radians(az))
-    np.testing.assert_allclose(cl.quat_to_mat(quat), rz @ cl.quat_to_mat(BASE_QUAT), atol=1e-9)
+    rz = rot_from_rotvec([0, 0, math.radians(az)])
+    np.testing.assert_allclose(rot_from_quat(quat), rz @ rot_from_quat(BASE_QUAT), atol=1e-9)
 
 
 @pytest.mark.parametrize("convention", list(cl.IMAGE_CONVENTIONS))
@@ -77,6 +78,6 @@ def test_quaternion_round_trip_and_bad_convention():
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         q = q if q[0] >= 0 else -q
-        np.testing.assert_allclose(cl.mat_to_quat(cl.quat_to_mat(q)), q, atol=1e-9)
+        np.testing.assert_allclose(quat_from_rot(rot_from_quat(q)), q, atol=1e-9)
     with pytest.raises(ValueError, match="valid"):
         cl.apply_convention(np.zeros((4, 4, 3), np.uint8), "flipped")

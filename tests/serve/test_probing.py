@@ -51,7 +51,7 @@ def test_restricted_strategies_keep_above_the_box_floor():
 
 def test_unknown_strategy_and_bad_box_are_named():
     rng = np.random.default_rng(0)
-    with pytest.raises(ValueError, match=r"valid: \['random', 'xy', 'z', 'r'\]"):
+    with pytest.raises(ValueError, match="valid: random, xy, z, r"):
         sample_probe_target(LO, HI, POSE, "spiral", rng)
     with pytest.raises(ValueError, match="lo <= hi"):
         sample_probe_target(HI, LO, POSE, "random", rng)
@@ -73,20 +73,6 @@ def test_step_toward_is_a_fixed_increment_and_stops_at_the_target():
     p0, p1 = np.zeros(6), np.zeros(6)
     p0[5], p1[5] = 3.1, -3.1
     assert 0 < step_toward(p0, p1, (0.05, 0.5))[5] < 0.2
-
-
-def test_rotation_helpers_agree_with_the_env_controller():
-    from icwm.envs.controller import rot_from_rotvec, rpy_from_rot
-
-    rng = np.random.default_rng(0)
-    for rpy in rng.uniform(-1.4, 1.4, (50, 3)):
-        r = rot_from_rpy(rpy)
-        np.testing.assert_allclose(rpy_from_rot(r), rpy, atol=1e-9)
-        np.testing.assert_allclose(rot_from_rotvec(rotvec_from_rot(r)), r, atol=1e-9)
-    # A half turn about z: the axis comes from the symmetric part.
-    np.testing.assert_allclose(
-        np.abs(rotvec_from_rot(np.diag([-1.0, -1.0, 1.0]))), [0, 0, np.pi], atol=1e-9
-    )
 
 
 def test_probe_records_clips_and_returns_home(point_robot):

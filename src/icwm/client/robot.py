@@ -14,16 +14,16 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from icwm.envs.probe_targets import (  # numpy only, shared with the simulators' probing
+# numpy only, shared with the simulators' probing: the same targets and rotations
+from icwm.envs.probe_targets import (
     ORIENT_TILT,
     ORIENT_YAW,
     PROBE_STRATEGIES,
-    rot_from_rpy,
-    rotvec_from_rot,
-    rpy_from_rot,
+    check_strategy,
     target_position,
     target_rotation,
 )
+from icwm.geometry import rot_from_rpy, rotvec_from_rot, rpy_from_rot
 
 GRIPPER_OPEN = -1.0
 __all__ = [
@@ -81,8 +81,7 @@ def sample_probe_target(
     tool-frame tilt and turn; ``xy``/``z``: only those position axes move, the orientation
     is home's; ``r``: only the orientation. Position axes that stay keep the current value,
     raised to the box's floor (probing stays above the objects)."""
-    if strategy not in PROBE_STRATEGIES:
-        raise ValueError(f"unknown probe strategy {strategy!r}; valid: {list(PROBE_STRATEGIES)}")
+    check_strategy(strategy)
     current = np.asarray(current_pose, np.float64)
     home = current[3:6] if home_rpy is None else np.asarray(home_rpy, np.float64)
     target = np.empty(6)

@@ -17,6 +17,8 @@ import math
 
 import numpy as np
 
+from icwm.geometry import rpy_from_rot
+
 HALF_PI = math.pi / 2
 
 
@@ -87,18 +89,10 @@ def forward_kinematics(q: np.ndarray, robot: DHRobot = UR5E, tool_z: float = 0.0
     return robot.forward(q, tool_z)[..., :3, 3]
 
 
-def rpy_from_matrix(rot: np.ndarray) -> np.ndarray:
-    """[..., 3, 3] rotation -> [..., 3] roll, pitch, yaw (R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    roll = np.arctan2(rot[..., 2, 1], rot[..., 2, 2])
-    pitch = np.arcsin(np.clip(-rot[..., 2, 0], -1.0, 1.0))
-    yaw = np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
-    return np.stack([roll, pitch, yaw], -1)
-
-
 def ee_pose(q: np.ndarray, robot: DHRobot = UR5E, tool_z: float = 0.0) -> np.ndarray:
     """[..., 6] joints -> [..., 6] position and roll-pitch-yaw, the probing pose format."""
     t = robot.forward(q, tool_z)
-    return np.concatenate([t[..., :3, 3], rpy_from_matrix(t[..., :3, :3])], -1)
+    return np.concatenate([t[..., :3, 3], rpy_from_rot(t[..., :3, :3])], -1)
 
 
 def workspace_box(

@@ -17,8 +17,8 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from icwm.envs.probe_targets import rot_from_rotvec
 from icwm.envs.scene import ARM_JOINTS, FINGER_CLOSED, FINGER_OPEN
+from icwm.geometry import rot_from_rotvec
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +32,8 @@ class ControllerConfig:
     rot_weight: float = 0.3  # metres of error per radian in the IK objective
 
 
+# MuJoCo's own conversions for the simulator's loop (the recorded data depend on them bit
+# for bit); ``icwm.geometry`` has the numpy set the client shares, equal to rounding.
 def rotvec_from_rot(r: np.ndarray) -> np.ndarray:
     """Matrix [3, 3] -> rotation vector [3] (axis * angle, angle in [0, pi])."""
     quat = np.empty(4)
@@ -39,12 +41,6 @@ def rotvec_from_rot(r: np.ndarray) -> np.ndarray:
     w = np.empty(3)
     mujoco.mju_quat2Vel(w, quat, 1.0)
     return w
-
-
-def rpy_from_rot(r: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (extrinsic x-y-z, R = Rz Ry Rx) of a rotation matrix."""
-    pitch = -np.arcsin(np.clip(r[2, 0], -1.0, 1.0))
-    return np.array([np.arctan2(r[2, 1], r[2, 2]), pitch, np.arctan2(r[1, 0], r[0, 0])])
 
 
 def quat_from_rot(r: np.ndarray) -> np.ndarray:

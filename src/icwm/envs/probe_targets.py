@@ -11,13 +11,14 @@ half turn about a horizontal axis on LIBERO's Panda). Strategies: ``random`` (po
 and orientation), ``xy`` / ``z`` (those position axes, orientation home's), ``r``
 (orientation only).
 
-Rotations are [3, 3] matrices, quaternions wxyz, roll-pitch-yaw extrinsic x-y-z
-(R = Rz Ry Rx).
+Rotations are [3, 3] matrices (conversions: ``icwm.geometry``, numpy only like this module).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from icwm.geometry import rot_from_rotvec
 
 PROBE_STRATEGIES: tuple[str, ...] = ("random", "xy", "z", "r")
 ORIENT_TILT = 0.35  # max angle (rad) between a target's tool axis and home's
@@ -46,76 +47,6 @@ def moves_position(strategy: str) -> tuple[bool, bool, bool]:
         "z": (False, False, True),
         "r": (False, False, False),
     }[strategy]
-
-
-# -- rotation helpers ----------------------------------------------------------------------
-def rot_from_rotvec(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation vector [3] -> rotation [3, 3]."""
-    w = np.asarray(w, np.float64)
-    theta = float(np.linalg.norm(w))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = w / theta
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
-
-
-def rotvec_from_rot(r: np.ndarray) -> np.ndarray:
-    """Rotation [3, 3] -> rotation vector [3] (axis * angle, angle in [0, pi])."""
-    angle = np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
-    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * axis  # small-angle limit
-    if np.pi - angle < 1e-6:  # axis from the symmetric part: r = 2 a a^T - I
-        a = np.sqrt(np.clip((np.diag(r) + 1.0) / 2.0, 0.0, None))
-        i = int(np.argmax(a))
-        a = (r[i] + np.eye(3)[i]) / (2 * a[i])
-        return a / np.linalg.norm(a) * angle
-    return axis / (2 * np.sin(angle)) * angle
-
-
-def rot_from_rpy(rpy: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw [3] -> rotation [3, 3] = Rz(yaw) Ry(pitch) Rx(roll)."""
-    cr, cp, cy = np.cos(rpy)
-    sr, sp, sy = np.sin(rpy)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def rpy_from_rot(r: np.ndarray) -> np.ndarray:
-    """Rotation [3, 3] -> roll, pitch, yaw [3] (inverse of ``rot_from_rpy``)."""
-    pitch = -np.arcsin(np.clip(r[2, 0], -1.0, 1.0))
-    return np.array([np.arctan2(r[2, 1], r[2, 2]), pitch, np.arctan2(r[1, 0], r[0, 0])])
-
-
-def rot_from_quat(q: np.ndarray) -> np.ndarray:
-    """Quaternion wxyz [4] (normalised here) -> rotation [3, 3]."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def quat_from_rot(r: np.ndarray) -> np.ndarray:
-    """Rotation [3, 3] -> quaternion wxyz [4] with w >= 0."""
-    w = np.sqrt(max(0.0, 1.0 + np.trace(r))) / 2.0
-    x = np.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2.0
-    y = np.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2.0
-    z = np.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2.0
-    x = np.copysign(x, r[2, 1] - r[1, 2])
-    y = np.copysign(y, r[0, 2] - r[2, 0])
-    z = np.copysign(z, r[1, 0] - r[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
 
 
 def tool_axis_angle(rot: np.ndarray, home_rot: np.ndarray) -> float:

@@ -22,17 +22,17 @@ from typing import Any, Literal
 
 import numpy as np
 
-from icwm.envs.controller import rot_from_quat, rot_from_rotvec, rotvec_from_rot
+from icwm.envs.controller import rot_from_quat, rotvec_from_rot
 from icwm.envs.probe_targets import (
     ORIENT_TILT,
     ORIENT_YAW,
     PROBE_STRATEGIES,
     check_strategy,
-    quat_from_rot,
     strategy_tilt,
     target_position,
     target_rotation,
 )
+from icwm.geometry import quat_from_rot, rot_from_rotvec
 
 ProbeStrategy = Literal["random", "xy", "z", "r"]
 SAFE_CLEARANCE = 0.06  # metres between the fingertips' path and the tallest object top

@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 
 from icwm.envs.camera import ViewRenderer, project
-from icwm.envs.controller import ControllerConfig, IKController, quat_from_rot, rpy_from_rot
+from icwm.envs.controller import ControllerConfig, IKController, quat_from_rot
 from icwm.envs.psi import IMAGE_SIZES, CameraConfig, Morphology, SystemConfig
 from icwm.envs.scene import (
     ARM_JOINTS,
@@ -54,6 +54,7 @@ from icwm.envs.tasks import (
     sample_layout,
 )
 from icwm.errors import UserError
+from icwm.geometry import rpy_from_rot
 
 OBS_MODES = ("rgb", "keypoints")
 PROPRIO_DIM = 8

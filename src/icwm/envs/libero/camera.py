@@ -31,6 +31,7 @@ import math
 import numpy as np
 
 from icwm.envs.psi import CameraConfig
+from icwm.geometry import quat_from_rot, rot_from_quat, rot_from_rotvec
 
 DEFAULT_ELEVATION_DEG = CameraConfig.elevation_deg  # psi values that mean "LIBERO's own"
 DEFAULT_DISTANCE = CameraConfig.distance
@@ -40,47 +41,6 @@ IMAGE_CONVENTIONS = {
     "upright": "img[::-1]: the camera's true view, top row first",
     "raw": "robosuite's OpenGL buffer as is (bottom row first)",
 }
-
-
-def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """MuJoCo quaternion (w, x, y, z) -> rotation matrix [3, 3]."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def mat_to_quat(r: np.ndarray) -> np.ndarray:
-    """Rotation matrix [3, 3] -> unit quaternion (w, x, y, z) with w >= 0."""
-    m = np.asarray(r, dtype=np.float64)
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues: rotation [3, 3] by ``angle`` radians about the unit ``axis``."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
 
 
 def orbit_pose(
@@ -96,11 +56,10 @@ def orbit_pose(
     # Raising the camera = rotating its offset toward +z about z x horizontal's normal.
     tilt_axis = np.cross(horizontal, [0.0, 0.0, 1.0])
     d_el = math.radians(cam.elevation_deg - DEFAULT_ELEVATION_DEG)
-    rot = axis_rotation([0.0, 0.0, 1.0], math.radians(cam.azimuth_deg)) @ axis_rotation(
-        tilt_axis, d_el
-    )
+    tilt = rot_from_rotvec(d_el * tilt_axis / np.linalg.norm(tilt_axis))
+    rot = rot_from_rotvec([0.0, 0.0, math.radians(cam.azimuth_deg)]) @ tilt
     pos = pivot + rot @ (offset * (cam.distance / DEFAULT_DISTANCE))
-    return pos, mat_to_quat(rot @ quat_to_mat(base_quat))
+    return pos, quat_from_rot(rot @ rot_from_quat(base_quat))
 
 
 def spherical(pos: np.ndarray, pivot: np.ndarray) -> tuple[float, float, float]:
@@ -118,7 +77,7 @@ def project(
     in [-1, 1] inside the image) *of the image as returned under ``convention``*.
 
     A MuJoCo camera looks along its frame's -z with +y up (square images)."""
-    rmat = quat_to_mat(quat)
+    rmat = rot_from_quat(quat)
     rel = (np.asarray(points, dtype=np.float64) - np.asarray(pos)) @ rmat  # camera frame
     depth = np.maximum(-rel[..., 2], 1e-6)
     t = math.tan(math.radians(fovy_deg) / 2.0)

@@ -35,6 +35,7 @@ import numpy as np
 from icwm.envs.libero import camera as cam_lib
 from icwm.envs.libero.suites import get_task, import_libero, init_states
 from icwm.envs.psi import CameraConfig, Morphology, SystemConfig
+from icwm.geometry import quat_from_rot
 
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 DEFAULT_PSI = SystemConfig(camera=CameraConfig(azimuth_deg=0.0))  # LIBERO's own agentview
@@ -302,7 +303,7 @@ class LiberoEnv:
     def ee_pose(self) -> np.ndarray:
         d = self._sim.data
         rot = d.site_xmat[self._eef].reshape(3, 3)
-        return np.concatenate([d.site_xpos[self._eef] - self._base, cam_lib.mat_to_quat(rot)])
+        return np.concatenate([d.site_xpos[self._eef] - self._base, quat_from_rot(rot)])
 
     def tcp_pos(self) -> np.ndarray:
         return self.ee_pose()[:3]
@@ -373,7 +374,7 @@ def release_shared() -> None:
 
 def _axis_angle(rot: np.ndarray) -> np.ndarray:
     """Rotation [3, 3] -> axis * angle [3] (robosuite's quat2axisangle, as the harnesses)."""
-    q = cam_lib.mat_to_quat(rot)  # w >= 0
+    q = quat_from_rot(rot)  # w >= 0
     s = math.sqrt(max(1.0 - q[0] * q[0], 0.0))
     if s < 1e-8:
         return np.zeros(3)

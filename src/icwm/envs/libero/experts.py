@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from icwm.envs.libero.camera import axis_rotation, quat_to_mat
 from icwm.envs.libero.env import MAX_POS_STEP, MAX_ROT_STEP, _axis_angle
+from icwm.geometry import rot_from_quat, rot_from_rotvec
 
 SPEED = 1.0  # max fraction of the full action per step
 RIM_DEPTH = 0.016  # bowls: grasp this far below the rim (the hand stays above the wall)
@@ -56,7 +56,7 @@ class PickPlaceExpert:
 
     def reset(self) -> None:
         self.phase, self.timer, self.tries = 0, 0, 0
-        self.rot0 = quat_to_mat(self.env.ee_pose()[3:])
+        self.rot0 = rot_from_quat(self.env.ee_pose()[3:])
         self.grasp, self.held = None, None
         d, m = self.env._sim.data, self.env._sim.model
         fingers = [
@@ -94,7 +94,7 @@ class PickPlaceExpert:
         dyaw = 0.0
         if evals[1] > 1.5 * evals[0]:  # elongated: align the fingers
             dyaw = _yaw_between(close_axis, minor)
-        self.rot_goal = axis_rotation([0.0, 0.0, 1.0], dyaw) @ self.rot0
+        self.rot_goal = rot_from_rotvec([0.0, 0.0, dyaw]) @ self.rot0
         zmin, ztop = pts[:, 2].min(), pts[:, 2].max()
         z = max(zmin + 0.012, min(centre[2], ztop - 0.025))
         self.grasp_offset = np.array([0.0, 0.0, z - centre[2]])
@@ -121,7 +121,7 @@ class PickPlaceExpert:
                 continue  # the bottom, or a wall lying nearly flat
             grasp = c + h.max() * up - up * (RIM_DEPTH / up[2])
             dyaw = _yaw_between(self.axis0, np.array([*normal[:2], 0.0]))
-            goal = axis_rotation([0.0, 0.0, 1.0], dyaw) @ self.rot0
+            goal = rot_from_rotvec([0.0, 0.0, dyaw]) @ self.rot0
             sweep = np.concatenate(
                 [self._gripper_pts @ goal.T + grasp + [0.0, 0.0, dz] for dz in APPROACH_SWEEP]
             )
@@ -144,7 +144,7 @@ class PickPlaceExpert:
 
     def _rot_err(self) -> np.ndarray:
         """World-frame rotation from the current gripper orientation to the goal."""
-        return self.rot_goal @ quat_to_mat(self.env.ee_pose()[3:]).T
+        return self.rot_goal @ rot_from_quat(self.env.ee_pose()[3:]).T
 
     def _near(self, goal: np.ndarray, tol: float) -> bool:
         return bool(np.linalg.norm(goal - self.env.ee_pose()[:3]) < tol)
