@@ -40,8 +40,8 @@ def free_port() -> int:
 
 def tiny_checkpoint(out: Path) -> str:
     """The tests' tiny icwm keypoints checkpoint (4 training steps; a few seconds)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "serve"))
-    from serve_testkit import train_tiny_checkpoint
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # a script: no pytest
+    from support.serve_testkit import train_tiny_checkpoint
 
     return str(train_tiny_checkpoint(out))
 

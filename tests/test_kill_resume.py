@@ -12,7 +12,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,12 +109,10 @@ def test_eval_killed_and_rerun_equals_an_uninterrupted_run(tmp_path):
     once, with the results of the uninterrupted run."""
     import torch
 
-    sys.path.insert(0, str(Path(__file__).parent / "policy"))
-    from policy_toys import write_checkpoint
-
     from icwm.eval.config import EvalConfig
     from icwm.eval.harness import run_evaluation
     from icwm.eval.results import ResultStore
+    from support.policy_toys import write_checkpoint
 
     torch.set_num_threads(1)
     run_dir = write_checkpoint(tmp_path / "run")

@@ -1,15 +1,10 @@
 """Tiny checkpoints for the analysis tests: untrained 1-layer models saved with the
-trainer's own checkpoint code (tests/policy/policy_toys.py), so every analysis runs end to
+trainer's own checkpoint code (tests/support/policy_toys.py), so every analysis runs end to
 end through load_policy in a few seconds. Their success numbers mean nothing; the tests
 check structure and internal consistency."""
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).parents[1] / "policy"))
 
 
 @pytest.fixture(autouse=True)
@@ -22,7 +17,7 @@ def _one_thread():
 
 @pytest.fixture(scope="session")
 def tiny_runs(tmp_path_factory) -> dict[str, str]:
-    from policy_toys import write_checkpoint
+    from support.policy_toys import write_checkpoint
 
     root = tmp_path_factory.mktemp("analysis_ckpts")
     return {

@@ -1,17 +1,12 @@
 """icwm analyze config-change end to end, and the change detector on real probe pools."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 
 from icwm import cli
 from icwm.analysis.change_detector import ChangeDetector
 from icwm.envs.psi import SystemConfig
 from icwm.envs.tabletop import TabletopConfig, TabletopEnv
-
-sys.path.insert(0, str(Path(__file__).parent))
-from evalkit import csv_rows  # noqa: E402
+from support.evalkit import csv_rows
 
 
 def test_detector_is_quiet_under_the_same_view_and_fires_after_a_move(tiny_runs):

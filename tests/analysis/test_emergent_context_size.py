@@ -1,16 +1,11 @@
 """icwm analyze emergent and context-size end to end on tiny checkpoints."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from icwm import cli
 from icwm.eval.results import ResultStore
-
-sys.path.insert(0, str(Path(__file__).parent))
-from evalkit import TINY_EVAL, csv_rows  # noqa: E402
+from support.evalkit import TINY_EVAL, csv_rows
 
 
 def test_context_fed_mv_reads_the_clips(tiny_runs):

@@ -1,8 +1,5 @@
 """icwm analyze semantic / morphology end to end, and the perturbed backend."""
 
-import sys
-from pathlib import Path
-
 import pytest
 
 from icwm import cli
@@ -10,9 +7,7 @@ from icwm.analysis.backends import Perturbation, perturbed_backend
 from icwm.envs.psi import SystemConfig
 from icwm.eval.harness import load_backend
 from icwm.eval.results import ResultStore
-
-sys.path.insert(0, str(Path(__file__).parent))
-from evalkit import TINY_EVAL, csv_rows  # noqa: E402
+from support.evalkit import TINY_EVAL, csv_rows
 
 
 def test_perturbed_backend_builds_the_named_scene():

@@ -1,13 +1,8 @@
 """icwm analyze probing end to end: one condition per strategy, MV once, resumable."""
 
-import sys
-from pathlib import Path
-
 from icwm import cli
 from icwm.eval.results import ResultStore
-
-sys.path.insert(0, str(Path(__file__).parent))
-from evalkit import TINY_EVAL, csv_rows  # noqa: E402
+from support.evalkit import TINY_EVAL, csv_rows
 
 
 def test_probing_end_to_end(tiny_runs, tmp_path):

@@ -1,9 +1,6 @@
 """The harness on the real MuJoCo tabletop: the scripted expert scores through it as it
 does alone; a model checkpoint runs end to end; false context probes under psi + 180."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -17,7 +14,6 @@ from icwm.eval.harness import run_evaluation
 from icwm.eval.results import ResultStore
 from icwm.eval.rollout import EpisodeSpec, RolloutOptions, probe_context
 
-sys.path.insert(0, str(Path(__file__).parents[1] / "policy"))
 TASKS = "reach_red_block,push_red_block_to_purple_zone,put_red_block_on_plate"
 
 
@@ -46,9 +42,8 @@ def test_expert_through_harness_matches_expert_alone(tmp_path):
 
 
 def test_false_context_probes_under_the_rotated_camera():
-    from policy_toys import tiny_model, tokenizer
-
     from icwm.policy.icwm_policy import ModelPolicy
+    from support.policy_toys import tiny_model, tokenizer
 
     psi = SystemConfig().with_azimuth(45)
     env = TabletopEnv(TabletopConfig(task="reach_red_block", obs_mode="keypoints", psi=psi))
@@ -70,7 +65,8 @@ def test_false_context_probes_under_the_rotated_camera():
 
 def test_checkpoint_end_to_end_through_cli(tmp_path, capsys):
     import torch
-    from policy_toys import write_checkpoint
+
+    from support.policy_toys import write_checkpoint
 
     torch.set_num_threads(1)
     run_dir = write_checkpoint(tmp_path / "run")

@@ -1,10 +1,4 @@
-import sys
-from pathlib import Path
-
-# --import-mode=importlib does not put test dirs on sys.path; the toy helpers live here.
-sys.path.insert(0, str(Path(__file__).parent))
-
-import torch  # noqa: E402
+import torch
 
 # Tiny models: a second thread only adds contention on the shared 2-core machine (a
 # decode step took 2.5 s with 2 threads under load vs 0.1 s with one).

@@ -6,11 +6,11 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from policy_toys import keypoint_obs, tiny_model, tokenizer
 
 from icwm.envs.psi import CameraConfig, SystemConfig
 from icwm.envs.raymap import ray_map
 from icwm.policy.icwm_policy import ModelPolicy
+from support.policy_toys import keypoint_obs, tiny_model, tokenizer
 
 INSTR = "put the red block on the plate"
 PSIS = [

@@ -4,12 +4,12 @@ ablations, relaxed decoding with failure counts, load_policy from a real checkpo
 import numpy as np
 import pytest
 import torch
-from policy_toys import keypoint_obs, tiny_model, tokenizer, write_checkpoint
 
 from icwm.envs.psi import SystemConfig
 from icwm.policy.icwm_policy import ModelPolicy
 from icwm.policy.loading import load_policy
 from icwm.types import ClipPool
+from support.policy_toys import keypoint_obs, tiny_model, tokenizer, write_checkpoint
 
 INSTR = "put the red block on the plate"
 

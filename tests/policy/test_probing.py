@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from policy_toys import tiny_model, tokenizer
 
 from icwm.envs.probing import sample_probe_target
 from icwm.envs.psi import SystemConfig
 from icwm.envs.tabletop import TabletopConfig, TabletopEnv
 from icwm.policy.icwm_policy import ModelPolicy
+from support.policy_toys import tiny_model, tokenizer
 
 LO, HI = np.array([0.1, -0.3, 0.05]), np.array([0.6, 0.3, 0.45])
 START = np.array([0.35, 0.05, 0.2, 1.0, 0.0, 0.0, 0.0])  # pos + quat (gripper down)

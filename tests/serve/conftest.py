@@ -1,17 +1,11 @@
-"""Fixtures for tests/serve; the helpers live in serve_testkit.py beside this file."""
+"""Fixtures for tests/serve; the helpers live in tests/support/serve_testkit.py."""
 
 from __future__ import annotations
 
-import os
-import sys
-
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
-
-from serve_testkit import PointRobot, make_server, train_tiny_checkpoint  # noqa: E402
-
-from icwm.serve.server import ServerThread  # noqa: E402
+from icwm.serve.server import ServerThread
+from support.serve_testkit import PointRobot, make_server, train_tiny_checkpoint
 
 
 @pytest.fixture

@@ -9,14 +9,14 @@ import time
 
 import numpy as np
 import torch
-from serve_testkit import K
-from test_openpi import openpi_pack, openpi_unpack
 from websockets.sync.client import connect
 
 from icwm.client import PolicyClient
 from icwm.serve.batching import InferCall, predict_batch
 from icwm.serve.server import PolicyServer, ServerOptions, ServerThread
 from icwm.types import ClipPool
+from support.openpi_wire import openpi_pack, openpi_unpack
+from support.serve_testkit import K
 
 
 def random_pool(rng: np.random.Generator, m: int = 20) -> ClipPool:
@@ -121,10 +121,9 @@ def test_openpi_client_runs_a_trained_icwm_checkpoint(trained_run):
 
 
 def test_the_runner_waits_only_for_the_sessions_of_the_last_batch():
-    from serve_testkit import OBS_SHAPE
-
     from icwm.serve.batching import InferenceRunner
     from icwm.serve.echo_policy import ContextEchoPolicy
+    from support.serve_testkit import OBS_SHAPE
 
     policy = ContextEchoPolicy(obs_shape=OBS_SHAPE, variant="mv", delay_ms=150)
     image = {"image": np.zeros(OBS_SHAPE, np.uint8)}

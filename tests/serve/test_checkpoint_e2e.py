@@ -7,11 +7,11 @@ from __future__ import annotations
 import copy
 
 import numpy as np
-from serve_testkit import K
 
 from icwm.client import PolicyClient
 from icwm.client.sim_robot import SimRobot
 from icwm.serve.server import PolicyServer, ServerOptions, ServerThread
+from support.serve_testkit import K
 
 
 def test_trained_checkpoint_serves_a_probed_sim_robot(trained_run):

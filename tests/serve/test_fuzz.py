@@ -11,7 +11,6 @@ import time
 
 import msgpack
 import numpy as np
-from serve_testkit import OBS_SHAPE, PointRobot
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -19,6 +18,7 @@ from icwm.client import PolicyClient
 from icwm.serve.echo_policy import expected_actions
 from icwm.serve.protocol import ERROR_CODES, MAX_ERROR_CHARS, NDARRAY_EXT, pack, unpack
 from icwm.types import ClipPool
+from support.serve_testkit import OBS_SHAPE, PointRobot
 
 MAX_MESSAGES = 400
 MAX_SECONDS = 15.0

@@ -13,7 +13,6 @@ import urllib.request
 import msgpack
 import numpy as np
 import pytest
-from serve_testkit import OBS_SHAPE, make_server
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -32,6 +31,7 @@ from icwm.serve.protocol import (
 from icwm.serve.schema import ServerMetadata, check_psi
 from icwm.serve.server import PolicyServer, ServerOptions, ServerThread
 from icwm.serve.session import Session, SessionLimits
+from support.serve_testkit import OBS_SHAPE, make_server
 
 IMAGE = np.full(OBS_SHAPE, 51, np.uint8)
 

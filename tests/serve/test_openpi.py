@@ -3,39 +3,16 @@ its documented msgpack format (always) drive a served policy, probing included."
 
 from __future__ import annotations
 
-import msgpack
 import numpy as np
 import pytest
-from serve_testkit import OBS_SHAPE, PointRobot, make_server
 from websockets.sync.client import connect
 
 from icwm.serve.echo_policy import ContextEchoPolicy, expected_actions
 from icwm.serve.server import PolicyServer, ServerOptions, ServerThread
+from support.openpi_wire import openpi_pack, openpi_unpack
+from support.serve_testkit import OBS_SHAPE, PointRobot, make_server
 
 PROXY_VARS = ("http_proxy", "https_proxy", "all_proxy", "HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY")
-
-
-def openpi_pack(obj) -> bytes:
-    """openpi-client's wire format: arrays as {__ndarray__, data, dtype (dtype.str), shape}."""
-
-    def default(o):
-        if isinstance(o, np.ndarray):
-            return {b"__ndarray__": True, b"data": o.tobytes(), b"dtype": o.dtype.str,
-                    b"shape": o.shape}  # fmt: skip
-        if isinstance(o, np.generic):
-            return {b"__npgeneric__": True, b"data": o.item(), b"dtype": o.dtype.str}
-        return o
-
-    return msgpack.packb(obj, default=default)
-
-
-def openpi_unpack(raw: bytes):
-    def hook(d):
-        if b"__ndarray__" in d:
-            return np.ndarray(buffer=d[b"data"], dtype=np.dtype(d[b"dtype"]), shape=d[b"shape"])
-        return d
-
-    return msgpack.unpackb(raw, object_hook=hook)
 
 
 def observation(robot: PointRobot, prompt: str | None = "reach the block") -> dict:

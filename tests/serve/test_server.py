@@ -10,7 +10,6 @@ import urllib.request
 import msgpack
 import numpy as np
 import pytest
-from serve_testkit import OBS_SHAPE, PointRobot, make_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -19,6 +18,7 @@ from icwm.serve.echo_policy import ContextEchoPolicy, expected_actions
 from icwm.serve.protocol import ServerError, pack, unpack
 from icwm.serve.server import PolicyServer, ServerOptions, ServerThread
 from icwm.types import ClipPool
+from support.serve_testkit import OBS_SHAPE, PointRobot, make_server
 
 IMAGE = np.full(OBS_SHAPE, 51, np.uint8)  # observation level 0.2 -> gripper -0.6
 

@@ -6,7 +6,6 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from tiny_real import AZIMUTHS, tiny_config
 
 from icwm.data.dataset import DatasetConfig, DemoDataset, collate
 from icwm.data.store import Episode, EpisodeStore
@@ -18,6 +17,7 @@ from icwm.train.batches import RayMapCollate
 from icwm.train.checkpoint import load_model
 from icwm.train.commands import run_training
 from icwm.train.config import TrainConfig
+from support.tiny_real import AZIMUTHS, tiny_config
 
 
 @pytest.fixture(autouse=True)

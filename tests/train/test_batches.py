@@ -1,6 +1,5 @@
 import numpy as np
 import torch
-from train_toys import ToyTokenizer
 
 from icwm.train.batches import (
     ActionTokenCollate,
@@ -9,6 +8,7 @@ from icwm.train.batches import (
     global_batch,
     pad_token_ids,
 )
+from support.train_toys import ToyTokenizer
 
 
 def test_stream_visits_every_index_once_per_epoch():

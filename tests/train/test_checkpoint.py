@@ -3,10 +3,10 @@ import json
 
 import pytest
 import torch
-from train_toys import ToyModel, fit_toy, toy_config
 
 from icwm.train import checkpoint as ck
 from icwm.train.config import TrainConfig, config_from_dict, config_to_dict
+from support.train_toys import ToyModel, fit_toy, toy_config
 
 
 @pytest.fixture

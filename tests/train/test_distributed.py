@@ -8,14 +8,14 @@ import pytest
 import torch
 
 from icwm.train.checkpoint import resolve_checkpoint
+from support import child_env
 
 SCRIPT = """
 import sys
-sys.path.insert(0, sys.argv[1])
 from pathlib import Path
-from train_toys import fit_toy, toy_config
-stop = int(sys.argv[3]) or None
-fit_toy(toy_config(Path(sys.argv[2]), steps=8, ckpt_every=3, resume=True), stop_after=stop)
+from support.train_toys import fit_toy, toy_config
+stop = int(sys.argv[2]) or None
+fit_toy(toy_config(Path(sys.argv[1]), steps=8, ckpt_every=3, resume=True), stop_after=stop)
 """
 
 
@@ -23,8 +23,8 @@ def _torchrun(tmp_path: Path, name: str, stop_after: int) -> None:
     script = tmp_path / "ddp_fit.py"
     script.write_text(SCRIPT)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2"]
-    cmd += ["--standalone", str(script), str(Path(__file__).parent), str(tmp_path / name)]
-    subprocess.run([*cmd, str(stop_after)], check=True, timeout=300)
+    cmd += ["--standalone", str(script), str(tmp_path / name)]
+    subprocess.run([*cmd, str(stop_after)], check=True, timeout=300, env=child_env())
 
 
 def _weights(run: Path) -> dict:

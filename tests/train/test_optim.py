@@ -2,9 +2,9 @@ import math
 
 import pytest
 import torch
-from train_toys import ToyModel
 
 from icwm.train.optim import build_optimizer, build_scheduler, param_groups, warmup_cosine
+from support.train_toys import ToyModel
 
 
 def test_only_matrices_are_decayed():

@@ -6,11 +6,11 @@ import json
 
 import pytest
 import torch
-from tiny_real import tiny_config
 
 from icwm.data.dataset import DemoDataset, collate
 from icwm.train.checkpoint import load_model
 from icwm.train.commands import run_training
+from support.tiny_real import tiny_config
 
 
 @pytest.fixture(autouse=True)

@@ -3,9 +3,10 @@ import json
 
 import pytest
 import torch
-from train_toys import fit_toy, toy_config
 
 from icwm.train.checkpoint import CheckpointError, latest_checkpoint
+from support import child_env
+from support.train_toys import fit_toy, toy_config
 
 
 def _weights(model):
@@ -79,18 +80,16 @@ def test_killed_process_resumes_to_the_same_weights(tmp_path):
     import subprocess
     import sys
     import time
-    from pathlib import Path
 
     straight = _weights(fit_toy(toy_config(tmp_path / "a", steps=16)))
     cfg = toy_config(tmp_path / "b", steps=16, resume=True)
     script = (
-        "import sys; sys.path.insert(0, sys.argv[1])\n"
-        "from train_toys import fit_toy, toy_config\n"
+        "import sys\n"
+        "from support.train_toys import fit_toy, toy_config\n"
         "from pathlib import Path\n"
-        "fit_toy(toy_config(Path(sys.argv[2]), steps=16, resume=True), delay_s=0.02)\n"
+        "fit_toy(toy_config(Path(sys.argv[1]), steps=16, resume=True), delay_s=0.02)\n"
     )
-    here = str(Path(__file__).parent)
-    proc = subprocess.Popen([sys.executable, "-c", script, here, str(tmp_path / "b")])
+    proc = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / "b")], env=child_env())
     latest = tmp_path / "b" / "run" / "checkpoints" / "latest"
     deadline = time.monotonic() + 120
     while not latest.exists() and proc.poll() is None and time.monotonic() < deadline:

@@ -4,9 +4,9 @@ test_resume: the same train/* tags in <out>/tb), none, or wandb when installed."
 import importlib.util
 
 import pytest
-from train_toys import fit_toy, toy_config
 
 from icwm.train.loop import log_trackers
+from support.train_toys import fit_toy, toy_config
 
 
 def test_log_with_none_writes_no_events(tmp_path):

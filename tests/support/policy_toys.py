@@ -1,4 +1,4 @@
-"""Tiny real models and checkpoints for the policy tests (imported via sys.path)."""
+"""Tiny real models and checkpoints for the policy tests (tests/support, on pytest's pythonpath)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Test kit for tests/serve: a served ContextEchoPolicy on loopback and a numpy point robot.
-(conftest.py puts this folder on sys.path, since pytest's importlib mode does not.)"""
+(shared through the tests/support package.)"""
 
 from __future__ import annotations
 
