@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from icwm.io import write_text_atomic
+
 # The four suites of the paper and the common harnesses' step limits (without the wait).
 MAX_STEPS: dict[str, int] = {
     "libero_spatial": 220,
@@ -57,9 +59,7 @@ def _write_upstream_config() -> None:
         "datasets": str(Path.home() / ".cache" / "icwm" / "libero" / "datasets"),
         "assets": str(root / "assets"),
     }
-    tmp = cfg_dir / f".config.yaml.tmp{os.getpid()}"
-    tmp.write_text("".join(f"{k}: {v}\n" for k, v in paths.items()))
-    os.replace(tmp, cfg_dir / "config.yaml")
+    write_text_atomic(cfg_dir / "config.yaml", "".join(f"{k}: {v}\n" for k, v in paths.items()))
     os.environ["LIBERO_CONFIG_PATH"] = str(cfg_dir)
 
 
