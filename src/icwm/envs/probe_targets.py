@@ -50,9 +50,10 @@ def moves_position(strategy: str) -> tuple[bool, bool, bool]:
 
 
 def tool_axis_angle(rot: np.ndarray, home_rot: np.ndarray) -> float:
-    """Angle (rad) between the tool axes (local z) of two orientations [3, 3]."""
-    c = float(np.dot(np.asarray(rot)[:, 2], np.asarray(home_rot)[:, 2]))
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    """Angle (rad) between the tool axes (local z) of two orientations [3, 3]; atan2 of
+    sine and cosine, accurate near 0 where arccos of the dot product is off by 1e-8."""
+    a, b = np.asarray(rot)[:, 2], np.asarray(home_rot)[:, 2]
+    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)))
 
 
 # -- sampling --------------------------------------------------------------------------------
