@@ -13,9 +13,9 @@ from icwm.analysis.sweep import SweepConfig, condition, sweep
 def test_conditions_move_one_axis_each():
     cfg = SweepConfig(models=("m=a,b",), elevations=(20,), distances=(1.6,), link_scales=(0.8,))
     e = condition(cfg, "a", "m#0", "elevation", 20.0)
-    assert (e.elevation_deg, e.camera_distance, e.fovy_deg, e.azimuths) == (20, 1.3, 45, "train")
+    assert (e.elevation_deg, e.distance, e.fovy_deg, e.azimuths) == (20, 1.3, 45, "train")
     d = condition(cfg, "a", "m#0", "distance", 1.6)
-    assert (d.elevation_deg, d.camera_distance) == (35, 1.6)
+    assert (d.elevation_deg, d.distance) == (35, 1.6)
     a = condition(cfg, "b", "m#1", "azimuth", 135.0)
     assert a.azimuths == "135" and a.checkpoint == "b" and a.label == "m#1@azimuth=135"
     assert "ls0.8" in condition(cfg, "a", "m#0", "link_scale", 0.8).backend

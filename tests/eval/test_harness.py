@@ -143,7 +143,7 @@ def test_execute_steps_replans_after_that_many_actions_of_each_chunk(fakes, exec
 def test_camera_distance_and_fov_reach_every_episode(fakes, tmp_path):
     from icwm.eval.harness import RunInfo, episode_specs
 
-    cfg = _cfg(tmp_path, camera_distance=1.1, fovy_deg=30.0, elevation_deg=40.0, episodes=2)
+    cfg = _cfg(tmp_path, distance=1.1, fovy_deg=30.0, elevation_deg=40.0, episodes=2)
     info = RunInfo(model="expert", variant="expert", n_context=0, obs_mode="keypoints",
                    image_size=64, camera={})  # fmt: skip
     specs = episode_specs(cfg, info, fakes.FakeBackend())

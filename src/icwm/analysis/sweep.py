@@ -91,7 +91,7 @@ _BACKENDS = {
 
 def condition(cfg: SweepConfig, run: str, label: str, axis: str, value: float) -> EvalConfig:
     """The evaluation of one checkpoint at one value of one axis."""
-    camera = {"elevation_deg": cfg.elevation_deg, "camera_distance": cfg.distance,
+    camera = {"elevation_deg": cfg.elevation_deg, "distance": cfg.distance,
               "fovy_deg": cfg.fovy_deg}  # fmt: skip
     azimuths, backend = cfg.at_azimuths, _BACKENDS[cfg.layout]
     if axis == "azimuth":
@@ -99,7 +99,7 @@ def condition(cfg: SweepConfig, run: str, label: str, axis: str, value: float) -
     elif axis == "elevation":
         camera["elevation_deg"] = value
     elif axis == "distance":
-        camera["camera_distance"] = value
+        camera["distance"] = value
     elif axis == "fov":
         camera["fovy_deg"] = value
     elif axis == "link_scale":

@@ -25,13 +25,14 @@ from icwm.data.settings import check_settings
 from icwm.data.store import MANIFEST, DatasetError, Episode, EpisodeStore, remove_stale_tmp
 from icwm.envs.psi import Morphology, SystemConfig
 from icwm.errors import check_choice, check_min, check_range
+from icwm.hashing import not_hashed
 
 
 @dataclasses.dataclass(frozen=True)
 class CollectConfig:
     """Run scripted experts and record states, actions, proprio (no images)."""
 
-    out: str  # dataset directory (created if missing)
+    out: str = not_hashed()  # dataset directory (created if missing)
     tasks: str = "reach"  # suite ("reach", "push", "pick_place", "all"), task, or comma list
     episodes: int = 20  # seeds per task: seed_start .. seed_start + episodes - 1
     seed_start: int = 0

@@ -24,6 +24,7 @@ from icwm.data.settings import check_settings, record_settings
 from icwm.data.store import EpisodeStore, open_array, remove_stale_tmp
 from icwm.envs.psi import CameraConfig, Morphology, SystemConfig, camera_rig, check_view_fields
 from icwm.errors import UserError, check_choice, check_min
+from icwm.hashing import not_hashed
 from icwm.types import ClipPool
 
 MODES = {"both": ("rgb", "keypoints"), "rgb": ("rgb",), "keypoints": ("keypoints",)}
@@ -33,14 +34,14 @@ MODES = {"both": ("rgb", "keypoints"), "rgb": ("rgb",), "keypoints": ("keypoints
 class RenderConfig:
     """Replay recorded demos and render every step from a rig of cameras."""
 
-    path: str
+    path: str = not_hashed()
     azimuths: str = "train"  # split ("train", "heldout", "all") or degrees "45,135"
     elevation_deg: float = CameraConfig.elevation_deg
     distance: float = CameraConfig.distance
     fovy_deg: float = CameraConfig.fovy_deg
     image_size: int = 96
     modes: Literal["both", "rgb", "keypoints"] = "both"
-    workers: int = 0  # processes; 0: one per CPU core
+    workers: int = not_hashed(0)  # processes; 0: one per CPU core
     tasks: str | None = None  # only episodes of these tasks (comma list); None: all
     # Only every ``episode_stride``-th episode (store order), starting at ``episode_offset``:
     # several camera settings then split the demos between them instead of each costing a
@@ -208,7 +209,7 @@ class ProbeConfig:
     probed from the home pose, as at evaluation.
     """
 
-    path: str
+    path: str = not_hashed()
     azimuths: str = "train"
     strategy: Literal["random", "xy", "z", "r"] = "random"
     n_probes: int = 20  # clips per configuration, over n_probes / probes_per_scene scenes
@@ -223,7 +224,7 @@ class ProbeConfig:
     spacer_m: float = 0.0
     image_size: int = 96
     modes: Literal["both", "rgb", "keypoints"] = "both"
-    workers: int = 0
+    workers: int = not_hashed(0)
     overwrite: bool = False  # delete this strategy's pools first (see RenderConfig)
 
     def __post_init__(self) -> None:

@@ -7,6 +7,7 @@ from typing import Literal
 
 from icwm.envs.psi import check_view_fields
 from icwm.errors import UserError, check_choice, check_min
+from icwm.hashing import hashed_as, not_hashed
 
 ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
 STRATEGIES = ("random", "xy", "z", "r")
@@ -17,12 +18,14 @@ class EvalConfig:
     """Closed-loop evaluation: every task of ``suite`` x every viewpoint of ``azimuths``
     x ``episodes`` fixed initial states; one JSON line per episode in ``out``."""
 
-    checkpoint: str = ""  # training run dir (icwm.train.checkpoint); unused for --policy expert
+    # training run dir (icwm.train.checkpoint); unused for --policy expert
+    checkpoint: str = not_hashed("")
     policy: Literal["model", "expert"] = "model"  # expert: the scripted expert (harness check)
     suite: str = "reach"  # suite name, task name, or a comma list (icwm.envs.tasks)
     azimuths: str = "all"  # train | heldout | all | comma list of degrees like "45,135"
     elevation_deg: float | None = None  # None: the checkpoint's (or the default) elevation
-    camera_distance: float | None = None  # None: the default orbit radius (metres)
+    # None: the default orbit radius (metres); hashed by its name before 2026-12-16
+    distance: float | None = hashed_as("camera_distance", None)
     fovy_deg: float | None = None  # None: the default field of view
     episodes: int = 10  # per task and viewpoint, from the task's fixed initial states
     first_episode: int = 0  # index of the first initial state (to split a run)
@@ -42,11 +45,11 @@ class EvalConfig:
     obs_mode: str = ""  # "": the checkpoint's; rgb | keypoints (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
-    out: str = "runs/eval/results.jsonl"  # appended to; an existing file resumes
-    workers: int = 0  # worker processes; 0: all cores; 1: in this process (debugging)
-    threads_per_worker: int = 1  # torch threads in each worker (workers x threads = cores)
+    out: str = not_hashed("runs/eval/results.jsonl")  # appended to; an existing file resumes
+    workers: int = not_hashed(0)  # worker processes; 0: all cores; 1: in this process (debugging)
+    threads_per_worker: int = not_hashed(1)  # torch threads per worker (workers x threads = cores)
     mp_context: Literal["spawn", "forkserver"] = "spawn"  # EGL does not survive fork
-    gif_episodes: int = 0  # record this many episodes per task x viewpoint as GIFs
+    gif_episodes: int = not_hashed(0)  # record this many episodes per task x viewpoint as GIFs
     backend: str = "icwm.eval.backend:TabletopBackend"  # module:class making envs and tasks
     # local: a process pool on this machine; ray: one Ray task per episode (extra [ray]).
     executor: Literal["local", "ray"] = "local"
@@ -83,7 +86,7 @@ class EvalConfig:
             )
         # image_size: the backend's limits apply (the tabletop's [64, 224], LIBERO's own)
         check_view_fields(
-            "EvalConfig", self.azimuths, self.elevation_deg, self.camera_distance, self.fovy_deg
+            "EvalConfig", self.azimuths, self.elevation_deg, self.distance, self.fovy_deg
         )
         for name in ("max_steps", "wait_steps", "seed", "gif_episodes", "image_size"):
             check_min("EvalConfig", name, getattr(self, name), 0)

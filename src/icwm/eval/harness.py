@@ -85,7 +85,7 @@ def episode_specs(cfg: EvalConfig, info: RunInfo, backend) -> list[EpisodeSpec]:
         camera["lookat"] = tuple(camera["lookat"])
     for field, value in (
         ("elevation_deg", cfg.elevation_deg),
-        ("distance", cfg.camera_distance),
+        ("distance", cfg.distance),
         ("fovy_deg", cfg.fovy_deg),
     ):
         if value is not None:

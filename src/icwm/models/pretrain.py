@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from icwm.hashing import not_hashed
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import RGBEncoder
 
@@ -30,8 +31,8 @@ WEIGHTS, META = "encoder.safetensors", "encoder.json"
 
 @dataclasses.dataclass(frozen=True)
 class EncoderPretrainConfig:
-    dataset: str  # an icwm dataset whose views were rendered with modes "both"
-    out: str  # directory for encoder.safetensors + encoder.json
+    dataset: str = not_hashed()  # an icwm dataset whose views were rendered with modes "both"
+    out: str = not_hashed()  # directory for encoder.safetensors + encoder.json
     views: str = "train"  # which stored views (DatasetConfig.views)
     conv_channels: tuple[int, ...] = ModelConfig.conv_channels
     spatial_keypoints: int = ModelConfig.spatial_keypoints

@@ -15,15 +15,16 @@ import numpy as np
 from tqdm import tqdm
 
 from icwm.errors import UserError, check_min
+from icwm.hashing import not_hashed
 from icwm.tokenizers.base import ActionTokenizer
 from icwm.tokenizers.chunks import sliding_chunks
 
 
 @dataclasses.dataclass(frozen=True)
 class FitConfig:
-    out: Path
+    out: Path = not_hashed()
     """directory to write the tokenizer to (replaced atomically)"""
-    dataset: Path | None = None
+    dataset: Path | None = not_hashed(None)
     """an icwm dataset directory"""
     actions: Path | None = None
     """an .npz of raw action sequences [L, D] (alternative to --dataset)"""

@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from icwm.data.dataset import DatasetConfig
 from icwm.errors import UserError
+from icwm.hashing import hashed_if_set, not_hashed
 from icwm.models.config import ModelConfig
 
 MIXED_PRECISION = ("no", "bf16", "fp16")
@@ -22,8 +23,8 @@ MIXED_PRECISION = ("no", "bf16", "fp16")
 class TrainConfig:
     model: ModelConfig
     data: DatasetConfig
-    tokenizer: str  # directory of a fitted action tokenizer (icwm tokenizer fit)
-    out: str  # run directory: config.json, checkpoints/, tb/
+    tokenizer: str = not_hashed()  # directory of a fitted action tokenizer (icwm tokenizer fit)
+    out: str = not_hashed()  # run directory: config.json, checkpoints/, tb/
     steps: int = 2000  # optimiser steps
     batch_size: int = 64  # global batch (split across processes)
     lr: float = 3e-4  # peak learning rate, reached at the end of warmup
@@ -32,9 +33,9 @@ class TrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0  # max global grad norm; 0 disables clipping
     betas: tuple[float, float] = (0.9, 0.95)
-    num_workers: int = 0  # DataLoader worker processes
-    log_every: int = 10  # steps between TensorBoard / progress-bar updates
-    ckpt_every: int = 500  # steps between checkpoints (the last step always saves one)
+    num_workers: int = not_hashed(0)  # DataLoader worker processes
+    log_every: int = not_hashed(10)  # steps between TensorBoard / progress-bar updates
+    ckpt_every: int = not_hashed(500)  # steps between checkpoints (the last step always saves one)
     keep_checkpoints: int = 2  # newest checkpoints kept on disk (older ones are deleted)
     seed: int = 0
     mixed_precision: Literal["no", "bf16", "fp16"] = "no"
@@ -48,12 +49,12 @@ class TrainConfig:
     # Random-crop augmentation (icwm.train.augment): every RGB training image is padded by
     # this many pixels (edge repeated) and cropped back at a random offset; 0: off. With a
     # frozen encoder the frames are then encoded every step instead of once.
-    random_crop: int = 0
+    random_crop: int = hashed_if_set(0)
     # A pretrained RGB encoder (icwm train encoder) to start from; "": from scratch.
-    encoder_init: str = ""
+    encoder_init: str = not_hashed("")
     # Continue from <out>/checkpoints/latest if there is one (else start fresh). Without it a
     # run directory that already holds checkpoints is refused rather than overwritten.
-    resume: bool = False
+    resume: bool = not_hashed(False)
 
     def __post_init__(self) -> None:
         if self.mixed_precision not in MIXED_PRECISION:
