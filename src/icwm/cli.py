@@ -181,19 +181,27 @@ def main(argv: list[str] | None = None) -> None:
 def _run(name: str, rest: list[str]) -> None:
     import tyro
 
+    from icwm.registry import rename_flags, resolve
+
     fn, config_type, presets = load_command(name)
     preset, rest = _pop_preset(rest)
+    module = importlib.import_module(COMMANDS[name][0].split(":")[0])
+    rest = rename_flags(rest, getattr(module, "RENAMED_FLAGS", {}), f"icwm {name}")
     default = None
     if preset is not None:
+        preset = resolve(name, preset, presets)
         if preset not in presets:
             valid = ", ".join(sorted(presets)) or "none (this command has no presets)"
             raise SystemExit(f"icwm {name}: unknown preset {preset!r}. Valid presets: {valid}")
         default = presets[preset]
     # No default=None: for a Union of configs (icwm analyze) tyro warns that None matches none.
     defaults = {} if default is None else {"default": default}
+    description = fn.__doc__ or ""
+    if presets:  # --preset is read here, before tyro: say which names it takes
+        description += f"\n\n--preset NAME starts from a named preset: {', '.join(presets)}"
     with _config_errors_as_user_errors():
         cfg = tyro.cli(
-            config_type, args=rest, prog=f"icwm {name}", description=fn.__doc__, **defaults
+            config_type, args=rest, prog=f"icwm {name}", description=description, **defaults
         )
     fn(cfg)
 

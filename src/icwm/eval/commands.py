@@ -9,8 +9,12 @@ from icwm.eval.harness import run_evaluation
 from icwm.eval.report import build_report
 from icwm.eval.results import ResultStore
 from icwm.eval.stats import rate
+from icwm.registry import register
 
 __all__ = ["EvalConfig", "ReportConfig", "evaluate", "report", "run_evaluation", "PRESETS"]
+
+# Renamed flags, accepted for one release with a deprecation message (icwm.registry).
+RENAMED_FLAGS = {"--camera-distance": "--distance"}
 
 PRESETS: dict[str, EvalConfig] = {
     # The scripted expert through the harness: checks the env, tasks and harness agree.
@@ -22,8 +26,9 @@ PRESETS: dict[str, EvalConfig] = {
         workers=1,
         out="runs/eval/expert_smoke.jsonl",
     ),  # fmt: skip
-    # The paper's cross-view protocol on every tabletop task: 14 views x 50 states.
-    "paper": EvalConfig(
+    # The paper's cross-view protocol on every tabletop task: 14 views x 50 states. (It was
+    # "paper", which is also the train preset of the paper's recipe: one name, one preset.)
+    "paper-protocol": EvalConfig(
         checkpoint="runs/train/icwm",
         suite="all",
         azimuths="all",
@@ -31,6 +36,7 @@ PRESETS: dict[str, EvalConfig] = {
         out="runs/eval/icwm_all.jsonl",
     ),  # fmt: skip
 }
+register("eval", PRESETS, renamed={"paper": "paper-protocol"})  # icwm.registry
 
 
 def evaluate(cfg: EvalConfig) -> None:

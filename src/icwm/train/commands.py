@@ -14,6 +14,7 @@ from pathlib import Path
 from icwm.data.dataset import DatasetConfig
 from icwm.errors import UserError
 from icwm.models.config import ModelConfig
+from icwm.registry import register
 from icwm.train.config import TrainConfig
 
 # (dataset, encoder, its file's mtime) -> {(episode, view): features [L, F]}
@@ -156,3 +157,4 @@ PRESETS: dict[str, TrainConfig] = {
         ckpt_every=500,
     ),
 }
+register("train", PRESETS)  # names unique across commands (icwm.registry)
