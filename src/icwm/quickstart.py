@@ -8,11 +8,11 @@ icwm quickstart --eval.episodes 10     # any stage setting can be overridden
 
 from __future__ import annotations
 
-from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.config import RENAMED_FLAGS, PipelineConfig
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.run import run_pipeline
 
-__all__ = ["PRESETS", "PipelineConfig", "quickstart", "run"]
+__all__ = ["PRESETS", "RENAMED_FLAGS", "PipelineConfig", "quickstart", "run"]
 
 
 def quickstart(cfg: PipelineConfig) -> None:
@@ -22,5 +22,5 @@ def quickstart(cfg: PipelineConfig) -> None:
 
 
 def run(cfg: PipelineConfig) -> None:
-    """The quickstart pipeline with a named preset: tiny | cpu | cpu-large | gpu | keypoints."""
+    """The quickstart pipeline with a named preset (``--preset``, names below)."""
     run_pipeline(cfg)

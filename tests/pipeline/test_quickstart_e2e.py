@@ -50,7 +50,7 @@ def test_outputs_exist(tiny_run):
 
 def test_every_model_and_viewpoint_has_results(tiny_run):
     cfg, lay, _ = tiny_run
-    n = cfg.eval.episodes  # one task in the tiny preset
+    n = cfg.eval.harness.episodes  # one task in the tiny preset
     for v in MODELS:
         recs = _records(lay.results(v))
         per_view = Counter(round(r["azimuth_deg"]) for r in recs)

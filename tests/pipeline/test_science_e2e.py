@@ -67,7 +67,7 @@ def test_one_run_per_variant_and_seed(science_run):
         assert cfg_json["seed"] == int(run[-1])
         recs = _records(lay.results(run))
         assert Counter(round(r["azimuth_deg"]) for r in recs) == {
-            round(a): cfg.eval.episodes for a in TRAIN_AZIMUTHS + HELDOUT_AZIMUTHS
+            round(a): cfg.eval.harness.episodes for a in TRAIN_AZIMUTHS + HELDOUT_AZIMUTHS
         }
         shifted = _records(lay.shift_results(run, "elevation_deg", 50.0))
         assert {r["psi"]["camera"]["elevation_deg"] for r in shifted} == {50.0}
@@ -78,7 +78,7 @@ def test_seeds_are_pooled_not_collapsed(science_run):
     cfg, lay, report = science_run
     per_seed = nominal_records(cfg, lay)["icwm"]
     assert sorted(per_seed) == [0, 1]
-    assert all(len(recs) == 14 * cfg.eval.episodes for recs in per_seed.values())
+    assert all(len(recs) == 14 * cfg.eval.harness.episodes for recs in per_seed.values())
     assert len(shift_records(cfg, lay, "elevation_deg", 50.0)["mv"][1]) == 2
     text = (lay.root / "analysis_quickstart.md").read_text()
     assert "### Per model, over seeds" in text

@@ -77,11 +77,13 @@ def test_a_changed_setting_reruns_its_stage_and_those_after_it(tmp_path):
     assert {"collect", "render"}.isdisjoint(changed)
     assert {"tokenizer", "train_mv", "train_icwm", "eval_exp", "ablation_no_context"} <= changed
     # Only the eval side: training is reused.
-    ev = dataclasses.replace(base, eval=dataclasses.replace(base.eval, episodes=3))
+    harness = dataclasses.replace(base.eval.harness, episodes=3)
+    ev = dataclasses.replace(base, eval=dataclasses.replace(base.eval, harness=harness))
     changed = {k for k, v in _digests(ev, tmp_path).items() if before[k] != v}
     assert changed == {k for k in before if k.startswith(("eval_", "ablation_"))}
     # Speed-only settings do not invalidate anything.
-    fast = dataclasses.replace(base, eval=dataclasses.replace(base.eval, workers=7))
+    harness = dataclasses.replace(base.eval.harness, workers=7)
+    fast = dataclasses.replace(base, eval=dataclasses.replace(base.eval, harness=harness))
     assert _digests(fast, tmp_path) == before
 
 
@@ -116,9 +118,9 @@ def test_presets_are_registered_and_quickstart_defaults_to_cpu():
         assert {"libero-tiny", "libero-cpu", "libero-paper"} <= set(presets)
     assert config_type() == PRESETS["cpu"]
     cfg = tyro.cli(config_type, args=["--eval.episodes", "3"], default=PRESETS["tiny"])
-    assert cfg.eval.episodes == 3 and cfg.data == PRESETS["tiny"].data
+    assert cfg.eval.harness.episodes == 3 and cfg.data == PRESETS["tiny"].data
     gpu = PRESETS["gpu"]
-    assert gpu.data.tasks == "all" and gpu.eval.episodes * 11 >= 500  # per viewpoint
+    assert gpu.data.tasks == "all" and gpu.eval.harness.episodes * 11 >= 500  # per viewpoint
 
 
 def test_random_crop_reaches_training_and_its_hash(tmp_path):

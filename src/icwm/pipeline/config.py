@@ -1,19 +1,30 @@
 """The quickstart pipeline's config: one frozen value per stage group.
 
 ``PipelineConfig()`` *is* the ``cpu`` preset (what ``icwm quickstart`` runs with no flags);
-the named presets are in ``icwm.pipeline.presets``. Every
-field that changes a result is part of its stage's hash (see ``icwm.pipeline.stages``);
-fields that only change how fast it runs (workers, out) are not.
+the named presets are in ``icwm.pipeline.presets``. The stages hold the jobs' own configs
+(``data.collect`` is ``icwm data collect``'s ``CollectConfig``, ``tokenizer`` is ``icwm
+tokenizer fit``'s, ``eval.harness`` is ``icwm eval``'s), so a setting has one name from
+the data to the evaluation; the pipeline fills in only the paths and the values another
+stage owns (``SET_BY_PIPELINE``). Every field that changes a result is part of its
+stage's hash; fields marked ``icwm.hashing.not_hashed`` (workers, out) are not.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from pathlib import Path
+from typing import Annotated, Literal
 
-from icwm.envs.psi import CameraConfig, check_view_fields
+import tyro
+
+from icwm.data.commands import CollectConfig
+from icwm.data.rendering import ProbeConfig, RenderConfig
+from icwm.envs.psi import check_view_fields
 from icwm.errors import check_min
+from icwm.eval.config import EvalConfig
 from icwm.models.config import ModelConfig
+from icwm.registry import deprecated
+from icwm.tokenizers.commands import FitConfig
 
 # Selectable variants; a preset's train.variants picks which run (default: the paper's three).
 VARIANTS = ("mv", "exp", "exp_ray", "icwm")
@@ -21,14 +32,24 @@ PAPER_VARIANTS = ("mv", "exp", "icwm")
 ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
 # A camera setting of the training rig: (elevation_deg, distance, fovy_deg).
 CameraSetting = tuple[float, float, float]
-# Camera axes a "configuration no training view had" moves (EvalConfig's field names).
-ShiftAxis = Literal["elevation_deg", "camera_distance", "fovy_deg"]
+# Camera axes a "configuration no training view had" moves (EvalConfig's field names;
+# camera_distance: the old name of distance, accepted for one release).
+ShiftAxis = Literal["elevation_deg", "distance", "fovy_deg", "camera_distance"]
+# The path fields of the nested job configs: the pipeline sets them under --out.
+PIPELINE = "(set by the pipeline)"
 
 
 @dataclasses.dataclass(frozen=True)
 class DataStage:
-    """Expert demos (``data collect``), their multi-view replay (``data render``) and,
-    when training reads probe clips, the per-view probe pools (``data probe``).
+    """Expert demos (``collect``: ``icwm data collect``'s own config), their multi-view
+    replay (``render``: ``icwm data render``'s) and, when training reads probe clips, the
+    per-view probe pools (``probe``: ``icwm data probe``'s).
+
+    Each value has one home: the training azimuths, image size, camera and worker count
+    are ``render``'s and the probe pools and evaluation read them from there; the demos'
+    layout is ``collect``'s and the evaluation's backend follows it. The fields in
+    ``SET_BY_PIPELINE`` (paths, and values another stage owns) are filled in by the
+    pipeline and must be left alone.
 
     Probe pools need many scenes: 400 clips per view from 20 scenes were memorised
     (keypoints, 2026-12-13: NLL 0.83 with those clips as context, 1.40 with fresh probes,
@@ -39,47 +60,37 @@ class DataStage:
     # One task: reaching the red block from 8 views is what the oracle EXP learns within
     # a CPU budget (docs/quickstart.md); "reach" (4 tasks) needs the instruction too.
     tasks: str = "reach_red_block"  # suite, task or comma list (icwm.envs.tasks)
-    episodes: int = 1000  # expert demos per task (seeds 0..episodes-1)
-    azimuths: str = "train"  # views rendered for training (the paper's 8)
-    image_size: int = 64  # RGB side; the model and the evaluation use the same
-    # Demos start the TCP up to this far from home (collect): 150 demos from home were
-    # memorised (train loss down, held-out NLL up); 1000 spread ones were not.
-    start_spread_m: float = 0.08
-    layout: Literal["box", "disc"] = "box"  # object placement (demos and evaluation)
-    # The third-person camera's orbit radius and field of view (training and evaluation).
-    camera_distance: float = CameraConfig.distance
-    fovy_deg: float = CameraConfig.fovy_deg
+    # Demos (seeds 0..episodes-1 per task). Demos start the TCP up to start_spread_m from
+    # home: 150 demos from home were memorised (train loss down, held-out NLL up); 1000
+    # spread ones were not. layout: object placement (demos and evaluation).
+    collect: CollectConfig = CollectConfig(out=PIPELINE, episodes=1000, start_spread_m=0.08)
+    # The training azimuths (the paper's 8), the RGB side (the model and the evaluation
+    # use the same), the third-person camera's nominal elevation, orbit radius and field
+    # of view (training and evaluation) and the render / probe processes (0: one per core).
+    render: RenderConfig = RenderConfig(path=PIPELINE, image_size=64)
+    # Probe clips per training view (train.context_source=probes) and clips per scene.
+    probe: ProbeConfig = ProbeConfig(path=PIPELINE, n_probes=2000, probes_per_scene=5)
     # Training cameras beyond one fixed setting: each (elevation_deg, distance, fovy_deg)
     # is rendered at every training azimuth, episode i at setting i % len (so the demos are
     # split between them, not replayed once per setting), each with its own probe pools.
-    # Empty: only (CameraConfig.elevation_deg, camera_distance, fovy_deg). When given, that
-    # nominal setting must be one of them (the seen-view evaluation uses it).
+    # Empty: only render's (elevation_deg, distance, fovy_deg). When given, that nominal
+    # setting must be one of them (the seen-view evaluation uses it).
     camera_settings: tuple[CameraSetting, ...] = ()
-    train_probes: int = 2000  # probe clips per training view (train.context_source=probes)
-    train_probes_per_scene: int = 5  # clips per scene (reset) of those pools
-    workers: int = 0  # render / probe processes; 0: one per core (not hashed)
     # "libero": tasks are LIBERO's ("libero_object:0", "libero_spatial", ...); demos from
     # the scripted experts or libero_hdf5, evaluation by LiberoBackend (pipeline/libero.py).
     env: Literal["tabletop", "libero"] = "tabletop"
     libero_hdf5: str = ""  # glob of official LIBERO demo files; "": scripted experts
 
 
-@dataclasses.dataclass(frozen=True)
-class TokenizerStage:
-    """FAST on the demos' action chunks (``tokenizer fit``).
-
-    unit, not FAST's quantile normalisation: the reach demos' rotation dims are +-0.002
-    noise that quantiles stretch to [-1, 1], so every chunk carried ~7 mostly-noise tokens
-    (vocab 512: 7.3 per chunk; unit: the noise rounds to 0). Scale 3 and a 64-id BPE give
-    about one token per chunk (max abs reconstruction error 0.09 of the [-1, 1] range, which
-    closed-loop replanning absorbs); measured on the cpu preset's demos, 2026-12-13:
-    held-out token NLL 1.66 vs 3.75 (quantile, 512) and 1.85 (unit, 64, scale 10).
-    """
-
-    kind: Literal["fast", "binning"] = "fast"
-    vocab_size: int = 64
-    scale: float = 3.0
-    normalize: Literal["quantile", "unit"] = "unit"
+# FAST on the demos' action chunks (``icwm tokenizer fit``'s own config).
+#
+# unit, not FAST's quantile normalisation: the reach demos' rotation dims are +-0.002
+# noise that quantiles stretch to [-1, 1], so every chunk carried ~7 mostly-noise tokens
+# (vocab 512: 7.3 per chunk; unit: the noise rounds to 0). Scale 3 and a 64-id BPE give
+# about one token per chunk (max abs reconstruction error 0.09 of the [-1, 1] range, which
+# closed-loop replanning absorbs); measured on the cpu preset's demos, 2026-12-13:
+# held-out token NLL 1.66 vs 3.75 (quantile, 512) and 1.85 (unit, 64, scale 10).
+TOKENIZER = FitConfig(out=Path(PIPELINE), vocab_size=64, scale=3.0, normalize="unit")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,25 +145,30 @@ class TrainStage:
 @dataclasses.dataclass(frozen=True)
 class EvalStage:
     """Closed-loop evaluation of every model on seen + unseen azimuths, then the ICWM
-    context ablations."""
+    context ablations, then the configurations no training view had.
 
-    azimuths: str = "all"  # the 8 seen + 6 unseen
-    episodes: int = 10  # per task and viewpoint (fixed initial states 0..episodes-1)
+    ``harness`` is ``icwm eval``'s own config, its flags at this level (``--eval.episodes``,
+    ``--eval.azimuths``, ...): episodes per task and viewpoint (fixed initial states
+    0..episodes-1), the step limit (0: the task family's), the actions of each predicted
+    chunk executed before replanning (2 of 5: a pretrained-encoder EXP scored 29/40 on
+    seen views vs 25/40 with the whole chunk), probes per episode, seed, processes."""
+
+    harness: Annotated[EvalConfig, tyro.conf.arg(name="")] = EvalConfig(
+        checkpoint=PIPELINE, azimuths="all", episodes=10, execute_steps=2, workers=2
+    )
     ablations: tuple[str, ...] = ABLATIONS
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
-    n_probes: int = 20
-    max_steps: int = 0  # 0: the task family's limit
-    # Actions of each predicted chunk executed before replanning (0: all). 2 of 5: a
-    # pretrained-encoder EXP scored 29/40 on seen views vs 25/40 with the whole chunk.
-    execute_steps: int = 2
-    seed: int = 7
-    workers: int = 2  # processes (not hashed)
-    gif_episodes: int = 0  # GIFs per task x viewpoint (not hashed)
     # Configurations no training view had, at the training azimuths: each (axis, value)
     # moves one camera setting away from the nominal; ``shift_episodes`` per task x view.
     shifts: tuple[tuple[ShiftAxis, float], ...] = ()
     shift_azimuths: str = "train"
     shift_episodes: int = 5
+
+    def __post_init__(self) -> None:
+        if any(axis == "camera_distance" for axis, _ in self.shifts):
+            deprecated("eval.shifts axis camera_distance", "distance")
+            shifts = tuple(("distance" if a == "camera_distance" else a, v) for a, v in self.shifts)
+            object.__setattr__(self, "shifts", shifts)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,7 +177,7 @@ class PipelineConfig:
 
     out: str = "runs/quickstart"  # dataset/, tokenizer/, checkpoints/, results/, report.md
     data: DataStage = DataStage()
-    tokenizer: TokenizerStage = TokenizerStage()
+    tokenizer: FitConfig = TOKENIZER
     train: TrainStage = TrainStage()
     eval: EvalStage = EvalStage()
     preset: str = "cpu"  # the name shown in the report
@@ -173,17 +189,13 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         from icwm.envs.tasks import resolve_tasks
 
+        check_set_by_pipeline(self)
         d, e = self.data, self.eval
         if d.env == "tabletop":  # LIBERO tasks are checked by its own suites
             resolve_tasks(d.tasks)
-        check_view_fields("data", d.azimuths, None, d.camera_distance, d.fovy_deg, d.image_size)
-        check_view_fields("eval", e.azimuths)
         check_view_fields("eval.ablation", e.ablation_azimuths)
         for owner, name, value in (
-            ("data", "episodes", d.episodes), ("data", "train_probes", d.train_probes),
-            ("data", "train_probes_per_scene", d.train_probes_per_scene),
             ("train", "steps", self.train.steps), ("train", "batch_size", self.train.batch_size),
-            ("eval", "episodes", e.episodes), ("eval", "n_probes", e.n_probes),
         ):  # fmt: skip
             check_min(owner, name, value, 1)
         bad = [v for v in self.train.variants if v not in VARIANTS]
@@ -206,13 +218,13 @@ class PipelineConfig:
             raise ValueError("no proprio: with it one image reveals the azimuth (MISSION.md)")
         if not self.train.seeds or len(set(self.train.seeds)) != len(self.train.seeds):
             raise ValueError(f"train.seeds {self.train.seeds}: give one or more distinct seeds")
-        if self.data.camera_settings and self.nominal_camera not in self.data.camera_settings:
+        if d.camera_settings and self.nominal_camera not in d.camera_settings:
             raise ValueError(
-                f"data.camera_settings {self.data.camera_settings} must include the nominal "
-                f"setting {self.nominal_camera} (elevation, data.camera_distance, "
-                "data.fovy_deg): the seen-view evaluation uses it"
+                f"data.camera_settings {d.camera_settings} must include the nominal "
+                f"setting {self.nominal_camera} (data.render.elevation_deg, "
+                "data.render.distance, data.render.fovy_deg): the seen-view evaluation uses it"
             )
-        for axis, value in self.eval.shifts:
+        for axis, value in e.shifts:
             trained = {dict(zip(_AXES, c, strict=True))[axis] for c in self.camera_settings}
             lo, hi = min(trained), max(trained)
             if lo <= value <= hi:
@@ -223,7 +235,8 @@ class PipelineConfig:
 
     @property
     def nominal_camera(self) -> CameraSetting:
-        return (CameraConfig.elevation_deg, self.data.camera_distance, self.data.fovy_deg)
+        r = self.data.render
+        return (r.elevation_deg, r.distance, r.fovy_deg)
 
     @property
     def camera_settings(self) -> tuple[CameraSetting, ...]:
@@ -233,8 +246,74 @@ class PipelineConfig:
     def model_for(self, variant: str) -> ModelConfig:
         """The shared backbone as ``variant``, at the rendered image size."""
         return dataclasses.replace(
-            self.train.model, variant=variant, image_size=self.data.image_size
+            self.train.model, variant=variant, image_size=self.data.render.image_size
         )
 
 
-_AXES = ("elevation_deg", "camera_distance", "fovy_deg")  # the order of a CameraSetting
+_AXES = ("elevation_deg", "distance", "fovy_deg")  # the order of a CameraSetting
+
+# Fields of the nested job configs that the pipeline fills in: {stage path: {field: where
+# its value comes from}}. Setting one is an error that names the place to set it instead.
+_FORCE = "--force (the pipeline clears a stage's outputs when its settings change)"
+_CAMERA = "data.render (or data.camera_settings)"
+SET_BY_PIPELINE: dict[str, dict[str, str]] = {
+    "data.collect": {"out": "--out", "tasks": "data.tasks", "overwrite": _FORCE},
+    "data.render": {
+        "path": "--out", "modes": "train.model.obs_mode", "tasks": "data.tasks",
+        "episode_stride": "data.camera_settings", "episode_offset": "data.camera_settings",
+        "overwrite": _FORCE,
+    },
+    "data.probe": {
+        "path": "--out", "azimuths": "data.render.azimuths", "image_size": "data.render",
+        "elevation_deg": _CAMERA, "distance": _CAMERA, "fovy_deg": _CAMERA,
+        "clip_steps": "train.model.clip_steps", "modes": "train.model.obs_mode",
+        "workers": "data.render.workers", "overwrite": _FORCE,
+    },
+    "tokenizer": {
+        "out": "--out", "dataset": "--out", "actions": "--out", "chunk": "train.model.chunk",
+    },
+    "eval.harness": {
+        "checkpoint": "--out", "policy": "train.variants", "suite": "data.tasks",
+        "ablation": "eval.ablations", "label": "train.variants", "out": "--out",
+        "elevation_deg": "data.render", "distance": "data.render", "fovy_deg": "data.render",
+        "backend": "data.collect.layout / data.env",
+    },
+}  # fmt: skip
+
+
+def _nested(cfg: object, path: str) -> object:
+    for part in path.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def check_set_by_pipeline(cfg: PipelineConfig) -> None:
+    """Refuse a value given to a field the pipeline fills in (it would be overwritten):
+    each must keep the value of the stage's default (``PipelineConfig``'s field defaults)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(PipelineConfig)}
+    for path, owned in SET_BY_PIPELINE.items():
+        head, _, rest = path.partition(".")
+        mine = _nested(cfg, path)
+        base = _nested(defaults[head], rest) if rest else defaults[head]
+        for name, source in owned.items():
+            if getattr(mine, name) != getattr(base, name):
+                raise ValueError(
+                    f"{path}.{name} is set by the pipeline (from {source}); "
+                    f"leave it at {getattr(base, name)!r}"
+                )
+
+
+# Flags of icwm run / icwm quickstart renamed when the stages came to hold the jobs' own
+# configs (2026-12-16); the old names work for one release, with a deprecation message.
+RENAMED_FLAGS = {
+    "--data.episodes": "--data.collect.episodes",
+    "--data.start-spread-m": "--data.collect.start-spread-m",
+    "--data.layout": "--data.collect.layout",
+    "--data.azimuths": "--data.render.azimuths",
+    "--data.image-size": "--data.render.image-size",
+    "--data.camera-distance": "--data.render.distance",
+    "--data.fovy-deg": "--data.render.fovy-deg",
+    "--data.workers": "--data.render.workers",
+    "--data.train-probes": "--data.probe.n-probes",
+    "--data.train-probes-per-scene": "--data.probe.probes-per-scene",
+}

@@ -15,7 +15,7 @@ import dataclasses
 
 from icwm.envs.psi import resolve_azimuths
 from icwm.pipeline.config import PipelineConfig
-from icwm.pipeline.steps import runs
+from icwm.pipeline.steps import runs, shift_label
 
 # Seconds per unit: (this CPU, one GPU). Render: one frame at <= 256 px; physics: one
 # control step; reset: one episode reset with its settle steps; build: one scene.
@@ -88,9 +88,9 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     d, t, e = cfg.data, cfg.train, cfg.eval
     u = UNIT_COSTS["libero" if d.env == "libero" else "tabletop"]
     tasks = _tasks(cfg)
-    n_tasks, views = len(tasks), len(resolve_azimuths(d.azimuths))
-    demos = n_tasks * d.episodes
-    demo_steps = sum(s for _, s, _ in tasks) * d.episodes
+    n_tasks, views = len(tasks), len(resolve_azimuths(d.render.azimuths))
+    demos = n_tasks * d.collect.episodes
+    demo_steps = sum(s for _, s, _ in tasks) * d.collect.episodes
     both = lambda k, n: (u[k][0] * n, u[k][1] * n)  # noqa: E731
     plans = []
 
@@ -116,16 +116,17 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     frames = demo_steps * views // len(settings)
     for (el, dist, fov), sfx in zip(settings, suffixes, strict=True):
         add(f"render{sfx}", f"{root}/dataset states", f"views/ x {views} azimuths "
-            f"({d.azimuths}) at ({el:g} deg, {dist:g} m, {fov:g} deg), {d.image_size} px",
+            f"({d.render.azimuths}) at ({el:g} deg, {dist:g} m, {fov:g} deg), "
+            f"{d.render.image_size} px",
             f"{frames} frames", both("render", frames), both("build", n_tasks))  # fmt: skip
     if t.context_source == "probes":
-        scenes = -(-d.train_probes // d.train_probes_per_scene)
-        renders = 2 * d.train_probes * views
+        scenes = -(-d.probe.n_probes // d.probe.probes_per_scene)
+        renders = 2 * d.probe.n_probes * views
         for sfx in suffixes:
             add(f"probe{sfx}", "the dataset's first task", f"probes/random x {views} pools "
-                f"of {d.train_probes} clips", f"{scenes} scenes, {renders} frames",
+                f"of {d.probe.n_probes} clips", f"{scenes} scenes, {renders} frames",
                 both("render", renders), both("reset", scenes),
-                both("physics", d.train_probes * t.model.clip_steps))  # fmt: skip
+                both("physics", d.probe.n_probes * t.model.clip_steps))  # fmt: skip
     add("tokenizer", "demo actions", f"{root}/tokenizer ({cfg.tokenizer.kind}, vocab "
         f"{cfg.tokenizer.vocab_size})", f"{demo_steps} actions", (10.0, 10.0))  # fmt: skip
     if t.encoder_pretrain_steps:
@@ -137,29 +138,30 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
             "Qwen2.5-VL", (5.0, 5.0))  # fmt: skip
     per_sample = _train_sample_s(cfg)
     infer = QWEN_INFER_S if t.model.backbone == "qwen" else SMALL_INFER_S
-    eval_views = len(resolve_azimuths(e.azimuths))
+    eval_views = len(resolve_azimuths(e.harness.azimuths))
     abl_views = len(resolve_azimuths(e.ablation_azimuths))
     # a failed episode runs to its task's limit: the step counts are upper bounds
-    limits = [e.max_steps or lim for _, _, lim in tasks]
-    chunk = e.execute_steps or t.model.chunk
+    limits = [e.harness.max_steps or lim for _, _, lim in tasks]
+    chunk = e.harness.execute_steps or t.model.chunk
     shift_views = len(resolve_azimuths(e.shift_azimuths))
     for v, _, run in runs(cfg):
         n = t.steps * t.batch_size
         add(f"train_{run}", "dataset, tokenizer" + (", probe pools" if v == "icwm" else ""),
             f"{root}/checkpoints/{run}", f"{t.steps} steps x batch {t.batch_size} "
             f"({t.model.backbone})", (n * per_sample[0], n * per_sample[1]))  # fmt: skip
-        evals = [("none", eval_views, e.episodes)]
-        evals += [(a, abl_views, e.episodes) for a in e.ablations if v == "icwm"]
-        evals += [(f"shift {a}={x:g}", shift_views, e.shift_episodes) for a, x in e.shifts]
+        evals = [("none", eval_views, e.harness.episodes)]
+        evals += [(a, abl_views, e.harness.episodes) for a in e.ablations if v == "icwm"]
+        evals += [(f"shift {shift_label(run, a, x)}", shift_views, e.shift_episodes)
+                  for a, x in e.shifts]  # fmt: skip
         for ablation, nv, n_eps in evals:
             eps, per_task = n_tasks * nv * n_eps, nv * n_eps
             probing = v == "icwm" and ablation != "no_context"
-            probe_steps = e.n_probes * t.model.clip_steps if probing else 0
+            probe_steps = e.harness.n_probes * t.model.clip_steps if probing else 0
             steps = per_task * sum(lim + probe_steps for lim in limits)
             replans = per_task * sum(-(-lim // chunk) for lim in limits)
-            renders = replans + eps * (2 * e.n_probes if probing else 0)
+            renders = replans + eps * (2 * e.harness.n_probes if probing else 0)
             if ablation.startswith("shift "):
-                name = f"shift_{run}@{ablation.removeprefix('shift ')}"
+                name = f"shift_{ablation.removeprefix('shift ')}"
             elif ablation == "none":
                 name = f"eval_{run}"
             else:  # the one-seed quickstart's names, as plan() gives them
@@ -169,7 +171,7 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
                 f"steps, {renders} frames", both("physics", steps), both("render", renders),
                 both("reset", 2 * eps), (replans * infer[0], replans * infer[1]))  # fmt: skip
     add("report", "results/*.jsonl", f"{root}/report.md", "tables with intervals", (5.0, 5.0))
-    workers = max(1, d.workers or 2)
+    workers = max(1, d.render.workers or 2)
     return [dataclasses.replace(p, cpu_s=p.cpu_s / workers if p.name.startswith(
         ("render", "probe", "eval", "ablation")) else p.cpu_s) for p in plans]  # fmt: skip
 

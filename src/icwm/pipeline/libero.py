@@ -25,8 +25,8 @@ def collect_config(cfg: PipelineConfig, root: Path):
     from icwm.envs.libero.data import CollectConfig
 
     d = cfg.data
-    return CollectConfig(out=str(hdf5_dir(root)), tasks=d.tasks, episodes=d.episodes,
-                         workers=d.workers)  # fmt: skip
+    return CollectConfig(out=str(hdf5_dir(root)), tasks=d.tasks, episodes=d.collect.episodes,
+                         workers=d.render.workers)  # fmt: skip
 
 
 def replay_config(cfg: PipelineConfig, root: Path, files: tuple[str, ...]):
@@ -34,9 +34,9 @@ def replay_config(cfg: PipelineConfig, root: Path, files: tuple[str, ...]):
 
     d = cfg.data
     return ReplayConfig(
-        files=files, out=str(root / "dataset"), azimuths="none", image_size=d.image_size,
-        render_size=d.image_size, workers=d.workers,
-        max_demos=d.episodes if d.libero_hdf5 else 0,
+        files=files, out=str(root / "dataset"), azimuths="none", image_size=d.render.image_size,
+        render_size=d.render.image_size, workers=d.render.workers,
+        max_demos=d.collect.episodes if d.libero_hdf5 else 0,
     )  # fmt: skip
 
 
@@ -66,5 +66,5 @@ def collect_and_replay(cfg: PipelineConfig, root: Path) -> int:
 def collect_digest_parts(cfg: PipelineConfig) -> dict[str, Any]:
     """What the collect stage's result depends on."""
     d = cfg.data
-    return {"env": "libero", "tasks": d.tasks, "episodes": d.episodes,
-            "image_size": d.image_size, "libero_hdf5": d.libero_hdf5}  # fmt: skip
+    return {"env": "libero", "tasks": d.tasks, "episodes": d.collect.episodes,
+            "image_size": d.render.image_size, "libero_hdf5": d.libero_hdf5}  # fmt: skip

@@ -12,7 +12,13 @@ import dataclasses
 
 from icwm.models.config import ModelConfig
 from icwm.models.qwen.config import QwenConfig
-from icwm.pipeline.config import DataStage, EvalStage, PipelineConfig, TokenizerStage, TrainStage
+from icwm.pipeline.config import TOKENIZER, DataStage, EvalStage, PipelineConfig, TrainStage
+from icwm.registry import register
+
+# The stages' own defaults, which the presets change a few fields of.
+_rep = dataclasses.replace
+_COLLECT, _RENDER, _PROBE = DataStage().collect, DataStage().render, DataStage().probe
+_HARNESS = EvalStage().harness
 
 _TINY_MODEL = ModelConfig(
     obs_mode="rgb",
@@ -48,7 +54,11 @@ PRESETS: dict[str, PipelineConfig] = {
     # variant, probing on two seen and two unseen views. Checks the path, not success.
     "qwen-tiny": PipelineConfig(
         out="runs/qwen-tiny",
-        data=DataStage(episodes=8, train_probes=10, train_probes_per_scene=5, workers=1),
+        data=DataStage(
+            collect=_rep(_COLLECT, episodes=8),
+            render=_rep(_RENDER, workers=1),
+            probe=_rep(_PROBE, n_probes=10, probes_per_scene=5),
+        ),
         train=TrainStage(
             model=ModelConfig(
                 backbone="qwen",
@@ -67,13 +77,16 @@ PRESETS: dict[str, PipelineConfig] = {
             qwen_tiny=True,
         ),
         eval=EvalStage(
-            azimuths="30,60,45,135",
-            episodes=1,
-            max_steps=10,
-            n_probes=20,
+            harness=_rep(
+                _HARNESS,
+                azimuths="30,60,45,135",
+                episodes=1,
+                max_steps=10,
+                n_probes=20,
+                workers=1,
+            ),
             ablations=("no_images",),
             ablation_azimuths="45",
-            workers=1,
         ),
         preset="qwen-tiny",
     ),  # fmt: skip
@@ -82,10 +95,9 @@ PRESETS: dict[str, PipelineConfig] = {
         out="runs/quickstart-tiny",
         data=DataStage(
             tasks="reach_red_block",
-            episodes=8,
-            train_probes=6,
-            train_probes_per_scene=3,
-            workers=1,
+            collect=_rep(_COLLECT, episodes=8),
+            render=_rep(_RENDER, workers=1),
+            probe=_rep(_PROBE, n_probes=6, probes_per_scene=3),
         ),  # fmt: skip
         train=TrainStage(
             model=_TINY_MODEL,
@@ -96,7 +108,7 @@ PRESETS: dict[str, PipelineConfig] = {
             encoder_pretrain_steps=5,
             variants=("mv", "exp", "exp_ray", "icwm"),
         ),  # fmt: skip
-        eval=EvalStage(episodes=1, max_steps=10, n_probes=3, workers=1),
+        eval=EvalStage(harness=_rep(_HARNESS, episodes=1, max_steps=10, n_probes=3, workers=1)),
         preset="tiny",
     ),
     # icwm quickstart: the defaults above (reach_red_block, 1000 spread demos, 64 px, an
@@ -106,22 +118,26 @@ PRESETS: dict[str, PipelineConfig] = {
     # the ablations on the seen views too.
     "cpu-large": PipelineConfig(
         out="runs/quickstart-large",
-        data=DataStage(tasks="reach", episodes=1000),
+        data=DataStage(tasks="reach", collect=_rep(_COLLECT, episodes=1000)),
         train=TrainStage(
             model=dataclasses.replace(PipelineConfig().train.model, n_layer=4),
             steps=4000,
             batch_size=64,
         ),
-        eval=EvalStage(episodes=20, ablation_azimuths="all"),
+        eval=EvalStage(harness=_rep(_HARNESS, episodes=20), ablation_azimuths="all"),
         preset="cpu-large",
     ),
     # The paper's scale of data: all 11 tasks, 200 demos each, 96 px, 50 episodes per task
     # x viewpoint (550 per viewpoint), a 6-layer small backbone; a GPU job.
     "gpu": PipelineConfig(
         out="runs/quickstart-gpu",
-        data=DataStage(tasks="all", episodes=200, image_size=96),
+        data=DataStage(
+            tasks="all",
+            collect=_rep(_COLLECT, episodes=200),
+            render=_rep(_RENDER, image_size=96),
+        ),
         # all tasks move the gripper and rotate: FAST's own scale, a larger vocabulary
-        tokenizer=TokenizerStage(vocab_size=1024, scale=10.0),
+        tokenizer=_rep(TOKENIZER, vocab_size=1024, scale=10.0),
         train=TrainStage(
             model=ModelConfig(
                 obs_mode="rgb",
@@ -141,7 +157,7 @@ PRESETS: dict[str, PipelineConfig] = {
             num_workers=8,
             ckpt_every=2000,
         ),
-        eval=EvalStage(episodes=50, ablation_azimuths="all", workers=16),
+        eval=EvalStage(harness=_rep(_HARNESS, episodes=50, workers=16), ablation_azimuths="all"),
         preset="gpu",
     ),
     # The science benchmark (issue 17): the quickstart's recipe on RGB from the third-person
@@ -161,7 +177,7 @@ PRESETS: dict[str, PipelineConfig] = {
                 (28.0, 1.42, 45.0),
                 (42.0, 1.18, 45.0),
             ),
-            train_probes=1000,
+            probe=_rep(_PROBE, n_probes=1000),
         ),  # fmt: skip
         train=TrainStage(seeds=(0, 1, 2)),
         eval=EvalStage(
@@ -169,8 +185,8 @@ PRESETS: dict[str, PipelineConfig] = {
             shifts=(
                 ("elevation_deg", 20.0),
                 ("elevation_deg", 50.0),
-                ("camera_distance", 1.0),
-                ("camera_distance", 1.6),
+                ("distance", 1.0),
+                ("distance", 1.6),
             ),
             shift_episodes=5,
         ),  # fmt: skip
@@ -188,7 +204,10 @@ PRESETS: dict[str, PipelineConfig] = {
         # (benchmarks/azimuth_from_one_frame.py), so MV would not be context-free.
         # One task: with the 4 reach tasks even the oracle did not learn to pick the named
         # object in 700 steps (held-out action cosine 0.31), with one it did (0.88).
-        data=DataStage(tasks="reach_red_block", episodes=1000, start_spread_m=0.08, layout="disc"),
+        data=DataStage(
+            tasks="reach_red_block",
+            collect=_rep(_COLLECT, episodes=1000, start_spread_m=0.08, layout="disc"),
+        ),
         train=TrainStage(
             model=ModelConfig(
                 obs_mode="keypoints",
@@ -210,7 +229,9 @@ PRESETS: dict[str, PipelineConfig] = {
             encoder_pretrain_steps=0,  # no images
             threads=1,
         ),
-        eval=EvalStage(episodes=20, ablations=("no_context", "false_context")),
+        eval=EvalStage(
+            harness=_rep(_HARNESS, episodes=20), ablations=("no_context", "false_context")
+        ),
         preset="keypoints",
     ),
     # LIBERO end to end, CI-sized (<= 10 min on 2 idle cores; tests/pipeline/
@@ -223,10 +244,9 @@ PRESETS: dict[str, PipelineConfig] = {
         data=DataStage(
             env="libero",
             tasks="libero_object:0",
-            episodes=1,
-            train_probes=6,
-            train_probes_per_scene=3,
-            workers=1,
+            collect=_rep(_COLLECT, episodes=1),
+            render=_rep(_RENDER, workers=1),
+            probe=_rep(_PROBE, n_probes=6, probes_per_scene=3),
         ),
         train=TrainStage(
             model=_LIBERO_TINY_MODEL,
@@ -238,13 +258,11 @@ PRESETS: dict[str, PipelineConfig] = {
             threads=1,
         ),  # fmt: skip
         eval=EvalStage(
-            azimuths="30,45",
+            harness=_rep(
+                _HARNESS, azimuths="30,45", episodes=1, max_steps=10, n_probes=3, workers=1
+            ),
             ablation_azimuths="45",
-            episodes=1,
-            max_steps=10,
-            n_probes=3,
             ablations=("no_context", "false_context"),
-            workers=1,
         ),  # fmt: skip
         preset="libero-tiny",
     ),
@@ -257,13 +275,15 @@ PRESETS: dict[str, PipelineConfig] = {
         data=DataStage(
             env="libero",
             tasks="libero_object:0",
-            episodes=20,
-            train_probes=400,
-            train_probes_per_scene=5,
-            workers=2,
+            collect=_rep(_COLLECT, episodes=20),
+            render=_rep(_RENDER, workers=2),
+            probe=_rep(_PROBE, n_probes=400, probes_per_scene=5),
         ),  # fmt: skip
         train=TrainStage(model=_LIBERO_SMALL, steps=1500, batch_size=64, threads=1),
-        eval=EvalStage(episodes=3, ablations=("no_context", "false_context"), workers=2),
+        eval=EvalStage(
+            harness=_rep(_HARNESS, episodes=3, workers=2),
+            ablations=("no_context", "false_context"),
+        ),
         preset="libero-cpu",
     ),
     # The paper's LIBERO configuration, for a GPU cluster (icwm run --preset libero-paper
@@ -277,11 +297,11 @@ PRESETS: dict[str, PipelineConfig] = {
         data=DataStage(
             env="libero",
             tasks="libero_spatial,libero_object,libero_goal,libero_10",
-            episodes=50,
-            image_size=224,
+            collect=_rep(_COLLECT, episodes=50),
+            render=_rep(_RENDER, image_size=224),
             libero_hdf5="data/libero/*/*_demo.hdf5",
         ),  # fmt: skip
-        tokenizer=TokenizerStage(vocab_size=2048, scale=10.0, normalize="quantile"),
+        tokenizer=_rep(TOKENIZER, vocab_size=2048, scale=10.0, normalize="quantile"),
         train=TrainStage(
             model=ModelConfig(
                 backbone="qwen",
@@ -303,7 +323,8 @@ PRESETS: dict[str, PipelineConfig] = {
             num_workers=8,
             ckpt_every=2000,
         ),  # fmt: skip
-        eval=EvalStage(episodes=50, execute_steps=0, workers=16),
+        eval=EvalStage(harness=_rep(_HARNESS, episodes=50, execute_steps=0, workers=16)),
         preset="libero-paper",
     ),
 }
+register("run", PRESETS)  # names unique across commands (icwm.registry)

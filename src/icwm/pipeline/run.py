@@ -8,6 +8,7 @@ Every stage is cached under ``<out>/stages`` (see ``icwm.pipeline.stages``).
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 from icwm.pipeline.config import PipelineConfig
@@ -64,7 +65,9 @@ def run_pipeline(cfg: PipelineConfig) -> Path:
         return Path(cfg.out) / "report.md"
     lay = Layout(Path(cfg.out))
     lay.root.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(lay.root / "config.json", dataclasses.asdict(cfg))
+    # the tokenizer stage holds paths: written as strings
+    config = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    write_json_atomic(lay.root / "config.json", config)
     runner = StageRunner(lay.root, force=cfg.force)
     stages = plan(cfg, lay)
     print(f"quickstart ({cfg.preset}): {len(stages) + 1} stages into {lay.root}")

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from icwm.hashing import hashed_fields
 from icwm.pipeline.config import PipelineConfig
 from icwm.pipeline.stages import config_hash
 
@@ -51,7 +52,17 @@ class Layout:
 
     def shift_results(self, run: str, axis: str, value: float) -> Path:
         """Results at a configuration no training view had (``EvalStage.shifts``)."""
-        return self.root / "results" / "shifts" / f"{run}@{axis}={value:g}.jsonl"
+        return self.root / "results" / "shifts" / f"{shift_label(run, axis, value)}.jsonl"
+
+
+# How the shift axes are spelt in stage and file names: distance was camera_distance
+# when the first science runs stored their results, and those names stay valid.
+_STORED_AXIS = {"distance": "camera_distance"}
+
+
+def shift_label(run: str, axis: str, value: float) -> str:
+    """``run@axis=value``, the name of a shift's stage (after ``shift_``) and results."""
+    return f"{run}@{_STORED_AXIS.get(axis, axis)}={value:g}"
 
 
 def run_name(cfg: PipelineConfig, variant: str, seed: int) -> str:
@@ -119,79 +130,56 @@ def setting_keys(cfg: PipelineConfig, setting: tuple[float, float, float]) -> se
 
     el, dist, fov = setting
     base = SystemConfig(camera=CameraConfig(elevation_deg=el, distance=dist, fovy_deg=fov))
-    return {p.key for p in camera_rig(cfg.data.azimuths, base)}
+    return {p.key for p in camera_rig(cfg.data.render.azimuths, base)}
 
 
 def collect_config(cfg: PipelineConfig, lay: Layout):
-    from icwm.data.commands import CollectConfig
+    """``data.collect`` writing the dataset, for the data's tasks."""
+    return dataclasses.replace(cfg.data.collect, out=str(lay.dataset), tasks=cfg.data.tasks)
 
-    d = cfg.data
-    return CollectConfig(
-        out=str(lay.dataset), tasks=d.tasks, episodes=d.episodes,
-        start_spread_m=d.start_spread_m, layout=d.layout,
-    )  # fmt: skip
+
+def _modes(cfg: PipelineConfig) -> str:
+    return "both" if cfg.train.encoder_pretrain_steps else cfg.train.model.obs_mode
 
 
 def render_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
-    """Render the demos at training camera setting ``k`` (every len(settings)-th one)."""
-    from icwm.data.rendering import RenderConfig
-
+    """``data.render`` at training camera setting ``k`` (every len(settings)-th demo)."""
     settings = cfg.camera_settings
     el, dist, fov = settings[k]
-    return RenderConfig(
-        path=str(lay.dataset),
-        azimuths=cfg.data.azimuths,
-        image_size=cfg.data.image_size,
-        elevation_deg=el,
-        distance=dist,
-        fovy_deg=fov,
-        modes="both" if cfg.train.encoder_pretrain_steps else cfg.train.model.obs_mode,
-        workers=cfg.data.workers,
-        episode_stride=len(settings),
-        episode_offset=k,
-    )
+    return dataclasses.replace(
+        cfg.data.render, path=str(lay.dataset), elevation_deg=el, distance=dist,
+        fovy_deg=fov, modes=_modes(cfg), episode_stride=len(settings), episode_offset=k,
+    )  # fmt: skip
 
 
 def encoder_config(cfg: PipelineConfig, lay: Layout):
     from icwm.models.pretrain import EncoderPretrainConfig
 
-    m = cfg.train.model
+    m, r = cfg.train.model, cfg.data.render
     return EncoderPretrainConfig(
-        dataset=str(lay.dataset), out=str(lay.encoder), views=cfg.data.azimuths,
+        dataset=str(lay.dataset), out=str(lay.encoder), views=r.azimuths,
         conv_channels=m.conv_channels, spatial_keypoints=m.spatial_keypoints,
-        image_size=cfg.data.image_size, steps=cfg.train.encoder_pretrain_steps,
+        image_size=r.image_size, steps=cfg.train.encoder_pretrain_steps,
         seed=cfg.train.seeds[0],
     )  # fmt: skip
 
 
 def probe_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
-    """Probe pools of the training azimuths at camera setting ``k``."""
-    from icwm.data.rendering import ProbeConfig
-
+    """``data.probe``: pools of the training azimuths at camera setting ``k``."""
     el, dist, fov = cfg.camera_settings[k]
-    return ProbeConfig(
-        path=str(lay.dataset),
-        azimuths=cfg.data.azimuths,
-        n_probes=cfg.data.train_probes,
-        probes_per_scene=cfg.data.train_probes_per_scene,
-        clip_steps=cfg.train.model.clip_steps,
-        image_size=cfg.data.image_size,
-        elevation_deg=el,
-        distance=dist,
-        fovy_deg=fov,
-        modes=cfg.train.model.obs_mode,
-        workers=cfg.data.workers,
-    )
+    r = cfg.data.render
+    return dataclasses.replace(
+        cfg.data.probe, path=str(lay.dataset), azimuths=r.azimuths,
+        clip_steps=cfg.train.model.clip_steps, image_size=r.image_size, elevation_deg=el,
+        distance=dist, fovy_deg=fov, modes=cfg.train.model.obs_mode, workers=r.workers,
+    )  # fmt: skip
 
 
 def tokenizer_config(cfg: PipelineConfig, lay: Layout):
-    from icwm.tokenizers.commands import FitConfig
-
-    t = cfg.tokenizer
-    return FitConfig(
-        out=lay.tokenizer, dataset=lay.dataset, kind=t.kind, vocab_size=t.vocab_size,
-        scale=t.scale, chunk=cfg.train.model.chunk, normalize=t.normalize,
-    )  # fmt: skip
+    """``tokenizer`` on the dataset's demos, in the model's chunks."""
+    return dataclasses.replace(
+        cfg.tokenizer, out=lay.tokenizer, dataset=lay.dataset, chunk=cfg.train.model.chunk
+    )
 
 
 def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | None = None):
@@ -201,7 +189,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
     t = cfg.train
     seed = t.seeds[0] if seed is None else seed
     data = DatasetConfig(
-        path=str(lay.dataset), views=cfg.data.azimuths, obs_mode=t.model.obs_mode,
+        path=str(lay.dataset), views=cfg.data.render.azimuths, obs_mode=t.model.obs_mode,
         context_source=t.context_source, in_memory=True, seed=seed,
     )  # fmt: skip
     model = cfg.model_for(variant)
@@ -234,24 +222,23 @@ def eval_config(
     """Evaluate run ``run`` (default: the variant's only run) as ``variant``: on the eval
     azimuths at the nominal camera, or with one ``shift`` (axis, value) of the camera on
     the shift azimuths (a configuration no training view had)."""
-    from icwm.eval.config import EvalConfig
+    from icwm.envs.psi import CameraConfig
 
-    e = cfg.eval
+    e, r = cfg.eval, cfg.data.render
     run = run or variant
-    camera = {"camera_distance": cfg.data.camera_distance, "fovy_deg": cfg.data.fovy_deg}
+    # elevation None: the checkpoint's, which is the nominal unless render moved it
+    elevation = None if r.elevation_deg == CameraConfig.elevation_deg else r.elevation_deg
+    camera = {"elevation_deg": elevation, "distance": r.distance, "fovy_deg": r.fovy_deg}
     if shift is None:
-        azimuths = e.azimuths if ablation == "none" else e.ablation_azimuths
-        episodes, out = e.episodes, lay.results(run, ablation)
+        azimuths = e.harness.azimuths if ablation == "none" else e.ablation_azimuths
+        episodes, out = e.harness.episodes, lay.results(run, ablation)
     else:
         camera[shift[0]] = shift[1]
         azimuths, episodes, out = e.shift_azimuths, e.shift_episodes, lay.shift_results(run, *shift)
-    return EvalConfig(
-        checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,
-        episodes=episodes, seed=e.seed, max_steps=e.max_steps, ablation=ablation,
-        execute_steps=e.execute_steps, **camera,
-        n_probes=e.n_probes, label=variant, out=str(out),
-        workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
-        backend=EVAL_BACKENDS["libero" if cfg.data.env == "libero" else cfg.data.layout],
+    return dataclasses.replace(
+        e.harness, checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,
+        episodes=episodes, ablation=ablation, **camera, label=variant, out=str(out),
+        backend=EVAL_BACKENDS["libero" if cfg.data.env == "libero" else cfg.data.collect.layout],
     )  # fmt: skip
 
 
@@ -287,20 +274,6 @@ def train(t_cfg: Any, threads: int) -> Path:
         return run_training(t_cfg)
 
 
-def _hashed(c: Any, *drop: str) -> dict[str, Any]:
-    """A sub-config as a dict without the fields that do not change its result."""
-    d = dataclasses.asdict(c)
-    for k in drop:
-        d.pop(k, None)
-    return d
-
-
-# Fields of the sub-configs that change speed or location, not results.
-_SPEED = ("workers", "num_workers", "out", "path", "dataset", "checkpoint", "tokenizer")
-_SPEED_TRAIN = (*_SPEED, "ckpt_every", "log_every", "resume", "encoder_init")
-_SPEED_EVAL = (*_SPEED, "gif_episodes", "threads_per_worker")
-
-
 def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     """Every stage in order, with hashes chained from the stages it reads."""
     from icwm.data.commands import collect
@@ -317,7 +290,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
         stages.append(Stage("collect", h_collect, work, clear))
     else:
         c_cfg = collect_config(cfg, lay)
-        h_collect = config_hash("collect", _hashed(c_cfg, *_SPEED))
+        h_collect = config_hash("collect", hashed_fields(c_cfg))
         stages.append(
             Stage("collect", h_collect, lambda: collect(c_cfg), _rm(lay.dataset, lay.tokenizer))
         )
@@ -334,7 +307,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             suffix = "" if len(settings) == 1 else f"_{k}"
             keys = None if len(settings) == 1 else setting_keys(cfg, setting)
             job_cfg = make_cfg(cfg, lay, k)
-            h_data = config_hash(name, h_data, _hashed(job_cfg, *_SPEED))
+            h_data = config_hash(name, h_data, hashed_fields(job_cfg))
             stages.append(
                 Stage(
                     f"{name}{suffix}",
@@ -345,13 +318,13 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             )
 
     f_cfg = tokenizer_config(cfg, lay)
-    h_tok = config_hash("tokenizer", h_collect, _hashed(f_cfg, *_SPEED))
+    h_tok = config_hash("tokenizer", h_collect, hashed_fields(f_cfg))
     stages.append(Stage("tokenizer", h_tok, lambda: fit(f_cfg), _rm(lay.tokenizer)))
     if cfg.train.encoder_pretrain_steps:
         from icwm.models.pretrain import pretrain_encoder
 
         enc_cfg = encoder_config(cfg, lay)
-        h_data = config_hash("encoder", h_data, _hashed(enc_cfg, *_SPEED))
+        h_data = config_hash("encoder", h_data, hashed_fields(enc_cfg))
         stages.append(Stage("encoder", h_data, lambda: pretrain_encoder(enc_cfg), _rm(lay.encoder)))
 
     if cfg.train.qwen_tiny:
@@ -369,10 +342,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     # configurations no training view had.
     for v, seed, run in runs(cfg):
         t_cfg = train_config(cfg, lay, v, seed)
-        hashed = _hashed(t_cfg, *_SPEED_TRAIN)
-        if not hashed["random_crop"]:  # off: the same hash as before the option existed
-            del hashed["random_crop"]
-        h_train = config_hash("train", h_data, h_tok, hashed)
+        h_train = config_hash("train", h_data, h_tok, hashed_fields(t_cfg))
         stages.append(
             Stage(
                 f"train_{run}",
@@ -387,7 +357,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             e_cfg = eval_config(cfg, lay, v, ablation, run, shift)
             results = Path(e_cfg.out)
             if shift is not None:
-                name = f"shift_{run}@{shift[0]}={shift[1]:g}"
+                name = f"shift_{shift_label(run, *shift)}"
             else:
                 name = f"eval_{run}" if ablation == "none" else f"ablation_{run}_{ablation}"
                 if run == v and ablation != "none":
@@ -395,7 +365,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             stages.append(
                 Stage(
                     name,
-                    config_hash("eval", h_train, _hashed(e_cfg, *_SPEED_EVAL)),
+                    config_hash("eval", h_train, hashed_fields(e_cfg)),
                     lambda e_cfg=e_cfg: evaluate(e_cfg),
                     _rm(results, results.parent / "gifs" / f"{v}_{ablation}_random"),
                 )

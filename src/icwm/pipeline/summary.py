@@ -32,7 +32,7 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
     d, t, e, m = cfg.data, cfg.train, cfg.eval, cfg.train.model
     size = f"{params / 1e6:.2f}M parameters" if params else "parameters unknown"
     if m.obs_mode == "rgb":
-        seen = f"as {d.image_size} px RGB (third-person camera, no proprio)"
+        seen = f"as {d.render.image_size} px RGB (third-person camera, no proprio)"
         encoder = f"conv {m.conv_channels} + {m.spatial_keypoints} spatial-softmax keypoints"
         if t.encoder_pretrain_steps:
             encoder += f" pretrained {t.encoder_pretrain_steps} steps on the rendered keypoints"
@@ -42,19 +42,19 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         encoder = f"keypoint MLP ({m.keypoint_frequencies} Fourier frequencies)"
     return [
         f"- preset `{cfg.preset}`; output `{cfg.out}`",
-        f"- tasks `{d.tasks}`: {d.episodes} expert demos per task, replayed and rendered "
-        f"from the `{d.azimuths}` azimuths {seen}",
+        f"- tasks `{d.tasks}`: {d.collect.episodes} expert demos per task, replayed and rendered "
+        f"from the `{d.render.azimuths}` azimuths {seen}",
         (
             f"- model: small backbone, {encoder}, {m.clip_layout} clip tokens, d_model "
             f"{m.d_model}, {m.n_layer} layers ({size})"
             if m.backbone == "small"
             else f"- model: Qwen2.5-VL ({'tiny, random' if t.qwen_tiny else m.qwen_path}), "
-            f"images resized to {m.qwen.image_size or d.image_size} px, FAST action tokens "
+            f"images resized to {m.qwen.image_size or d.render.image_size} px, FAST action tokens "
             f"({size})"
         )
         + f"; icwm reads N={m.n_context} clips of {m.clip_steps} "
         f"steps from `{t.context_source}`"
-        + (f" ({d.train_probes} per training view)" if t.context_source == "probes" else "")
+        + (f" ({d.probe.n_probes} per training view)" if t.context_source == "probes" else "")
         + ("; clip encoder with action x motion products" if m.clip_bilinear else ""),
         "- training cameras (elevation deg, distance m, fov deg): "
         + ", ".join(f"({e:g}, {dd:g}, {f:g})" for e, dd, f in cfg.camera_settings)
@@ -62,8 +62,9 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         f"- training: {', '.join(t.variants)} each {t.steps} steps x batch {t.batch_size}, "
         f"lr {t.lr:g}, FAST vocab {cfg.tokenizer.vocab_size}; seeds "
         + ", ".join(str(s) for s in t.seeds),
-        f"- evaluation: {e.episodes} episodes per task x viewpoint on `{e.azimuths}`; "
-        f"{e.n_probes} random probes per episode; ablations "
+        f"- evaluation: {e.harness.episodes} episodes per task x viewpoint on "
+        f"`{e.harness.azimuths}`; "
+        f"{e.harness.n_probes} random probes per episode; ablations "
         f"{', '.join(e.ablations) or 'none'} on `{e.ablation_azimuths}`",
     ]
 
