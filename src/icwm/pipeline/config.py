@@ -180,7 +180,9 @@ class PipelineConfig:
     tokenizer: FitConfig = TOKENIZER
     train: TrainStage = TrainStage()
     eval: EvalStage = EvalStage()
-    preset: str = "cpu"  # the name shown in the report
+    # the name shown in the report; the CLI's --preset NAME (names above) starts from that
+    # preset and sets it
+    preset: str = "cpu"
     force: bool = False  # rerun every stage even if it is marked done
     # Print every stage with its inputs, outputs and estimated cost (here and on one GPU),
     # then stop: nothing runs, nothing is written (icwm.pipeline.dryrun).
