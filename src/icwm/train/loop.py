@@ -31,6 +31,7 @@ from icwm.train.batches import (
     StepBatchSampler,
     global_batch,
 )
+from icwm.train.conditions import write_conditions
 from icwm.train.config import (
     RESUMABLE_CHANGES,
     TrainConfig,
@@ -115,6 +116,7 @@ def _prepare_run_dir(cfg: TrainConfig, accelerator: Any) -> Path | None:
             shutil.rmtree(tok_copy, ignore_errors=True)
             tmp.rename(tok_copy)
         ckpt_io.write_text_atomic(run_dir / "config.json", _config_json(cfg))
+        write_conditions(cfg, run_dir)  # what evaluation defaults to (icwm.eval.conditions)
     accelerator.wait_for_everyone()
     return ckpt
 
