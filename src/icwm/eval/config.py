@@ -19,24 +19,28 @@ class EvalConfig:
 
     checkpoint: str = ""  # training run dir (icwm.train.checkpoint); unused for --policy expert
     policy: Literal["model", "expert"] = "model"  # expert: the scripted expert (harness check)
-    suite: str = "reach"  # suite name, task name, or a comma list (icwm.envs.tasks)
+    # suite name, task name, or a comma list (icwm.envs.tasks); "": the checkpoint's tasks
+    suite: str = ""
     azimuths: str = "all"  # train | heldout | all | comma list of degrees like "45,135"
-    elevation_deg: float | None = None  # None: the checkpoint's (or the default) elevation
-    camera_distance: float | None = None  # None: the default orbit radius (metres)
-    fovy_deg: float | None = None  # None: the default field of view
+    elevation_deg: float | None = None  # None: the checkpoint's training camera elevation
+    camera_distance: float | None = None  # None: the checkpoint's orbit radius (metres)
+    fovy_deg: float | None = None  # None: the checkpoint's field of view
     episodes: int = 10  # per task and viewpoint, from the task's fixed initial states
     first_episode: int = 0  # index of the first initial state (to split a run)
     seed: int = 7  # policy-side randomness (probing targets, clip sampling)
     max_steps: int = 0  # 0: the task family's limit
     wait_steps: int = 0  # no-op steps after reset before the policy acts
-    # Actions of each predicted chunk executed before replanning; 0: the whole chunk.
-    execute_steps: int = 0
+    # Actions of each predicted chunk executed before replanning; 0: the whole chunk;
+    # None: what the checkpoint's experiment evaluated with (else 0).
+    execute_steps: int | None = None
     ablation: str = "none"  # none | no_actions | no_images | no_context | false_context
     # no_actions / no_images: left out of the prompt (omit; Qwen, the paper) or zeroed
     # (zero); auto: omit where the model can (Qwen), else zero (the small backbone)
     ablation_mode: Literal["auto", "omit", "zero"] = "auto"
     strategy: str = "random"  # probing strategy: random | xy | z | r
-    n_probes: int = 20  # probing actions per episode (the pool the context is drawn from)
+    # probing actions per episode (the pool the context is drawn from); None: the
+    # checkpoint's experiment's (else 20)
+    n_probes: int | None = None
     n_context: int | None = None  # clips in context; None: what the model was trained with
     context_sampling: Literal["per_step", "per_episode"] = "per_step"  # paper: per step
     obs_mode: str = ""  # "": the checkpoint's; rgb | keypoints (expert default keypoints)
@@ -47,7 +51,11 @@ class EvalConfig:
     threads_per_worker: int = 1  # torch threads in each worker (workers x threads = cores)
     mp_context: Literal["spawn", "forkserver"] = "spawn"  # EGL does not survive fork
     gif_episodes: int = 0  # record this many episodes per task x viewpoint as GIFs
-    backend: str = "icwm.eval.backend:TabletopBackend"  # module:class making envs and tasks
+    # module:class making envs and tasks; this default means the checkpoint's (its layout)
+    backend: str = "icwm.eval.backend:TabletopBackend"
+    # Evaluate under settings that differ from the checkpoint's training conditions
+    # (icwm.eval.conditions); without it such a setting is an error naming both values.
+    allow_overrides: bool = False
     # local: a process pool on this machine; ray: one Ray task per episode (extra [ray]).
     executor: Literal["local", "ray"] = "local"
     ray_address: str = ""  # "": start a local Ray (workers CPUs); "auto": join a cluster
@@ -68,11 +76,11 @@ class EvalConfig:
                 f"need episodes >= 1 and first_episode >= 0, got {self.episodes}, "
                 f"{self.first_episode}"
             )
-        if self.execute_steps < 0:
+        if self.execute_steps is not None and self.execute_steps < 0:
             raise UserError(
                 f"execute_steps must be >= 0 (0: whole chunk), got {self.execute_steps}"
             )
-        if self.n_probes < 1:
+        if self.n_probes is not None and self.n_probes < 1:
             raise UserError(f"n_probes must be >= 1, got {self.n_probes}")
         if self.ray_cpus_per_episode <= 0 or self.ray_gpus_per_episode < 0:
             raise UserError("need ray_cpus_per_episode > 0 and ray_gpus_per_episode >= 0")

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
 from icwm.errors import UserError
+from icwm.eval.conditions import record_conditions, resolve_conditions
 from icwm.eval.config import EvalConfig
 from icwm.eval.results import EpisodeRecord, ResultStore, episode_key
 from icwm.eval.rollout import EpisodeOutcome, EpisodeSpec, RolloutOptions, run_episode
@@ -277,7 +278,11 @@ def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> 
     """Evaluate, appending to ``cfg.out`` and skipping episodes already there. Returns the
     results path. ``policy``: an already built Policy to run in this process (instead of
     building one from cfg.checkpoint / cfg.policy; forces workers=1)."""
+    cfg, resolved = resolve_conditions(cfg)
+    if show_progress:
+        tqdm.write(f"{cfg.label or cfg.checkpoint or cfg.policy}: {resolved.describe()}")
     store = ResultStore(cfg.out)
+    record_conditions(store.path, cfg.label or cfg.checkpoint or cfg.policy, resolved)
     if store.repair():
         tqdm.write(f"{store.path}: dropped a half-written last line (interrupted run)")
     backend = load_backend(cfg.backend)
