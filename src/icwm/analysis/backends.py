@@ -26,6 +26,7 @@ class Perturbation:
     table_texture: str = "default"
     link_scale: float = 1.0
     spacer_m: float = 0.0
+    layout: str = "box"  # the unperturbed scene's object placement (the checkpoint's)
 
     def __post_init__(self) -> None:
         from icwm.envs.scene import MAX_DISTRACTORS, TABLE_TEXTURES
@@ -36,21 +37,26 @@ class Perturbation:
                              f"{', '.join(TABLE_TEXTURES)}")  # fmt: skip
         if not 0 <= self.distractors <= MAX_DISTRACTORS:
             raise ValueError(f"distractors must be in [0, {MAX_DISTRACTORS}]")
+        if self.layout not in ("box", "disc"):
+            raise ValueError(f"unknown layout {self.layout!r}; valid: box, disc")
 
     @property
     def name(self) -> str:
         return (f"{PREFIX}__d{self.distractors}__t{self.table_texture}"
-                f"__ls{self.link_scale:g}__sp{self.spacer_m:g}")  # fmt: skip
+                f"__ls{self.link_scale:g}__sp{self.spacer_m:g}"
+                + ("" if self.layout == "box" else f"__l{self.layout}"))  # fmt: skip
 
     @classmethod
     def parse(cls, name: str) -> Perturbation:
         parts = name.split("__")
-        if parts[0] != PREFIX or len(parts) != 5:
+        if parts[0] != PREFIX or len(parts) not in (5, 6):
             raise AttributeError(name)
-        d, t, ls, sp = parts[1:]
-        if not (d[:1] == "d" and t[:1] == "t" and ls[:2] == "ls" and sp[:2] == "sp"):
+        d, t, ls, sp = parts[1:5]
+        lay = parts[5] if len(parts) == 6 else "lbox"
+        if not (d[:1] == "d" and t[:1] == "t" and ls[:2] == "ls" and sp[:2] == "sp"
+                and lay[:1] == "l"):  # fmt: skip
             raise AttributeError(name)
-        return cls(int(d[1:]), t[1:], float(ls[2:]), float(sp[2:]))
+        return cls(int(d[1:]), t[1:], float(ls[2:]), float(sp[2:]), lay[1:])
 
 
 class PerturbedBackend(TabletopBackend):
@@ -63,7 +69,7 @@ class PerturbedBackend(TabletopBackend):
         psi = dataclasses.replace(psi, morphology=Morphology(p.link_scale, p.spacer_m))
         return TabletopEnv(TabletopConfig(
             task=task, image_size=image_size, obs_mode=obs_mode, psi=psi,
-            distractors=p.distractors, table_texture=p.table_texture,
+            distractors=p.distractors, table_texture=p.table_texture, layout=p.layout,
         ))  # fmt: skip
 
 

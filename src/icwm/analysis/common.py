@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -19,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from icwm.envs.psi import resolve_azimuths
+from icwm.errors import UserError
+from icwm.eval.conditions import BACKENDS, DEFAULTS, Resolved, resolve_conditions
 from icwm.eval.config import EvalConfig
 from icwm.eval.report import write_text_atomic
 from icwm.eval.results import EpisodeRecord, ResultStore
@@ -32,19 +35,28 @@ TINY_CAVEAT = (
 
 @dataclasses.dataclass(frozen=True)
 class EvalSettings:
-    """The closed-loop protocol an analysis evaluates under (see ``icwm eval``)."""
+    """The closed-loop protocol an analysis evaluates under (see ``icwm eval``): the config
+    base every analysis shares. The fields left at "the checkpoint's" (suite "", n_probes
+    and execute_steps None) take its training conditions (``icwm.eval.conditions``); one
+    given with another value is an error unless ``allow_overrides``, and the report's
+    preamble lists every override."""
 
-    suite: str = "reach"  # suite, task or comma list (icwm.envs.tasks)
+    suite: str = ""  # suite, task or comma list (icwm.envs.tasks); "": the checkpoint's
     azimuths: str = "heldout"  # train | heldout | all | comma list of degrees
     episodes: int = 10  # per task and viewpoint
     max_steps: int = 0  # 0: the task family's limit
-    n_probes: int = 20  # probing actions per episode (the pool context is drawn from)
+    # probing actions per episode (the pool context is drawn from); None: the checkpoint's
+    n_probes: int | None = None
+    execute_steps: int | None = None  # actions run per predicted chunk; None: the checkpoint's
     seed: int = 7
     workers: int = 0  # 0: all cores; 1: in this process
+    allow_overrides: bool = False  # evaluate under settings the checkpoint was not trained on
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.n_probes < 1 or self.workers < 0:
-            raise ValueError("need episodes >= 1, n_probes >= 1 and workers >= 0")
+        if self.episodes < 1 or (self.n_probes is not None and self.n_probes < 1):
+            raise ValueError("need episodes >= 1 and n_probes >= 1")
+        if self.workers < 0 or (self.execute_steps is not None and self.execute_steps < 0):
+            raise ValueError("need workers >= 0 and execute_steps >= 0")
         resolve_azimuths(self.azimuths)  # fail early on a bad split name
 
 
@@ -52,17 +64,56 @@ def results_path(out_dir: str | os.PathLike) -> Path:
     return Path(out_dir) / "results.jsonl"
 
 
+def _settings_config(ev: EvalSettings, checkpoint: str, **fields: Any) -> EvalConfig:
+    return EvalConfig(
+        checkpoint=checkpoint, suite=ev.suite, azimuths=ev.azimuths, episodes=ev.episodes,
+        max_steps=ev.max_steps, n_probes=ev.n_probes, execute_steps=ev.execute_steps,
+        seed=ev.seed, workers=ev.workers, allow_overrides=ev.allow_overrides, **fields,
+    )  # fmt: skip
+
+
+@functools.cache
+def _conditions(ev: EvalSettings, checkpoint: str) -> tuple[EvalConfig, Resolved]:
+    return resolve_conditions(_settings_config(ev, checkpoint))
+
+
+def conditions(ev: EvalSettings, checkpoint: str) -> Resolved:
+    """What ``checkpoint`` is evaluated under with the user's settings ``ev`` (its training
+    conditions where ``ev`` leaves them open; ConditionsMismatch on an unasked mismatch)."""
+    return _conditions(ev, checkpoint)[1]
+
+
+def resolved_settings(ev: EvalSettings, checkpoint: str) -> EvalConfig:
+    """The EvalConfig of ``ev`` on ``checkpoint`` with every open field filled in (for the
+    analyses that build their own envs: suite, obs mode, image size, camera, n_probes)."""
+    return _conditions(ev, checkpoint)[0]
+
+
+def tabletop_layout(ev: EvalSettings, checkpoint: str) -> str:
+    """The tabletop layout (box | disc) of the scenes ``checkpoint`` is evaluated in."""
+    backend = resolved_settings(ev, checkpoint).backend
+    for (env, layout), spec in BACKENDS.items():
+        if spec == backend and env == "tabletop":
+            return layout
+    raise UserError(
+        f"checkpoint {checkpoint} is evaluated with backend {backend!r}: this analysis "
+        "perturbs the tabletop (box or disc layout) only"
+    )
+
+
 def eval_config(
     ev: EvalSettings, checkpoint: str, out_dir: str | os.PathLike, label: str, **overrides: Any
 ) -> EvalConfig:
-    """The EvalConfig of one labelled condition; ``overrides`` are EvalConfig fields."""
-    fields = dict(
-        checkpoint=checkpoint, suite=ev.suite, azimuths=ev.azimuths, episodes=ev.episodes,
-        max_steps=ev.max_steps, n_probes=ev.n_probes, seed=ev.seed, workers=ev.workers,
-        label=label, out=str(results_path(out_dir)),
-    )  # fmt: skip
-    fields.update(overrides)
-    return EvalConfig(**fields)
+    """The EvalConfig of one labelled condition; ``overrides`` are EvalConfig fields.
+
+    The user's settings are checked against the checkpoint's conditions first (so a
+    mismatch they did not allow is an error); what the analysis itself changes (a
+    perturbed backend, a strategy, a context size) is then applied on top."""
+    base = resolved_settings(ev, checkpoint)
+    fields = dict(label=label, out=str(results_path(out_dir)), **overrides)
+    changes_conditions = any(k in DEFAULTS for k in overrides)
+    return dataclasses.replace(base, allow_overrides=base.allow_overrides or changes_conditions,
+                               **fields)  # fmt: skip
 
 
 def evaluate(cfg: EvalConfig, policy=None, show_progress: bool = True) -> list[EpisodeRecord]:
@@ -149,9 +200,13 @@ def checkpoint_summary(checkpoint: str) -> dict[str, Any]:
     return info
 
 
-def provenance(checkpoints: dict[str, str], ev: EvalSettings | None, extra: str = "") -> str:
-    """The paragraph every analysis opens with: which models, how much data, how many
-    episodes, and the caveat about small models."""
+def provenance(
+    checkpoints: dict[str, str], ev: EvalSettings | None, extra: str = "",
+    closed_loop: bool = True,
+) -> str:  # fmt: skip
+    """The preamble every analysis opens with: which models, how much data, how many
+    episodes (``closed_loop``), the conditions each model ran under with every override,
+    and the caveat about small models."""
     lines = []
     for role, path in checkpoints.items():
         if not path:
@@ -164,10 +219,15 @@ def provenance(checkpoints: dict[str, str], ev: EvalSettings | None, extra: str 
             f"views {s['views']})"
         )
     if ev is not None:
+        head = (f"- evaluation: azimuths `{ev.azimuths}`, {ev.episodes} episode(s) per task "
+                f"and viewpoint, seed {ev.seed}; each" if closed_loop else "- each")  # fmt: skip
         lines.append(
-            f"- evaluation: suite `{ev.suite}`, azimuths `{ev.azimuths}`, {ev.episodes} "
-            f"episode(s) per task and viewpoint, {ev.n_probes} probes, seed {ev.seed}"
+            f"{head} model under the conditions it was trained for (marked where inferred, "
+            "defaulted or given instead):"
         )
+        for role, path in checkpoints.items():
+            if path:
+                lines.append(f"  - {role} {conditions(ev, path).describe()}")
     if extra:
         lines.append(f"- {extra}")
     return "\n".join(lines + ["", f"*{TINY_CAVEAT}*"])
@@ -183,3 +243,31 @@ def write_outputs(
     path = write_text_atomic(out / f"analysis_{name}.md", markdown.strip() + "\n")
     print(f"analysis {name}: {path}")
     return path
+
+
+def tasks_of(ev: EvalSettings, checkpoint: str) -> tuple[str, ...]:
+    """The tasks ``checkpoint`` is evaluated on (its training tasks unless ``ev`` says)."""
+    from icwm.envs.tasks import resolve_tasks
+
+    return tuple(resolve_tasks(resolved_settings(ev, checkpoint).suite))
+
+
+def rig(ev: EvalSettings, checkpoint: str, azimuths: str | None = None) -> list:
+    """SystemConfigs of ``azimuths`` (default ``ev.azimuths``) at the checkpoint's camera."""
+    from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
+
+    rs = resolved_settings(ev, checkpoint)
+    camera = CameraConfig(elevation_deg=rs.elevation_deg, distance=rs.camera_distance,
+                          fovy_deg=rs.fovy_deg)  # fmt: skip
+    return camera_rig(azimuths or ev.azimuths, SystemConfig(camera=camera))
+
+
+def tabletop_config(ev: EvalSettings, checkpoint: str, task: str, psi, **fields: Any):
+    """The TabletopConfig of one scene under the checkpoint's conditions (layout, obs
+    mode, image size), for the analyses that step an env themselves."""
+    from icwm.envs.tabletop import TabletopConfig
+
+    rs = resolved_settings(ev, checkpoint)
+    return TabletopConfig(task=task, psi=psi, obs_mode=rs.obs_mode,
+                          image_size=max(64, rs.image_size),
+                          layout=tabletop_layout(ev, checkpoint), **fields)  # fmt: skip

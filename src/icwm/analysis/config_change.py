@@ -30,8 +30,17 @@ import numpy as np
 from tqdm import tqdm
 
 from icwm.analysis.change_detector import ChangeDetector
-from icwm.analysis.common import EvalSettings, csv_text, md_table, provenance, write_outputs
-from icwm.envs.psi import camera_rig, resolve_azimuths
+from icwm.analysis.common import (
+    EvalSettings,
+    csv_text,
+    md_table,
+    provenance,
+    resolved_settings,
+    rig,
+    tabletop_config,
+    tasks_of,
+    write_outputs,
+)
 from icwm.eval.stats import rate
 
 
@@ -78,7 +87,7 @@ def conditions(cfg: ConfigChangeConfig) -> list[Condition]:
 def run_changed_episode(env, policy, cfg: ConfigChangeConfig, cond: Condition, psi,
                         init_state: int, max_steps: int, rng) -> dict:  # fmt: skip
     """One episode; returns its record (success, steps, change / re-probe / detection)."""
-    ev = cfg.eval
+    n_probes = resolved_settings(cfg.eval, cfg.icwm).n_probes
     policy.reset()
     policy.reseed(rng)
     env.set_camera(psi.camera)
@@ -87,7 +96,7 @@ def run_changed_episode(env, policy, cfg: ConfigChangeConfig, cond: Condition, p
 
     def probe():
         nonlocal detector
-        pool = policy.probe(env, n_probes=ev.n_probes, rng=rng)  # restores the sim state
+        pool = policy.probe(env, n_probes=n_probes, rng=rng)  # restores the sim state
         policy.set_context(pool)
         if cond.detector:
             detector = ChangeDetector.fit(policy, pool, cfg.detector_factor,
@@ -174,8 +183,8 @@ def _summary_rows(records: list[dict], conds: list[Condition]):
 
 
 def config_change(cfg: ConfigChangeConfig) -> Path:
-    from icwm.envs.tabletop import TabletopConfig, TabletopEnv
-    from icwm.envs.tasks import get_task, resolve_tasks
+    from icwm.envs.tabletop import TabletopEnv
+    from icwm.envs.tasks import get_task
     from icwm.policy.loading import load_policy
 
     ev, out = cfg.eval, Path(cfg.out_dir)
@@ -188,23 +197,22 @@ def config_change(cfg: ConfigChangeConfig) -> Path:
     policies = {"ICWM": load_policy(cfg.icwm, seed=ev.seed)}
     if cfg.mv:
         policies["MV"] = load_policy(cfg.mv, seed=ev.seed)
-    views = camera_rig(resolve_azimuths(ev.azimuths))
-    jobs = [(c, t, psi, e) for c in conds for t in resolve_tasks(ev.suite) for psi in views
+    ckpts = {"ICWM": cfg.icwm, "MV": cfg.mv}
+    views = rig(ev, cfg.icwm)
+    jobs = [(c, t, psi, e) for c in conds for t in tasks_of(ev, cfg.icwm) for psi in views
             for e in range(ev.episodes)]  # fmt: skip
     todo = [(c, t, psi, e) for c, t, psi, e in jobs
             if (c.model, c.name, t, psi.camera.azimuth_deg, e) not in done]  # fmt: skip
-    envs: dict[str, TabletopEnv] = {}
+    envs: dict[tuple[str, str], TabletopEnv] = {}
     bar = tqdm(todo, desc="config-change", unit="ep", initial=len(jobs) - len(todo),
                total=len(jobs))  # fmt: skip
     for c, task, psi, e in bar:
         policy = policies[c.model]
-        if task not in envs:
-            envs[task] = TabletopEnv(TabletopConfig(task=task, obs_mode=policy.cfg.obs_mode,
-                                                    image_size=max(64, policy.cfg.image_size),
-                                                    psi=psi))  # fmt: skip
+        if (c.model, task) not in envs:
+            envs[c.model, task] = TabletopEnv(tabletop_config(ev, ckpts[c.model], task, psi))
         rng = np.random.default_rng([ev.seed, e, int(psi.camera.azimuth_deg * 100)])
         max_steps = ev.max_steps or get_task(task).max_steps
-        record = run_changed_episode(envs[task], policy, cfg, c, psi, e, max_steps, rng)
+        record = run_changed_episode(envs[c.model, task], policy, cfg, c, psi, e, max_steps, rng)
         _append(path, record)
         records.append(record)
     for env in envs.values():
@@ -221,7 +229,9 @@ def config_change(cfg: ConfigChangeConfig) -> Path:
                    f"the camera moves {cfg.rotation_deg:g}° around the orbit at step "
                    f"{cfg.change_step} (next chunk boundary); detector: fires after "
                    f"{cfg.detector_patience} consecutive chunks above {cfg.detector_factor:g}x "
-                   "the pool's leave-one-out residual"),
+                   "the pool's leave-one-out residual; every predicted chunk is executed "
+                   "whole (the detector compares a full chunk with a clip), whatever the "
+                   "checkpoint's executed steps per chunk"),
         "",
         "'steps change->success': mean over successful episodes that saw the change; "
         "'solved before change': successes that ended before the camera moved (they do not "

@@ -25,10 +25,13 @@ from icwm.analysis.common import (
     evaluate,
     md_table,
     provenance,
+    resolved_settings,
+    rig,
     success,
+    tabletop_config,
+    tasks_of,
     write_outputs,
 )
-from icwm.envs.psi import camera_rig, resolve_azimuths
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,22 +52,21 @@ class ContextSizeConfig:
 
 
 def step_latency_ms(
-    policy, ev: EvalSettings, steps: int, warmup: int = 3, threads: int = 1
+    policy, ev: EvalSettings, steps: int, warmup: int = 3, threads: int = 1, checkpoint: str = ""
 ) -> float:
-    """Median ms per predict_action on one probed scene (first task, first azimuth)."""
+    """Median ms per predict_action on one probed scene (first task, first azimuth) under
+    ``checkpoint``'s conditions."""
     import torch
 
-    from icwm.envs.tabletop import TabletopConfig, TabletopEnv
-    from icwm.envs.tasks import resolve_tasks
+    from icwm.envs.tabletop import TabletopEnv
 
-    psi = camera_rig(resolve_azimuths(ev.azimuths)[:1])[0]
-    env = TabletopEnv(TabletopConfig(task=resolve_tasks(ev.suite)[0], psi=psi,
-                                     obs_mode=policy.cfg.obs_mode,
-                                     image_size=max(64, policy.cfg.image_size)))  # fmt: skip
+    psi = rig(ev, checkpoint)[0]
+    env = TabletopEnv(tabletop_config(ev, checkpoint, tasks_of(ev, checkpoint)[0], psi))
     obs, _ = env.reset(init_state=0)
     rng = np.random.default_rng(0)
     if policy.uses_context:
-        policy.set_context(policy.probe(env, n_probes=ev.n_probes, rng=rng))
+        n_probes = resolved_settings(ev, checkpoint).n_probes
+        policy.set_context(policy.probe(env, n_probes=n_probes, rng=rng))
     times, before = [], torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -108,7 +110,7 @@ def context_size(cfg: ContextSizeConfig) -> Path:
     if cfg.mv:
         recs = evaluate(eval_config(ev, cfg.mv, out, "mv"))
         ms = step_latency_ms(load_policy(cfg.mv), ev, cfg.latency_steps,
-                             threads=cfg.latency_threads)  # fmt: skip
+                             threads=cfg.latency_threads, checkpoint=cfg.mv)  # fmt: skip
         r = success(recs)
         rows.append(["MV", "-", r.pct_ci(), f"{ms:.1f}", "1.00"])
         csv_rows.append(["mv", 0, r.successes, r.trials, f"{ms:.3f}"])
@@ -116,7 +118,8 @@ def context_size(cfg: ContextSizeConfig) -> Path:
     for n in cfg.sizes:
         recs = evaluate(eval_config(ev, cfg.icwm, out, f"icwm@N{n}", n_context=n))
         policy = load_policy(cfg.icwm, n_context=n)
-        ms = step_latency_ms(policy, ev, cfg.latency_steps, threads=cfg.latency_threads)
+        ms = step_latency_ms(policy, ev, cfg.latency_steps, threads=cfg.latency_threads,
+                             checkpoint=cfg.icwm)  # fmt: skip
         r = success(recs)
         ratio = f"{ms / mv_ms:.2f}" if cfg.mv else "-"
         rows.append([f"ICWM N={n}", str(n), r.pct_ci(), f"{ms:.1f}", ratio])

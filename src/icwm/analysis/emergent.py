@@ -28,11 +28,15 @@ from icwm.analysis.common import (
     evaluate,
     md_table,
     provenance,
+    resolved_settings,
+    rig,
+    tabletop_config,
+    tasks_of,
     view_table,
     write_outputs,
 )
 from icwm.analysis.psi_states import context_states
-from icwm.envs.psi import camera_rig, resolve_azimuths
+from icwm.envs.psi import resolve_azimuths
 from icwm.policy.icwm_policy import ModelPolicy
 
 FED_LABEL = "mv+context"
@@ -71,19 +75,17 @@ def clips_change_output(checkpoint: str, n_context: int, ev: EvalSettings, n_que
     """How much the clips move the fed MV's first action id, against plain MV on the same
     queries: (mean total-variation distance of the two distributions, fraction of queries
     whose greedy id changes). Queries: states along a random walk after a probe."""
-    from icwm.envs.tabletop import TabletopConfig, TabletopEnv
-    from icwm.envs.tasks import resolve_tasks
+    from icwm.envs.tabletop import TabletopEnv
     from icwm.policy.icwm_policy import obs_key, to_model_obs
     from icwm.policy.loading import load_policy
 
     fed, plain = context_fed_policy(checkpoint, n_context), load_policy(checkpoint)
     mode = fed.cfg.obs_mode
-    psi = camera_rig(resolve_azimuths(ev.azimuths)[:1])[0]
-    env = TabletopEnv(TabletopConfig(task=resolve_tasks(ev.suite)[0], obs_mode=mode,
-                                     image_size=max(64, fed.cfg.image_size), psi=psi))  # fmt: skip
+    psi = rig(ev, checkpoint)[0]
+    env = TabletopEnv(tabletop_config(ev, checkpoint, tasks_of(ev, checkpoint)[0], psi))
     rng = np.random.default_rng(0)
     obs, _ = env.reset(init_state=0)
-    pool = fed.probe(env, n_probes=ev.n_probes, rng=rng)
+    pool = fed.probe(env, n_probes=resolved_settings(ev, checkpoint).n_probes, rng=rng)
     queries = []
     for _ in range(n_queries):
         queries.append(obs[obs_key(mode)])

@@ -30,9 +30,19 @@ from icwm.analysis.angle_probe import (
     shuffled_control,
     silhouette_per_view,
 )
-from icwm.analysis.common import csv_text, md_table, provenance, write_outputs
+from icwm.analysis.common import (
+    EvalSettings,
+    csv_text,
+    md_table,
+    provenance,
+    resolved_settings,
+    rig,
+    tabletop_config,
+    tasks_of,
+    write_outputs,
+)
 from icwm.analysis.psi_states import Pooling, context_states
-from icwm.envs.psi import camera_rig, resolve_azimuths
+from icwm.envs.psi import resolve_azimuths
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,29 +53,36 @@ class IdentifiabilityConfig:
     out_dir: str = "runs/analysis"
     layer: int = -1  # 0: tokens entering block 1; l: output of block l; -1: the last block
     pooling: Pooling = "mean"  # mean | last (context tokens) | act (the <act> query token)
-    task: str = "reach_red_block"  # scene the probes run in (and act's instruction)
+    task: str = ""  # scene the probes run in (and act's instruction); "": the checkpoint's
     fit_azimuths: str = "train"  # viewpoints the probe is fitted on
     test_azimuths: str = "heldout"  # viewpoints it is scored on (and the t-SNE shows)
     pools_per_view: int = 3  # probe pools per viewpoint (from fixed initial states 0..)
     samples_per_pool: int = 20  # N-clip contexts drawn from each pool
     n_context: int | None = None  # clips per context; None: what the model was trained with
-    n_probes: int = 20
+    n_probes: int | None = None  # probes per pool; None: the checkpoint's
+    allow_overrides: bool = False  # a task / n_probes the checkpoint was not trained with
     strategy: str = "random"  # probing strategy: random | xy | z | r
     perplexity: float = 30.0
     ridge: float = 1.0  # probe regularisation (per sample, on standardised features)
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.pools_per_view < 1 or self.samples_per_pool < 1 or self.n_probes < 1:
+        if self.pools_per_view < 1 or self.samples_per_pool < 1 or (self.n_probes or 1) < 1:
             raise ValueError("pools_per_view, samples_per_pool and n_probes must be >= 1")
         if set(resolve_azimuths(self.fit_azimuths)) & set(resolve_azimuths(self.test_azimuths)):
             raise ValueError("fit_azimuths and test_azimuths overlap: the probe must be "
                              "scored on viewpoints it was not fitted on")  # fmt: skip
 
 
+def settings(cfg: IdentifiabilityConfig) -> EvalSettings:
+    """The shared analysis settings this analysis's fields amount to."""
+    return EvalSettings(suite=cfg.task, azimuths=cfg.test_azimuths, n_probes=cfg.n_probes,
+                        seed=cfg.seed, allow_overrides=cfg.allow_overrides)  # fmt: skip
+
+
 def collect_states(cfg: IdentifiabilityConfig, policy, azimuths) -> tuple[np.ndarray, np.ndarray]:
     """-> Psi(T) [V * P * S, d] and the azimuth of each row."""
-    from icwm.envs.tabletop import TabletopConfig, TabletopEnv
+    from icwm.envs.tabletop import TabletopEnv
     from icwm.policy.icwm_policy import to_model_obs
 
     mcfg = policy.cfg
@@ -73,16 +90,16 @@ def collect_states(cfg: IdentifiabilityConfig, policy, azimuths) -> tuple[np.nda
     if n < 1:
         raise ValueError("identifiability needs contexts of at least one clip (n_context >= 1)")
     rng = np.random.default_rng(cfg.seed)
-    views = camera_rig(azimuths)
-    image_size = max(64, mcfg.image_size)
-    env = TabletopEnv(TabletopConfig(task=cfg.task, obs_mode=mcfg.obs_mode,
-                                     image_size=image_size, psi=views[0]))  # fmt: skip
+    ev, ckpt = settings(cfg), cfg.checkpoint
+    views = rig(ev, ckpt, ",".join(f"{a:g}" for a in azimuths))
+    n_probes = resolved_settings(ev, ckpt).n_probes
+    env = TabletopEnv(tabletop_config(ev, ckpt, tasks_of(ev, ckpt)[0], views[0]))
     states, labels = [], []
     jobs = [(psi, p) for psi in views for p in range(cfg.pools_per_view)]
     for psi, p in tqdm(jobs, desc="identifiability: probe + encode", unit="pool"):
         env.set_camera(psi.camera)
         env.reset(init_state=p)
-        pool = policy.probe(env, n_probes=cfg.n_probes, strategy=cfg.strategy, rng=rng)
+        pool = policy.probe(env, n_probes=n_probes, strategy=cfg.strategy, rng=rng)
         # S contexts of N distinct clips each (with replacement only if the pool is small).
         idx = np.stack(
             [rng.choice(len(pool), n, replace=len(pool) < n) for _ in range(cfg.samples_per_pool)]
@@ -148,6 +165,8 @@ def identifiability(cfg: IdentifiabilityConfig) -> Path:
     from icwm.policy.loading import load_policy
 
     out = Path(cfg.out_dir)
+    ev, ckpt = settings(cfg), cfg.checkpoint
+    rs = resolved_settings(ev, ckpt)
     policy = load_policy(cfg.checkpoint, seed=cfg.seed)
     fit_az, test_az = resolve_azimuths(cfg.fit_azimuths), resolve_azimuths(cfg.test_azimuths)
     cache = out / "identifiability_states.npz"
@@ -176,10 +195,11 @@ def identifiability(cfg: IdentifiabilityConfig) -> Path:
     md = [
         "## Analysis: identifiability of Psi(T)",
         "",
-        provenance({"model": cfg.checkpoint}, None,
+        provenance({"model": cfg.checkpoint}, settings(cfg), closed_loop=False, extra=
                    f"Psi(T): `{cfg.pooling}` pooling at layer {cfg.layer}; {n_per_view} "
                    f"contexts per viewpoint ({cfg.pools_per_view} probe pools of "
-                   f"{cfg.n_probes} `{cfg.strategy}` probes in `{cfg.task}`); probe fitted "
+                   f"{rs.n_probes} `{cfg.strategy}` probes in `{tasks_of(ev, ckpt)[0]}`); "
+                   "probe fitted "
                    f"on {', '.join(f'{a:g}' for a in fit_az)}, scored on "
                    f"{', '.join(f'{a:g}' for a in test_az)}"),
         "",

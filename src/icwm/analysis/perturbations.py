@@ -25,6 +25,7 @@ from icwm.analysis.common import (
     md_table,
     provenance,
     success,
+    tabletop_layout,
     write_outputs,
 )
 from icwm.envs.psi import LINK_SCALE_SPLITS, SPACERS_M
@@ -39,7 +40,7 @@ def run_grid(models: dict[str, str], conditions: dict[str, Perturbation], ev, ou
         if not ckpt:
             continue
         for cond, p in conditions.items():
-            fields = dataclasses.asdict(p)
+            fields = dataclasses.asdict(p) | {"layout": tabletop_layout(ev, ckpt)}
             cfg = eval_config(ev, ckpt, out_dir, f"{model.lower()}@{cond}",
                               backend=perturbed_backend(**fields))  # fmt: skip
             results[(model, cond)] = evaluate(cfg)

@@ -19,6 +19,7 @@ from icwm.analysis.common import (
     evaluate,
     md_table,
     provenance,
+    resolved_settings,
     success,
     view_table,
     write_outputs,
@@ -57,13 +58,14 @@ def probing(cfg: ProbingConfig) -> Path:
     header.append(f"Δ vs {cfg.strategies[0]} (pts)")
     for row, (_, recs) in zip(rows, conditions, strict=True):
         row.append(f"{100 * (success(recs).rate - ref):+.1f}")
+    n_probes = resolved_settings(ev, cfg.icwm).n_probes
     md = [
         "## Analysis: probing strategies",
         "",
         provenance({"ICWM": cfg.icwm, "MV": cfg.mv}, ev),
         "",
         "Success % per viewpoint; the context of every ICWM row comes from a pool of "
-        f"{ev.n_probes} probes of that strategy (random: a target anywhere in the workspace "
+        f"{n_probes} probes of that strategy (random: a target anywhere in the workspace "
         "box; xy: horizontal moves; z: vertical; r: orientation only). MV reads no context.",
         "",
         md_table(header, rows),
