@@ -3,6 +3,7 @@ value), the right camera / morphology per condition, tables, figures, resume."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -11,11 +12,16 @@ from icwm.analysis.sweep import SweepConfig, condition, sweep
 
 
 def test_conditions_move_one_axis_each():
-    cfg = SweepConfig(models=("m=a,b",), elevations=(20,), distances=(1.6,), link_scales=(0.8,))
+    cfg = SweepConfig(models=("m=a,b",), elevations=(20,), distances=(1.6,), link_scales=(0.8,),
+                      layout="box")  # fmt: skip
     e = condition(cfg, "a", "m#0", "elevation", 20.0)
-    assert (e.elevation_deg, e.camera_distance, e.fovy_deg, e.azimuths) == (20, 1.3, 45, "train")
+    # the other axes stay open: the harness fills in the checkpoint's training camera
+    assert (e.elevation_deg, e.camera_distance, e.fovy_deg, e.azimuths) == (20, None, None, "train")
     d = condition(cfg, "a", "m#0", "distance", 1.6)
-    assert (d.elevation_deg, d.camera_distance) == (35, 1.6)
+    assert (d.elevation_deg, d.camera_distance) == (None, 1.6)
+    assert (d.suite, d.n_probes, d.execute_steps) == ("", None, None)
+    nominal = dataclasses.replace(cfg, elevation_deg=35.0)
+    assert condition(nominal, "a", "m#0", "distance", 1.6).elevation_deg == 35.0
     a = condition(cfg, "b", "m#1", "azimuth", 135.0)
     assert a.azimuths == "135" and a.checkpoint == "b" and a.label == "m#1@azimuth=135"
     assert "ls0.8" in condition(cfg, "a", "m#0", "link_scale", 0.8).backend

@@ -18,7 +18,16 @@ from pathlib import Path
 from typing import Literal
 
 from icwm.analysis.backends import perturbed_backend
-from icwm.analysis.common import csv_text, evaluate, md_table, success, write_outputs
+from icwm.analysis.common import (
+    EvalSettings,
+    conditions,
+    csv_text,
+    evaluate,
+    md_table,
+    success,
+    tabletop_layout,
+    write_outputs,
+)
 from icwm.eval.config import EvalConfig
 
 Axis = Literal["azimuth", "elevation", "distance", "fov", "link_scale", "spacer_mm"]
@@ -40,7 +49,7 @@ class SweepConfig:
     # the run dir "expert" evaluates the scripted expert instead
     models: tuple[str, ...] = ()
     out_dir: str = "runs/analysis/sweep"
-    suite: str = "reach_red_block"  # the quickstart's task
+    suite: str = ""  # "": each checkpoint's training tasks (the expert: reach_red_block)
     azimuths: tuple[float, ...] = (30, 45, 60, 90, 120, 135, 225, 240, 255, 270, 285, 300, 315)
     elevations: tuple[float, ...] = (20, 27.5, 35, 42.5, 50)
     distances: tuple[float, ...] = (1.0, 1.15, 1.3, 1.45, 1.6)
@@ -49,14 +58,15 @@ class SweepConfig:
     spacers_mm: tuple[float, ...] = ()  # e.g. 0,20,40,80 (box layout only)
     # The azimuths the non-azimuth axes are evaluated on (the training views by default).
     at_azimuths: str = "train"
-    # Nominal values of the other axes (the quickstart's camera).
-    elevation_deg: float = 35.0
-    distance: float = 1.3
-    fovy_deg: float = 45.0
+    # Nominal values of the other axes; None: each checkpoint's training camera.
+    elevation_deg: float | None = None
+    distance: float | None = None
+    fovy_deg: float | None = None
     episodes: int = 5  # per task, viewpoint and value
-    execute_steps: int = 2  # actions executed per predicted chunk (the quickstart's)
-    n_probes: int = 20
-    layout: Literal["box", "disc"] = "box"
+    execute_steps: int | None = None  # actions run per predicted chunk; None: the checkpoint's
+    n_probes: int | None = None  # None: the checkpoint's
+    layout: Literal["", "box", "disc"] = ""  # "": each checkpoint's
+    allow_overrides: bool = False  # suite / execute_steps / ... other than a checkpoint's
     seed: int = 7
     workers: int = 0
 
@@ -69,7 +79,7 @@ class SweepConfig:
                 raise ValueError(f"model {spec!r}: write label=run_dir[,run_dir...]")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if (self.link_scales or self.spacers_mm) and self.layout != "box":
+        if (self.link_scales or self.spacers_mm) and self.layout == "disc":
             raise ValueError("link_scales / spacers_mm perturb the box-layout tabletop only")
 
     def model_runs(self) -> dict[str, list[str]]:
@@ -89,11 +99,31 @@ _BACKENDS = {
 }
 
 
+MORPHOLOGY = ("link_scale", "spacer_mm")
+
+
+def settings(cfg: SweepConfig):
+    """The shared analysis settings of this sweep (to resolve a checkpoint's conditions)."""
+    return EvalSettings(suite=cfg.suite, azimuths=cfg.at_azimuths, episodes=cfg.episodes,
+                        n_probes=cfg.n_probes, execute_steps=cfg.execute_steps, seed=cfg.seed,
+                        allow_overrides=cfg.allow_overrides)  # fmt: skip
+
+
+def _box_only(cfg: SweepConfig, run: str) -> str:
+    """The layout of ``run``'s scenes, which a morphology axis needs to be the box."""
+    layout = cfg.layout or ("box" if run == "expert" else tabletop_layout(settings(cfg), run))
+    if layout != "box":
+        raise ValueError("link_scales / spacers_mm perturb the box-layout tabletop only")
+    return layout
+
+
 def condition(cfg: SweepConfig, run: str, label: str, axis: str, value: float) -> EvalConfig:
     """The evaluation of one checkpoint at one value of one axis."""
     camera = {"elevation_deg": cfg.elevation_deg, "camera_distance": cfg.distance,
               "fovy_deg": cfg.fovy_deg}  # fmt: skip
-    azimuths, backend = cfg.at_azimuths, _BACKENDS[cfg.layout]
+    expert = run == "expert"  # the scripted expert: a check of the sweep itself
+    azimuths = cfg.at_azimuths
+    backend = _BACKENDS[cfg.layout] if cfg.layout else EvalConfig.backend
     if axis == "azimuth":
         azimuths = f"{value:g}"
     elif axis == "elevation":
@@ -103,17 +133,24 @@ def condition(cfg: SweepConfig, run: str, label: str, axis: str, value: float) -
     elif axis == "fov":
         camera["fovy_deg"] = value
     elif axis == "link_scale":
-        backend = perturbed_backend(link_scale=value)
+        backend = perturbed_backend(link_scale=value, layout=_box_only(cfg, run))
     else:
-        backend = perturbed_backend(spacer_m=value / 1000)
-    expert = run == "expert"  # the scripted expert: a check of the sweep itself
+        backend = perturbed_backend(spacer_m=value / 1000, layout=_box_only(cfg, run))
     return EvalConfig(
         checkpoint="" if expert else run, policy="expert" if expert else "model",
-        suite=cfg.suite, azimuths=azimuths, episodes=cfg.episodes,
-        seed=cfg.seed, execute_steps=cfg.execute_steps, n_probes=cfg.n_probes,
+        suite=cfg.suite or ("reach_red_block" if expert else ""), azimuths=azimuths,
+        episodes=cfg.episodes, allow_overrides=cfg.allow_overrides or axis in MORPHOLOGY,
+        seed=cfg.seed, n_probes=cfg.n_probes,
+        execute_steps=2 if expert and cfg.execute_steps is None else cfg.execute_steps,
         label=f"{label}@{axis}={value:g}", out=str(Path(cfg.out_dir) / "results.jsonl"),
         workers=cfg.workers, backend=backend, **camera,
     )  # fmt: skip
+
+
+def _nominal(cfg: SweepConfig) -> str:
+    parts = [f"{name} {v:g}" for name, v in (("elevation", cfg.elevation_deg),
+             ("distance", cfg.distance), ("fov", cfg.fovy_deg)) if v is not None]  # fmt: skip
+    return ", ".join(parts) if parts else "each checkpoint's training camera"
 
 
 def _figure(axis: str, values, rates: dict[str, list], path: Path) -> None:
@@ -144,12 +181,16 @@ def sweep(cfg: SweepConfig) -> Path:
     for label, dirs in models.items():
         md.append(f"- {label}: " + ", ".join(f"`{d}`" for d in dirs))
     md += [
-        f"- suite `{cfg.suite}`, {cfg.layout} layout, {cfg.episodes} episodes per viewpoint "
-        f"and value, other axes at elevation {cfg.elevation_deg:g} deg, distance "
-        f"{cfg.distance:g} m, fov {cfg.fovy_deg:g} deg; non-azimuth axes on the "
-        f"`{cfg.at_azimuths}` azimuths. Rates pool the seeds; per-seed rates follow.",
-        "",
+        f"- {cfg.episodes} episodes per viewpoint and value, other axes at "
+        f"{_nominal(cfg)}; non-azimuth axes on the `{cfg.at_azimuths}` azimuths. Rates pool "
+        "the seeds; per-seed rates follow. Each checkpoint under its training conditions "
+        "(suite, layout, camera, executed steps, probes) except the axis swept:",
     ]
+    for label, dirs in models.items():
+        for run in dirs:
+            if run != "expert":
+                md.append(f"  - {label} `{run}`: {conditions(settings(cfg), run).describe()}")
+    md.append("")
     tables = {}
     for axis, values in cfg.axes().items():
         rates: dict[str, list] = {label: [] for label in models}
