@@ -97,3 +97,11 @@ def test_the_harness_runs_under_them_and_records_them(runs, tmp_path):
     assert recs[0].psi["camera"]["elevation_deg"] == 30.0
     saved = json.loads(conditions_path(out).read_text())["toy"]
     assert saved["values"]["n_probes"] == 4 and saved["overrides"] == []
+
+
+def test_an_in_memory_policy_needs_no_checkpoint_on_disk(tmp_path):
+    cfg = EvalConfig(checkpoint="(in-memory)", out=str(tmp_path / "r.jsonl"))
+    with pytest.raises(Exception, match="neither a checkpoint"):
+        resolve_conditions(cfg)
+    cfg, res = resolve_conditions(cfg, in_memory=True)
+    assert cfg.suite == "reach" and set(res.source.values()) == {"default"}

@@ -111,16 +111,25 @@ def _unset(cfg: Any, name: str) -> bool:
     return getattr(cfg, name) is None
 
 
-def resolve_conditions(cfg: Any, allow_overrides: bool | None = None) -> tuple[Any, Resolved]:
+def resolve_conditions(
+    cfg: Any, allow_overrides: bool | None = None, in_memory: bool = False
+) -> tuple[Any, Resolved]:
     """(``cfg`` with every "the checkpoint's" field filled in, what was used).
 
     ``cfg`` is an EvalConfig of a model checkpoint (``policy="expert"`` has no training
-    conditions: the defaults fill in). ``allow_overrides``: None reads the config's."""
+    conditions: the defaults fill in). ``allow_overrides``: None reads the config's.
+    ``in_memory``: the policy was built in this process; a ``cfg.checkpoint`` that names
+    no checkpoint on disk then means "no recorded conditions" rather than an error."""
+    from icwm.train.checkpoint import CheckpointError
+
     allow = cfg.allow_overrides if allow_overrides is None else allow_overrides
+    rec, how = {}, "default"
     if cfg.policy == "model":
-        rec, how = recorded_conditions(cfg.checkpoint)
-    else:
-        rec, how = {}, "default"
+        try:
+            rec, how = recorded_conditions(cfg.checkpoint)
+        except CheckpointError:
+            if not in_memory:
+                raise
     values, source, overrides, errors, missing = {}, {}, [], [], []
     for name, default in DEFAULTS.items():
         given = getattr(cfg, name)

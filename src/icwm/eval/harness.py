@@ -278,7 +278,7 @@ def run_evaluation(cfg: EvalConfig, show_progress: bool = True, policy=None) -> 
     """Evaluate, appending to ``cfg.out`` and skipping episodes already there. Returns the
     results path. ``policy``: an already built Policy to run in this process (instead of
     building one from cfg.checkpoint / cfg.policy; forces workers=1)."""
-    cfg, resolved = resolve_conditions(cfg)
+    cfg, resolved = resolve_conditions(cfg, in_memory=policy is not None)
     if show_progress:
         tqdm.write(f"{cfg.label or cfg.checkpoint or cfg.policy}: {resolved.describe()}")
     store = ResultStore(cfg.out)
