@@ -20,10 +20,10 @@ from typing import Literal
 from icwm.analysis.backends import perturbed_backend
 from icwm.analysis.common import (
     EvalSettings,
-    conditions,
     csv_text,
     evaluate,
     md_table,
+    provenance,
     success,
     tabletop_layout,
     write_outputs,
@@ -177,20 +177,19 @@ def _figure(axis: str, values, rates: dict[str, list], path: Path) -> None:
 def sweep(cfg: SweepConfig) -> Path:
     out = Path(cfg.out_dir)
     models = cfg.model_runs()
-    md = ["## Analysis: psi sweep", ""]
-    for label, dirs in models.items():
-        md.append(f"- {label}: " + ", ".join(f"`{d}`" for d in dirs))
-    md += [
-        f"- {cfg.episodes} episodes per viewpoint and value, other axes at "
-        f"{_nominal(cfg)}; non-azimuth axes on the `{cfg.at_azimuths}` azimuths. Rates pool "
-        "the seeds; per-seed rates follow. Each checkpoint under its training conditions "
-        "(suite, layout, camera, executed steps, probes) except the axis swept:",
-    ]
-    for label, dirs in models.items():
-        for run in dirs:
-            if run != "expert":
-                md.append(f"  - {label} `{run}`: {conditions(settings(cfg), run).describe()}")
-    md.append("")
+    runs = {f"{label} #{i}": run for label, dirs in models.items()
+            for i, run in enumerate(dirs) if run != "expert"}  # fmt: skip
+    experts = [label for label, dirs in models.items() if "expert" in dirs]
+    md = [
+        "## Analysis: psi sweep",
+        "",
+        provenance(runs, settings(cfg),
+                   f"each axis swept with the others at {_nominal(cfg)}; non-azimuth axes on "
+                   f"the `{cfg.at_azimuths}` azimuths; rates pool a model's seeds (per-seed "
+                   "rates in brackets)" + (f"; the scripted expert: {', '.join(experts)}"
+                                           if experts else "")),
+        "",
+    ]  # fmt: skip
     tables = {}
     for axis, values in cfg.axes().items():
         rates: dict[str, list] = {label: [] for label in models}
