@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import torch
 from tiny_real import tiny_config
 
@@ -38,7 +39,25 @@ def test_a_pipeline_config_around_the_run_supplies_the_eval_protocol(tmp_path):
     rec = training_conditions(cfg, out / "checkpoints" / "icwm")
     assert rec["tasks"] == "reach_red_block"  # the pipeline's name wins over the dataset's
     assert (rec["execute_steps"], rec["n_probes"], rec["camera_distance"]) == (2, 7, 1.2)
-    assert rec["elevation_deg"] == 35.0  # from the dataset's rendered views
+    assert rec["elevation_deg"] == 35.0  # the pipeline's nominal camera
+
+
+def test_the_pipelines_nominal_camera_wins_over_the_most_rendered_one(tmp_path):
+    import dataclasses
+
+    from icwm.envs.psi import camera_rig
+
+    cfg = tiny_config(tmp_path)
+    store = EpisodeStore(cfg.data.path)
+    for eid in store.episode_ids():  # every episode also rendered at elevation 20
+        for psi in camera_rig("30,60,90"):  # more views than the two at 35
+            psi = dataclasses.replace(psi, camera=dataclasses.replace(psi.camera, elevation_deg=20))
+            store.write_view(eid, psi.to_dict(), psi.key, keypoints=np.zeros((14, 3, 2), "f4"))
+    assert training_conditions(cfg, tmp_path / "run")["elevation_deg"] == 20.0
+    out = tmp_path / "exp"
+    (out / "checkpoints" / "icwm").mkdir(parents=True)
+    (out / "config.json").write_text(json.dumps({"data": {"tasks": "reach"}, "eval": {}}))
+    assert training_conditions(cfg, out / "checkpoints" / "icwm")["elevation_deg"] == 35.0
 
 
 def test_runs_without_the_file_read_as_none(tmp_path):

@@ -66,6 +66,8 @@ def _dataset_facts(path: str) -> dict[str, Any]:
 
 def _pipeline_facts(run_dir: Path) -> dict[str, Any]:
     """What the pipeline config around ``<out>/checkpoints/<run>`` says ({} if none)."""
+    from icwm.envs.psi import CameraConfig
+
     path = run_dir.resolve().parent.parent / "config.json"
     if run_dir.resolve().parent.name != "checkpoints" or not path.is_file():
         return {}
@@ -75,6 +77,8 @@ def _pipeline_facts(run_dir: Path) -> dict[str, Any]:
         facts = {
             "env": data.get("env", "tabletop"), "tasks": data["tasks"],
             "layout": data.get("layout", "box"), "camera_distance": data.get("camera_distance"),
+            # the nominal camera its evaluation uses (one of data.camera_settings if given)
+            "elevation_deg": CameraConfig.elevation_deg,
             "fovy_deg": data.get("fovy_deg"), "execute_steps": ev.get("execute_steps"),
             "n_probes": ev.get("n_probes"),
         }  # fmt: skip
