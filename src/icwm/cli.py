@@ -17,6 +17,7 @@ traceback of input errors too.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import inspect
 import os
 import sys
