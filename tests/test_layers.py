@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "icwm"
-BASE = {"errors", "io", "geometry", "types"}  # standard library and numpy only
+BASE = {"errors", "io", "geometry", "types", "hashing", "registry"}  # stdlib and numpy only
 ORDER = ["envs", "data", "tokenizers", "models", "train", "policy", "eval", "analysis", "serve"]
 TOP = {"pipeline", "cli", "quickstart", "__main__", "_gym_hook", "__init__"}  # glue: any layer
 

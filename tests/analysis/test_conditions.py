@@ -1,8 +1,6 @@
 """Analyses evaluate each checkpoint under its own training conditions and say so."""
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -10,11 +8,7 @@ from icwm import cli
 from icwm.analysis.backends import Perturbation
 from icwm.eval.results import ResultStore
 from icwm.train.conditions import CONDITIONS_FILE, FORMAT
-
-sys.path.insert(0, str(Path(__file__).parent))
-from evalkit import TINY_EVAL  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).parents[1] / "policy"))
+from support.evalkit import TINY_EVAL
 
 RECORDED = {
     "format": FORMAT, "env": "tabletop", "tasks": "reach_red_block", "layout": "disc",
@@ -25,7 +19,7 @@ RECORDED = {
 
 @pytest.fixture(scope="module")
 def recorded_run(tmp_path_factory) -> str:
-    from policy_toys import write_checkpoint
+    from support.policy_toys import write_checkpoint
 
     run = write_checkpoint(tmp_path_factory.mktemp("cond") / "icwm", variant="icwm")
     (run / CONDITIONS_FILE).write_text(json.dumps(RECORDED))

@@ -2,7 +2,6 @@
 errors unless overridden, and every override is recorded."""
 
 import json
-import sys
 import warnings
 from pathlib import Path
 
@@ -20,7 +19,6 @@ from icwm.eval.harness import run_evaluation
 from icwm.eval.results import ResultStore
 from icwm.train.conditions import CONDITIONS_FILE, FORMAT
 
-sys.path.insert(0, str(Path(__file__).parents[1] / "policy"))
 RECORDED = {
     "format": FORMAT, "env": "tabletop", "tasks": "reach_red_block", "layout": "disc",
     "obs_mode": "keypoints", "image_size": 64, "elevation_deg": 30.0, "camera_distance": 1.2,
@@ -30,7 +28,7 @@ RECORDED = {
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    from policy_toys import write_checkpoint
+    from support.policy_toys import write_checkpoint
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("cond")

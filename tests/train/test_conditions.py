@@ -4,12 +4,12 @@ import json
 
 import numpy as np
 import torch
-from tiny_real import tiny_config
 
 from icwm.data.settings import record_settings
 from icwm.data.store import EpisodeStore
 from icwm.train.commands import run_training
 from icwm.train.conditions import FIELDS, read_conditions, training_conditions
+from support.tiny_real import tiny_config
 
 
 def test_training_writes_the_dataset_and_model_conditions(tmp_path):
