@@ -74,12 +74,14 @@ def test_probing_a_lazy_env_records_the_same_clips(env):
 
 
 def test_backend_renders_what_the_policy_reads_and_reuses_the_scene():
+    from icwm.envs.interface import Env
     from icwm.envs.psi import CameraConfig, SystemConfig
     from icwm.eval.libero_backend import LiberoBackend
 
     backend = LiberoBackend()
     a = backend.make_env("libero_spatial:0", SystemConfig(camera=CameraConfig(30.0)), "rgb", 32)
     obs, _ = a.reset(init_state=0)
+    assert isinstance(a, Env)  # the declared env interface (icwm.envs.interface)
     assert isinstance(obs, LazyObs) and set(obs) == {"image", "proprio"}  # no wrist camera
     assert obs["image"].shape == (32, 32, 3) and a.cfg.render_size == 32  # no resize
     first = obs["image"]

@@ -2,13 +2,17 @@
 
 ``make_env("tabletop", task=..., ...)`` builds the MuJoCo tabletop (``tabletop.py``);
 other simulators (LIBERO) register a lazily imported factory in ``ENV_FACTORIES``.
+Every env built here offers ``icwm.envs.interface.Env`` (the one declared interface).
 """
 
 from __future__ import annotations
 
 import importlib
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from icwm.envs.interface import Env
 
 # Headless rendering by default; must be set before mujoco is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -25,7 +29,7 @@ def register_env(name: str, target: str) -> None:
     ENV_FACTORIES[name] = target
 
 
-def make_env(name: str = "tabletop", **kwargs: Any):
+def make_env(name: str = "tabletop", **kwargs: Any) -> Env:
     """Build an env by registry name; kwargs go to its factory (tabletop: the fields of
     ``TabletopConfig``)."""
     if name not in ENV_FACTORIES:

@@ -10,7 +10,8 @@
 camera azimuth in degrees, everything else the env's default). Other keyword arguments go
 to the native config (``TabletopConfig`` / ``LiberoConfig``: ``image_size``,
 ``wrist_camera``, ``max_steps``, ...). The native env stays what icwm uses inside (data
-collection, evaluation); it is ``env.unwrapped.native``.
+collection, evaluation); it is ``env.unwrapped.native``, an ``icwm.envs.interface.Env``
+(the wrappers themselves follow gymnasium's interface, not that one).
 
 Observations are the native dict, as a ``spaces.Dict``: ``image`` / ``wrist_image``
 uint8 [S, S, 3], ``keypoints`` float32 [K, 2], ``proprio`` float32 [8]. Actions: float32
@@ -28,6 +29,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from icwm.envs.interface import Env
 from icwm.envs.psi import SystemConfig
 
 ENV_IDS: dict[str, str] = {
@@ -65,7 +67,7 @@ class _IcwmGymEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, native: Any, render_mode: str | None, n_keypoints: int) -> None:
+    def __init__(self, native: Env, render_mode: str | None, n_keypoints: int) -> None:
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(
                 f"unknown render_mode {render_mode!r}; valid: None, "
