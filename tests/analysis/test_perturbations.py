@@ -1,12 +1,14 @@
 """icwm analyze semantic / morphology end to end, and the perturbed backend."""
 
+import pickle
 import sys
 from pathlib import Path
 
 import pytest
 
 from icwm import cli
-from icwm.analysis.backends import Perturbation, perturbed_backend
+from icwm.analysis import backends as analysis_backends
+from icwm.analysis.backends import Perturbation, PerturbedBackend, perturbed_backend
 from icwm.envs.psi import SystemConfig
 from icwm.eval.harness import load_backend
 from icwm.eval.results import ResultStore
@@ -16,19 +18,31 @@ from evalkit import TINY_EVAL, csv_rows  # noqa: E402
 
 
 def test_perturbed_backend_builds_the_named_scene():
-    spec = perturbed_backend(distractors=3, table_texture="unseen_dark", link_scale=0.8,
-                             spacer_m=0.04)  # fmt: skip
-    backend = load_backend(spec)  # what every worker process does with EvalConfig.backend
-    assert backend.perturbation == Perturbation(3, "unseen_dark", 0.8, 0.04)
+    cfg = perturbed_backend(distractors=3, table_texture="unseen_dark", link_scale=0.8,
+                            spacer_m=0.04)  # fmt: skip
+    assert cfg == PerturbedBackend(perturbation=Perturbation(3, "unseen_dark", 0.8, 0.04))
+    backend = pickle.loads(pickle.dumps(cfg)).build()  # what every worker process receives
     env = backend.make_env("reach_red_block", SystemConfig().with_azimuth(45), "keypoints", 64)
     assert env.psi.morphology.link_scale == 0.8 and env.psi.morphology.spacer_m == 0.04
     assert env.psi.camera.azimuth_deg == 45 and env.cfg.distractors == 3
-    assert env.cfg.table_texture == "unseen_dark"
+    assert env.cfg.table_texture == "unseen_dark" and env.cfg.layout == "box"
     obs, _ = env.reset(init_state=0)
     assert obs["keypoints"].shape == (9, 2)
     env.close()
     with pytest.raises(ValueError, match="table_texture"):
         perturbed_backend(table_texture="marble")
+
+
+def test_the_old_perturbed_class_names_still_work_with_a_warning():
+    name = Perturbation(3, "unseen_dark", 0.8, 0.04).name
+    assert name == "Perturbed__d3__tunseen_dark__ls0.8__sp0.04"
+    with pytest.warns(FutureWarning, match="PerturbedBackend"):
+        backend = load_backend(f"icwm.analysis.backends:{name}")
+    assert backend == perturbed_backend(distractors=3, table_texture="unseen_dark",
+                                        link_scale=0.8, spacer_m=0.04)  # fmt: skip
+    with pytest.warns(FutureWarning, match="deprecated"):
+        factory = getattr(analysis_backends, name)
+    assert factory() == backend
     with pytest.raises(ValueError, match="Perturbed__nonsense' cannot be loaded"):  # UserError
         load_backend("icwm.analysis.backends:Perturbed__nonsense")
 

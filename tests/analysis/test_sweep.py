@@ -8,6 +8,7 @@ import json
 import pytest
 
 from icwm.analysis.sweep import SweepConfig, condition, sweep
+from icwm.eval.backend import Perturbation, PerturbedBackend, TabletopBackend
 
 
 def test_conditions_move_one_axis_each():
@@ -18,7 +19,9 @@ def test_conditions_move_one_axis_each():
     assert (d.elevation_deg, d.camera_distance) == (35, 1.6)
     a = condition(cfg, "b", "m#1", "azimuth", 135.0)
     assert a.azimuths == "135" and a.checkpoint == "b" and a.label == "m#1@azimuth=135"
-    assert "ls0.8" in condition(cfg, "a", "m#0", "link_scale", 0.8).backend
+    links = condition(cfg, "a", "m#0", "link_scale", 0.8).backend
+    assert links == PerturbedBackend(perturbation=Perturbation(link_scale=0.8))
+    assert e.backend == TabletopBackend("box")
     assert set(cfg.axes()) == {"azimuth", "elevation", "distance", "fov", "link_scale"}
     assert cfg.model_runs() == {"m": ["a", "b"]}
 

@@ -3,6 +3,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from icwm.eval.backend import PluginBackend
 from icwm.eval.config import EvalConfig
 from icwm.eval.harness import run_evaluation
 from icwm.eval.results import ResultStore
@@ -22,7 +23,7 @@ def fakes(monkeypatch):
 def _cfg(tmp_path, **kw):
     base = dict(
         policy="expert", suite="near,far", azimuths="30,45", episodes=6, workers=1,
-        out=str(tmp_path / "res.jsonl"), backend="icwm_eval_fakes:FakeBackend",
+        out=str(tmp_path / "res.jsonl"), backend=PluginBackend("icwm_eval_fakes:FakeBackend"),
     )  # fmt: skip
     base.update(kw)
     return EvalConfig(**base)

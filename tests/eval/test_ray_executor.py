@@ -12,6 +12,7 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="Ray not installed (pip install -e '.[ray]')")
 
+from icwm.eval.backend import PluginBackend  # noqa: E402
 from icwm.eval.commands import PRESETS  # noqa: E402
 from icwm.eval.config import EvalConfig  # noqa: E402
 from icwm.eval.harness import run_evaluation  # noqa: E402
@@ -65,7 +66,7 @@ def test_a_dying_ray_worker_costs_only_its_episode(tmp_path, local_ray, monkeypa
 
     cfg = EvalConfig(
         policy="expert", suite="far", azimuths="30", episodes=6, executor="ray",
-        out=str(tmp_path / "r.jsonl"), backend="icwm_eval_fakes:FakeBackend",
+        out=str(tmp_path / "r.jsonl"), backend=PluginBackend("icwm_eval_fakes:FakeBackend"),
     )  # fmt: skip
     recs = ResultStore(run_evaluation(cfg, show_progress=False)).records()
     assert sorted(r.episode for r in recs) == list(range(6))

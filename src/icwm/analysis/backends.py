@@ -1,83 +1,43 @@
 """Evaluation backends with a perturbed tabletop (distractors, table texture, morphology).
 
-``EvalConfig.backend`` names a backend as ``module:Class`` and every worker process builds
-it with no arguments, so the perturbation travels inside the class name:
-``perturbed_backend(distractors=10)`` returns
-``"icwm.analysis.backends:Perturbed__d10__tdefault__ls1__sp0"``, and this module's
-``__getattr__`` turns such a name into a ``TabletopBackend`` subclass. Morphology is
-applied to the env (the arm is rebuilt with those links / that spacer); the harness's
-records still carry the camera-only psi, so analyses name the perturbation in the label.
+``perturbed_backend(distractors=10)`` is the ``EvalConfig.backend`` of such a tabletop:
+a frozen ``PerturbedBackend(base, perturbation)`` config (``icwm.eval.backend``), which
+worker processes receive as it is. Morphology is applied to the env (the arm is rebuilt
+with those links / that spacer); the harness's records still carry the camera-only psi,
+so analyses name the perturbation in the label.
+
+Deprecated for one release: the class names of earlier releases,
+``icwm.analysis.backends:Perturbed__d10__tdefault__ls1__sp0`` as a backend string (the
+converter in ``icwm.eval.backend_choice`` turns them into the config), and reading such a
+name from this module (``getattr(module, "Perturbed__...")``), which returns a factory of
+that config with a FutureWarning.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
+import warnings
 
-from icwm.envs.psi import Morphology, SystemConfig
-from icwm.eval.backend import TabletopBackend
+from icwm.eval.backend import PERTURBED_PREFIX, Perturbation, PerturbedBackend, TabletopBackend
 
-PREFIX = "Perturbed"
+PREFIX = PERTURBED_PREFIX
 
-
-@dataclasses.dataclass(frozen=True)
-class Perturbation:
-    distractors: int = 0
-    table_texture: str = "default"
-    link_scale: float = 1.0
-    spacer_m: float = 0.0
-
-    def __post_init__(self) -> None:
-        from icwm.envs.scene import MAX_DISTRACTORS, TABLE_TEXTURES
-
-        Morphology(self.link_scale, self.spacer_m)  # validates the ranges
-        if self.table_texture not in TABLE_TEXTURES:
-            raise ValueError(f"unknown table_texture {self.table_texture!r}; valid: "
-                             f"{', '.join(TABLE_TEXTURES)}")  # fmt: skip
-        if not 0 <= self.distractors <= MAX_DISTRACTORS:
-            raise ValueError(f"distractors must be in [0, {MAX_DISTRACTORS}]")
-
-    @property
-    def name(self) -> str:
-        return (f"{PREFIX}__d{self.distractors}__t{self.table_texture}"
-                f"__ls{self.link_scale:g}__sp{self.spacer_m:g}")  # fmt: skip
-
-    @classmethod
-    def parse(cls, name: str) -> Perturbation:
-        parts = name.split("__")
-        if parts[0] != PREFIX or len(parts) != 5:
-            raise AttributeError(name)
-        d, t, ls, sp = parts[1:]
-        if not (d[:1] == "d" and t[:1] == "t" and ls[:2] == "ls" and sp[:2] == "sp"):
-            raise AttributeError(name)
-        return cls(int(d[1:]), t[1:], float(ls[2:]), float(sp[2:]))
+__all__ = ["Perturbation", "PerturbedBackend", "perturbed_backend"]
 
 
-class PerturbedBackend(TabletopBackend):
-    perturbation = Perturbation()
-
-    def make_env(self, task: str, psi: SystemConfig, obs_mode: str, image_size: int):
-        from icwm.envs.tabletop import TabletopConfig, TabletopEnv
-
-        p = self.perturbation
-        psi = dataclasses.replace(psi, morphology=Morphology(p.link_scale, p.spacer_m))
-        return TabletopEnv(TabletopConfig(
-            task=task, image_size=image_size, obs_mode=obs_mode, psi=psi,
-            distractors=p.distractors, table_texture=p.table_texture,
-        ))  # fmt: skip
+def perturbed_backend(layout: str = "box", **fields) -> PerturbedBackend:
+    """The ``EvalConfig.backend`` of a ``layout`` tabletop with these Perturbation fields."""
+    base = TabletopBackend(layout)  # type: ignore[arg-type]
+    return PerturbedBackend(base=base, perturbation=Perturbation(**fields))
 
 
-@functools.cache
-def _backend_class(name: str) -> type[PerturbedBackend]:
-    return type(name, (PerturbedBackend,), {"perturbation": Perturbation.parse(name)})
-
-
-def __getattr__(name: str):  # PEP 562: Perturbed__... names resolve to classes on demand
+def __getattr__(name: str):  # PEP 562, deprecated: Perturbed__... names as factories
     if name.startswith(PREFIX + "__"):
-        return _backend_class(name)
+        perturbation = Perturbation.parse(name)
+        warnings.warn(
+            f"{__name__}.{name} is deprecated; use "
+            f"perturbed_backend(**dataclasses.asdict({perturbation!r}))",
+            FutureWarning,
+            stacklevel=2,
+        )
+        return lambda: PerturbedBackend(perturbation=perturbation)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def perturbed_backend(**fields) -> str:
-    """The ``EvalConfig.backend`` spec of a tabletop with these Perturbation fields."""
-    return f"{__name__}:{Perturbation(**fields).name}"

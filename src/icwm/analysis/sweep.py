@@ -19,6 +19,7 @@ from typing import Literal
 
 from icwm.analysis.backends import perturbed_backend
 from icwm.analysis.common import csv_text, evaluate, md_table, success, write_outputs
+from icwm.eval.backend import TabletopBackend
 from icwm.eval.config import EvalConfig
 
 Axis = Literal["azimuth", "elevation", "distance", "fov", "link_scale", "spacer_mm"]
@@ -83,17 +84,11 @@ class SweepConfig:
         return {axis: tuple(v) for axis, v in values.items() if v}
 
 
-_BACKENDS = {
-    "box": "icwm.eval.backend:TabletopBackend",
-    "disc": "icwm.eval.backend:TabletopDiscBackend",
-}
-
-
 def condition(cfg: SweepConfig, run: str, label: str, axis: str, value: float) -> EvalConfig:
     """The evaluation of one checkpoint at one value of one axis."""
     camera = {"elevation_deg": cfg.elevation_deg, "camera_distance": cfg.distance,
               "fovy_deg": cfg.fovy_deg}  # fmt: skip
-    azimuths, backend = cfg.at_azimuths, _BACKENDS[cfg.layout]
+    azimuths, backend = cfg.at_azimuths, TabletopBackend(cfg.layout)
     if axis == "azimuth":
         azimuths = f"{value:g}"
     elif axis == "elevation":

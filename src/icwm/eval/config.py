@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from icwm.envs.psi import check_view_fields
 from icwm.errors import UserError, check_choice, check_min
+from icwm.eval.backend import TabletopBackend
+from icwm.eval.backend_choice import BackendConfig, normalize_backend
 
 ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
 STRATEGIES = ("random", "xy", "z", "r")
@@ -47,7 +51,11 @@ class EvalConfig:
     threads_per_worker: int = 1  # torch threads in each worker (workers x threads = cores)
     mp_context: Literal["spawn", "forkserver"] = "spawn"  # EGL does not survive fork
     gif_episodes: int = 0  # record this many episodes per task x viewpoint as GIFs
-    backend: str = "icwm.eval.backend:TabletopBackend"  # module:class making envs and tasks
+    # What makes the tasks and envs: a backend config (icwm.eval.backend_choice), shown as
+    # subcommands: backend:tabletop (default), backend:perturbed, backend:libero, backend:plugin
+    backend: BackendConfig = TabletopBackend()
+    # Deprecated (one release): a "module:Class" string; converted into ``backend``
+    backend_spec: Annotated[str, tyro.conf.arg(aliases=("--backend",))] = ""
     # local: a process pool on this machine; ray: one Ray task per episode (extra [ray]).
     executor: Literal["local", "ray"] = "local"
     ray_address: str = ""  # "": start a local Ray (workers CPUs); "auto": join a cluster
@@ -55,6 +63,8 @@ class EvalConfig:
     ray_gpus_per_episode: float = 0.0  # > 0: the policy runs on that share of a GPU
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "backend", normalize_backend(self.backend, self.backend_spec))
+        object.__setattr__(self, "backend_spec", "")  # converted: replace() must not redo it
         if self.ablation not in ABLATIONS:
             raise UserError(f"unknown ablation {self.ablation!r}; valid: {', '.join(ABLATIONS)}")
         if self.strategy not in STRATEGIES:

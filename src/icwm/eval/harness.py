@@ -4,13 +4,14 @@ The main process owns the results file (the only writer, so lines never interlea
 it reads what is done, hands the remaining EpisodeSpecs to a process pool, and appends
 each outcome as it arrives. Workers build the env backend and the policy once, keep the
 last env (consecutive specs usually share task and viewpoint) and return plain records.
+Workers receive the EvalConfig, whose ``backend`` is a frozen config that builds the envs
+(``icwm.eval.backend``), never a name to import.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
-import importlib
 import multiprocessing as mp
 import os
 from pathlib import Path
@@ -20,21 +21,16 @@ from tqdm import tqdm
 
 from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
 from icwm.errors import UserError
+from icwm.eval.backend_choice import build_backend
 from icwm.eval.config import EvalConfig
 from icwm.eval.results import EpisodeRecord, ResultStore, episode_key
 from icwm.eval.rollout import EpisodeOutcome, EpisodeSpec, RolloutOptions, run_episode
 
 
-def load_backend(spec: str):
-    """``module:Class`` -> an instance (the env/task source; tests plug in a fake)."""
-    module_name, _, attr = spec.partition(":")
-    if not attr:
-        raise UserError(f"backend must look like 'module:Class', got {spec!r}")
-    try:
-        cls = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as e:
-        raise UserError(f"backend {spec!r} cannot be loaded ({type(e).__name__}: {e})") from e
-    return cls()
+def load_backend(backend):
+    """A backend config (``EvalConfig.backend``; deprecated: a ``module:Class`` string) ->
+    the object that makes tasks and envs (``icwm.eval.backend``)."""
+    return build_backend(backend)
 
 
 def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):

@@ -1,4 +1,4 @@
-"""LIBERO as an evaluation backend: ``icwm eval --backend icwm.eval.libero_backend:LiberoBackend``.
+"""LIBERO as an evaluation backend: ``icwm eval --checkpoint RUN backend:libero [flags]``.
 
 The protocol of the common LIBERO harnesses (OpenVLA, openpi): every task of the suite,
 its fixed initial states (50 per task; ``--episodes 50``), ``--seed 7``, 10 wait steps of
@@ -7,14 +7,13 @@ Object 280, Goal 300, Long 520, not counting the wait), replanning after every e
 chunk (the harness's loop), success from the environment.
 
 The wait happens inside ``LiberoEnv.reset`` (``settle_steps``), so leave the harness's
-``--wait-steps`` at 0. Everything is configurable through the environment variables
-below (a backend is built from its name alone, in every worker process), or by
-subclassing ``LiberoBackend`` and overriding ``options``:
-
-- ``ICWM_LIBERO_WAIT_STEPS`` (10), ``ICWM_LIBERO_RENDER_SIZE`` (0: the policy's image
-  size; 256 for the harnesses' render-256-resize-224), ``ICWM_LIBERO_IMAGE_CONVENTION``
-  (rot180), ``ICWM_LIBERO_WRIST`` (0: icwm's policies read the third-person image only),
-  ``ICWM_LIBERO_LAZY`` (1: render an image only when the policy or probing reads it)
+``--wait-steps`` at 0. The settings are the fields of ``LiberoBackend``, a frozen config
+that travels to every worker process: ``icwm eval ... backend:libero --backend.wait-steps
+10 --backend.render-size 256``. The environment variables of earlier releases
+(``ICWM_LIBERO_WAIT_STEPS``, ``ICWM_LIBERO_RENDER_SIZE``, ``ICWM_LIBERO_IMAGE_CONVENTION``,
+``ICWM_LIBERO_WRIST``, ``ICWM_LIBERO_LAZY``) still fill the fields left at their defaults,
+with a deprecation warning, for one release (``LiberoBackend.with_env_overrides``, applied
+once in the main process by ``EvalConfig``).
 
 Cost: only the cameras the policy reads are rendered, at the size it reads, and only on
 the steps whose observation is read (replanning, a probe's two ends); see
@@ -25,44 +24,82 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
+from typing import Literal
 
+from icwm.envs.interface import Env
 from icwm.envs.psi import SystemConfig
+from icwm.errors import UserError
 from icwm.eval.backend import TaskSuiteBackend
 
+ImageConvention = Literal["rot180", "upright", "raw"]
 
-@dataclasses.dataclass(frozen=True)
-class LiberoOptions:
-    wait_steps: int = 10
-    render_size: int = 0  # 0: the policy's image size (no resize)
-    image_convention: str = "rot180"
-    wrist_camera: bool = False
-    lazy_images: bool = True
-
-    @classmethod
-    def from_env(cls) -> LiberoOptions:
-        e = os.environ
-        return cls(
-            wait_steps=int(e.get("ICWM_LIBERO_WAIT_STEPS", cls.wait_steps)),
-            render_size=int(e.get("ICWM_LIBERO_RENDER_SIZE", cls.render_size)),
-            image_convention=e.get("ICWM_LIBERO_IMAGE_CONVENTION", cls.image_convention),
-            wrist_camera=_flag(e.get("ICWM_LIBERO_WRIST", "0")),
-            lazy_images=_flag(e.get("ICWM_LIBERO_LAZY", "1")),
-        )
+# deprecated environment variable -> (LiberoBackend field, parser)
+_ENV_VARS = {
+    "ICWM_LIBERO_WAIT_STEPS": ("wait_steps", int),
+    "ICWM_LIBERO_RENDER_SIZE": ("render_size", int),
+    "ICWM_LIBERO_IMAGE_CONVENTION": ("image_convention", str),
+    "ICWM_LIBERO_WRIST": ("wrist_camera", lambda v: _flag(v)),
+    "ICWM_LIBERO_LAZY": ("lazy_images", lambda v: _flag(v)),
+}
 
 
 def _flag(value: str) -> bool:
     return value.strip().lower() not in ("0", "false", "no", "")
 
 
+@dataclasses.dataclass(frozen=True)
 class LiberoBackend(TaskSuiteBackend):
     """The tabletop backend's interface over LIBERO; tasks are ``suite:index``."""
 
-    task_module = "icwm.envs.libero.suites"
+    task_module = "icwm.envs.libero.suites"  # class attribute, not a field
 
-    def __init__(self, options: LiberoOptions | None = None) -> None:
-        self.options = options or LiberoOptions.from_env()
+    wait_steps: int = 10  # no-op steps after each reset (LiberoConfig.settle_steps)
+    # 0: the policy's image size (no resize); 256: the harnesses' render-256-resize-224
+    render_size: int = 0
+    image_convention: ImageConvention = "rot180"  # icwm.envs.libero.camera.IMAGE_CONVENTIONS
+    wrist_camera: bool = False  # icwm's policies read the third-person image only
+    lazy_images: bool = True  # render an image only when the policy or probing reads it
 
-    def make_env(self, task: str, psi: SystemConfig, obs_mode: str, image_size: int):
+    def __post_init__(self) -> None:
+        if self.image_convention not in ("rot180", "upright", "raw"):
+            raise UserError(f"LiberoBackend.image_convention={self.image_convention!r}; "
+                            "valid: rot180, upright, raw")  # fmt: skip
+        if self.wait_steps < 0 or self.render_size < 0:
+            raise UserError(
+                f"LiberoBackend: need wait_steps >= 0 and render_size >= 0, got "
+                f"{self.wait_steps}, {self.render_size}"
+            )
+
+    @property
+    def options(self) -> LiberoBackend:
+        """The settings (earlier releases kept them in a separate LiberoOptions)."""
+        return self
+
+    def with_env_overrides(self, environ=None) -> LiberoBackend:
+        """Deprecated: the ``ICWM_LIBERO_*`` variables that are set replace the fields left
+        at their defaults (one FutureWarning naming the flags to use instead)."""
+        environ = os.environ if environ is None else environ
+        defaults, changes = LiberoBackend(), {}
+        for var, (field, parse) in _ENV_VARS.items():
+            if var in environ and getattr(self, field) == getattr(defaults, field):
+                try:
+                    changes[field] = parse(environ[var])
+                except ValueError as e:
+                    raise UserError(f"{var}={environ[var]!r}: {e}") from e
+        if not changes:
+            return self
+        flags = " ".join(f"--backend.{f.replace('_', '-')} {v}" for f, v in changes.items())
+        warnings.warn(
+            f"the ICWM_LIBERO_* environment variables are deprecated and will be ignored in "
+            f"the next release; use the backend's fields instead (icwm eval backend:libero "
+            f"{flags})",
+            FutureWarning,
+            stacklevel=2,
+        )
+        return dataclasses.replace(self, **changes)
+
+    def make_env(self, task: str, psi: SystemConfig, obs_mode: str, image_size: int) -> Env:
         from icwm.envs.libero.env import shared_env
 
         # One scene per process, re-aimed per viewpoint: the harness switches cameras
@@ -73,20 +110,29 @@ class LiberoBackend(TaskSuiteBackend):
         """The LiberoConfig of ``make_env``: only the cameras the policy reads, at its size."""
         from icwm.envs.libero.env import LiberoConfig
 
-        o = self.options
         return LiberoConfig(
             task=task,
             image_size=image_size,
-            render_size=max(o.render_size, image_size),
-            lazy_images=o.lazy_images,
+            render_size=max(self.render_size, image_size),
+            lazy_images=self.lazy_images,
             obs_mode=obs_mode,  # type: ignore[arg-type]
-            wrist_camera=o.wrist_camera and obs_mode == "rgb",
-            image_convention=o.image_convention,
+            wrist_camera=self.wrist_camera and obs_mode == "rgb",
+            image_convention=self.image_convention,
             psi=psi,
-            settle_steps=o.wait_steps,
+            settle_steps=self.wait_steps,
         )
 
-    def expert_for(self, env):
+    def expert_for(self, env: Env):
         from icwm.envs.libero.experts import expert_for
 
         return expert_for(env)
+
+
+def LiberoOptions(**fields) -> LiberoBackend:  # noqa: N802 - the old class's name
+    """Deprecated (one release): the settings are ``LiberoBackend``'s own fields now."""
+    warnings.warn(
+        "LiberoOptions is deprecated; use LiberoBackend(wait_steps=..., ...)",
+        FutureWarning,
+        stacklevel=2,
+    )
+    return LiberoBackend(**fields)

@@ -4,8 +4,9 @@ The driver (this process) stays the only writer of the JSON-lines results file, 
 as with the local process pool (``icwm.eval.harness``): it submits the episodes that the
 file does not hold yet, at most two per CPU of the cluster at a time, and appends each
 record as it comes back, so resume, the progress bar and the summary are the same code.
-A Ray worker process keeps its backend, policy and current env between tasks (consecutive
-specs usually share task and view). Crash isolation: an episode whose worker process dies
+A Ray worker process receives the EvalConfig (its ``backend`` a frozen config that builds
+the envs) and keeps its backend, policy and current env between tasks (consecutive specs
+usually share task and view). Crash isolation: an episode whose worker process dies
 (segfault, out of memory) is recorded as a failed episode and is not retried
 (``max_retries=0``), so only that episode is lost; a Python error inside an episode is
 already a failed record, as locally.

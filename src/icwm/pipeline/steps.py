@@ -220,11 +220,12 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
     ).aligned()  # fmt: skip
 
 
-EVAL_BACKENDS = {
-    "box": "icwm.eval.backend:TabletopBackend",
-    "disc": "icwm.eval.backend:TabletopDiscBackend",
-    "libero": "icwm.eval.libero_backend:LiberoBackend",
-}
+def eval_backend(cfg: PipelineConfig):
+    """The backend config of the evaluation stages: LIBERO, or the data's tabletop layout."""
+    from icwm.eval.backend import TabletopBackend
+    from icwm.eval.libero_backend import LiberoBackend
+
+    return LiberoBackend() if cfg.data.env == "libero" else TabletopBackend(cfg.data.layout)
 
 
 def eval_config(
@@ -251,7 +252,7 @@ def eval_config(
         execute_steps=e.execute_steps, **camera,
         n_probes=e.n_probes, label=variant, out=str(out),
         workers=e.workers, threads_per_worker=1, gif_episodes=e.gif_episodes,
-        backend=EVAL_BACKENDS["libero" if cfg.data.env == "libero" else cfg.data.layout],
+        backend=eval_backend(cfg),
     )  # fmt: skip
 
 
