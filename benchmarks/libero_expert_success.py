@@ -8,7 +8,7 @@
 process, no rendering (the experts read privileged state only): ~0.3 s per control step
 on a shared CPU core, so an episode costs 30-70 s. Prints one row per task: success %,
 mean control steps of the successful episodes and the init states that failed (replay
-them with ``run_expert_episode(env, init)`` from ``icwm.envs.libero.data``).
+them with ``run_expert_episode(env, init)`` from ``icwm.data.libero``).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def parse_inits(spec: str) -> list[int]:
 
 
 def run_task(task: str, inits: list[int]) -> tuple[list[bool], list[int]]:
-    from icwm.envs.libero.data import run_expert_episode
+    from icwm.data.libero import run_expert_episode
     from icwm.envs.libero.env import LiberoConfig, LiberoEnv
 
     env = LiberoEnv(LiberoConfig(task=task, obs_mode="state"))

@@ -10,13 +10,13 @@ pytestmark = [pytest.mark.libero, pytest.mark.slow]
 
 
 def test_expert_succeeds_and_its_demo_replays_from_two_views(tmp_path):
-    from icwm.data.store import EpisodeStore
-    from icwm.envs.libero.data import (
+    from icwm.data.libero import (
         ReplayConfig,
         replay,
         run_expert_episode,
         write_robomimic_hdf5,
     )  # fmt: skip
+    from icwm.data.store import EpisodeStore
     from icwm.envs.libero.env import LiberoConfig, LiberoEnv
 
     env = LiberoEnv(LiberoConfig(task="libero_object:0", obs_mode="state"))

@@ -72,7 +72,7 @@ def test_twenty_policy_steps_and_workspace(env):
 
 def test_replay_recorded_episode_from_another_view(env, tmp_path):
     from icwm.data.hdf5 import iter_hdf5_episodes
-    from icwm.envs.libero.data import ReplayConfig, replay, replay_demo, write_robomimic_hdf5
+    from icwm.data.libero import ReplayConfig, replay, replay_demo, write_robomimic_hdf5
 
     env.reset(init_state=2)
     rng = np.random.default_rng(1)

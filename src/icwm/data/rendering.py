@@ -85,9 +85,9 @@ def _env_for(env_meta: dict[str, Any], image_size: int, obs_mode: str, psi: Syst
     import json
 
     if env_meta.get("backend") == "libero":
-        from icwm.envs.libero.data import _env as libero_env
+        from icwm.data.libero import replay_env
 
-        return libero_env(env_meta["task"], image_size, image_size)
+        return replay_env(env_meta["task"], image_size, image_size)
 
     from icwm.envs.tabletop import TabletopConfig, TabletopEnv
 

@@ -2,10 +2,11 @@
 
 Demos are scripted-expert runs written as robomimic HDF5 files (``icwm libero collect``)
 or official LIBERO files (``DataStage.libero_hdf5``); both are replayed the OpenVLA way
-into the dataset (``icwm libero replay``, states only). The generic stages then render
-the training azimuths, record the probe pools and evaluate through
-``icwm.eval.libero_backend.LiberoBackend``: every LIBERO step of one process shares one
-scene per task (``icwm.envs.libero.env.shared_env``).
+into the dataset (``icwm libero replay``, states only; ``icwm.data.libero``). The generic
+stages then render the training azimuths, record the probe pools and evaluate with the
+backend config ``icwm.eval.libero_backend.LiberoBackend()`` (``steps.eval_backend``):
+every LIBERO step of one process shares one scene per task
+(``icwm.envs.libero.env.shared_env``).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ def hdf5_dir(root: Path) -> Path:
 
 
 def collect_config(cfg: PipelineConfig, root: Path):
-    from icwm.envs.libero.data import CollectConfig
+    from icwm.data.libero import CollectConfig
 
     d = cfg.data
     return CollectConfig(out=str(hdf5_dir(root)), tasks=d.tasks, episodes=d.episodes,
@@ -30,7 +31,7 @@ def collect_config(cfg: PipelineConfig, root: Path):
 
 
 def replay_config(cfg: PipelineConfig, root: Path, files: tuple[str, ...]):
-    from icwm.envs.libero.data import ReplayConfig
+    from icwm.data.libero import ReplayConfig
 
     d = cfg.data
     return ReplayConfig(
@@ -51,8 +52,8 @@ def demo_files(cfg: PipelineConfig, root: Path) -> tuple[str, ...]:
 def collect_and_replay(cfg: PipelineConfig, root: Path) -> int:
     """Scripted-expert demos (unless official files are given), then their replay into
     ``root/dataset``; returns the episodes the dataset holds."""
+    from icwm.data.libero import collect, replay
     from icwm.data.store import EpisodeStore
-    from icwm.envs.libero.data import collect, replay
 
     if not cfg.data.libero_hdf5:
         collect(collect_config(cfg, root))

@@ -13,6 +13,8 @@ expert follows the object as it sits in the grip.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from icwm.envs.libero.camera import axis_rotation, quat_to_mat
@@ -290,3 +292,24 @@ def _gripper_points(env, k: int = 4) -> np.ndarray:
 
 def expert_for(env) -> PickPlaceExpert:
     return PickPlaceExpert(env)
+
+
+def run_expert_episode(env, init_state: int | np.ndarray) -> dict[str, Any]:
+    """One scripted-expert rollout from a fixed init state; arrays are *before* each step:
+    states [L, S], actions [L, 7], proprio [L, 8]; plus success."""
+    obs, _ = env.reset(init_state=init_state)
+    expert = expert_for(env)
+    states, actions, proprio, success = [], [], [], False
+    for _ in range(env.max_steps):
+        states.append(env.get_state())
+        proprio.append(obs["proprio"])
+        actions.append(np.asarray(expert.act(obs), np.float64))
+        obs, _, success, truncated, _ = env.step(actions[-1])
+        if success or truncated:
+            break
+    return {
+        "states": np.array(states),
+        "actions": np.array(actions, np.float32),
+        "proprio": np.array(proprio, np.float32),
+        "success": bool(success),
+    }

@@ -9,6 +9,9 @@ succeed. The states recorded during that replay are what get rendered, so every 
 shows the same trajectory. Work is split per demo over spawned worker processes (each
 builds its own env, EGL contexts do not survive fork); an episode and each of its views
 are written atomically by the store, so an interrupted run resumes where it stopped.
+
+This is data work, so it lives in ``icwm.data`` (it writes the episode store); the envs
+layer below keeps the simulator, the experts and ``run_expert_episode``.
 """
 
 from __future__ import annotations
@@ -23,30 +26,11 @@ import numpy as np
 
 from icwm.data.cleaning import noop_keep_indices
 from icwm.data.store import Episode, EpisodeStore, remove_stale_tmp
+from icwm.envs.libero.experts import run_expert_episode
 from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
 
-
-def run_expert_episode(env, init_state: int | np.ndarray) -> dict[str, Any]:
-    """One scripted-expert rollout from a fixed init state; arrays are *before* each step:
-    states [L, S], actions [L, 7], proprio [L, 8]; plus success."""
-    from icwm.envs.libero.experts import expert_for
-
-    obs, _ = env.reset(init_state=init_state)
-    expert = expert_for(env)
-    states, actions, proprio, success = [], [], [], False
-    for _ in range(env.max_steps):
-        states.append(env.get_state())
-        proprio.append(obs["proprio"])
-        actions.append(np.asarray(expert.act(obs), np.float64))
-        obs, _, success, truncated, _ = env.step(actions[-1])
-        if success or truncated:
-            break
-    return {
-        "states": np.array(states),
-        "actions": np.array(actions, np.float32),
-        "proprio": np.array(proprio, np.float32),
-        "success": bool(success),
-    }
+__all__ = ["CollectConfig", "ReplayConfig", "collect", "replay", "replay_demo",
+           "replay_env", "run_expert_episode", "write_robomimic_hdf5"]  # fmt: skip
 
 
 def write_robomimic_hdf5(path: str | Path, task, demos: list[dict[str, Any]]) -> Path:
@@ -108,8 +92,9 @@ def replay_demo(env, states: np.ndarray, actions: np.ndarray) -> dict[str, Any]:
     }
 
 
-def _env(task_id: str, image_size: int, render_size: int):
-    """The worker's one scene (``shared_env``: built once per task, reconfigured after)."""
+def replay_env(task_id: str, image_size: int, render_size: int):
+    """A state-only LIBERO scene to replay and render demos in (``shared_env``: one per
+    process and task, reconfigured after); ``icwm.data.rendering`` renders with it too."""
     from icwm.envs.libero.env import LiberoConfig, shared_env
 
     cfg = LiberoConfig(
@@ -126,7 +111,7 @@ def replay_job(args: tuple) -> int:
 
     store = EpisodeStore(root)
     eid = f"{Path(hdf5_path).stem}-{demo_key}"
-    env = _env(task_id, image_size, render_size)
+    env = replay_env(task_id, image_size, render_size)
     if eid not in store.episode_ids():
         with h5py.File(hdf5_path, "r") as f:
             demo = f["data"][demo_key]
@@ -250,7 +235,7 @@ def collect_job(args: tuple) -> tuple[str, int, int]:
     out, task_id, first, n, keep_failed = args
     from icwm.envs.libero.suites import get_task
 
-    env = _env(task_id, 64, 64)
+    env = replay_env(task_id, 64, 64)
     task = get_task(task_id)
     demos = [run_expert_episode(env, i) for i in range(first, first + n)]
     wins = sum(d["success"] for d in demos)
