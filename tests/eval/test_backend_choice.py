@@ -13,7 +13,7 @@ import tyro
 from icwm.envs.libero.camera import IMAGE_CONVENTIONS
 from icwm.envs.psi import SystemConfig
 from icwm.eval.backend import Perturbation, PerturbedBackend, PluginBackend, TabletopBackend
-from icwm.eval.backend_choice import backend_from_spec, normalize_backend
+from icwm.eval.backend_choice import backend_from_spec, backend_key, normalize_backend
 from icwm.eval.config import EvalConfig
 from icwm.eval.libero_backend import LiberoBackend
 
@@ -94,11 +94,21 @@ def test_old_strings_convert_with_a_deprecation_message(spec, expected):
     assert cfg.backend == expected and cfg.backend_spec == ""
     with pytest.warns(FutureWarning):
         assert backend_from_spec(spec) == expected
+    # Pipeline stage hashes record the old string, so earlier runs' eval stages stay done.
+    assert backend_key(expected) == spec
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # converted once: replace() does not warn again
         assert dataclasses.replace(cfg, seed=8).backend == expected
     with pytest.raises(ValueError, match="'module:Class'"):
         normalize_backend("TabletopBackend")
+
+
+def test_new_settings_get_their_own_stage_hash_key():
+    key = backend_key(LiberoBackend(render_size=256))
+    assert key["type"] == "LiberoBackend" and key["render_size"] == 256
+    assert backend_key(LiberoBackend(render_size=256)) != backend_key(LiberoBackend())
+    disc = backend_key(PerturbedBackend(TabletopBackend("disc"), Perturbation(distractors=2)))
+    assert disc["type"] == "PerturbedBackend" and disc["base"] == {"layout": "disc"}
 
 
 def test_the_old_disc_class_name_is_a_deprecated_alias():

@@ -16,6 +16,7 @@ Deprecated for one release (each gives a FutureWarning naming the replacement): 
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from typing import Annotated, Any, Union
 
@@ -100,6 +101,20 @@ def normalize_backend(backend: Any, spec: str = "") -> Any:
         valid = ", ".join(t.__name__ for t in BACKEND_TYPES)
         raise UserError(f"EvalConfig.backend must be one of {valid}; got {backend!r}")
     return backend
+
+
+def backend_key(backend: Any) -> Any:
+    """What a stage hash records for a backend config: the string of earlier releases for
+    the configs that had one (so the hashes, and the results, of earlier pipeline runs stay
+    valid), else the config's type and fields."""
+    for spec, (config, _) in _KNOWN.items():
+        if backend == config:  # dataclass equality: same type and fields
+            return spec
+    if isinstance(backend, PerturbedBackend) and backend.base == TabletopBackend():
+        return f"{_ANALYSIS_MODULE}:{backend.perturbation.name}"
+    if isinstance(backend, PluginBackend):
+        return backend.target
+    return {"type": type(backend).__name__, **dataclasses.asdict(backend)}
 
 
 def build_backend(backend: Any) -> Any:

@@ -228,6 +228,14 @@ def eval_backend(cfg: PipelineConfig):
     return LiberoBackend() if cfg.data.env == "libero" else TabletopBackend(cfg.data.layout)
 
 
+def _eval_hashed(e_cfg) -> dict[str, Any]:
+    """The eval stage's hashed fields; the backend as ``backend_key`` (earlier runs' hashes)."""
+    from icwm.eval.backend_choice import backend_key
+
+    d = _hashed(e_cfg, *_SPEED_EVAL, "backend_spec")
+    return {**d, "backend": backend_key(e_cfg.backend)}
+
+
 def eval_config(
     cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = "none",
     run: str | None = None, shift: tuple[str, float] | None = None,
@@ -396,7 +404,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             stages.append(
                 Stage(
                     name,
-                    config_hash("eval", h_train, _hashed(e_cfg, *_SPEED_EVAL)),
+                    config_hash("eval", h_train, _eval_hashed(e_cfg)),
                     lambda e_cfg=e_cfg: evaluate(e_cfg),
                     _rm(results, results.parent / "gifs" / f"{v}_{ablation}_random"),
                 )
