@@ -50,7 +50,7 @@ def _flag(value: str) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class LiberoBackend(TaskSuiteBackend):
-    """The tabletop backend's interface over LIBERO; tasks are ``suite:index``."""
+    """LIBERO's suites with the tabletop backend's interface; tasks are ``suite:index``."""
 
     task_module = "icwm.envs.libero.suites"  # class attribute, not a field
 
