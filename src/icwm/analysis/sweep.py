@@ -27,6 +27,7 @@ from icwm.analysis.common import (
     tabletop_layout,
     write_outputs,
 )
+from icwm.eval.backend import TabletopBackend
 from icwm.eval.config import EvalConfig
 from icwm.io import save_figure
 
@@ -93,12 +94,6 @@ class SweepConfig:
         return {axis: tuple(v) for axis, v in values.items() if v}
 
 
-_BACKENDS = {
-    "box": "icwm.eval.backend:TabletopBackend",
-    "disc": "icwm.eval.backend:TabletopDiscBackend",
-}
-
-
 MORPHOLOGY = ("link_scale", "spacer_mm")
 
 
@@ -123,7 +118,7 @@ def condition(cfg: SweepConfig, run: str, label: str, axis: str, value: float) -
               "fovy_deg": cfg.fovy_deg}  # fmt: skip
     expert = run == "expert"  # the scripted expert: a check of the sweep itself
     azimuths = cfg.at_azimuths
-    backend = _BACKENDS[cfg.layout] if cfg.layout else EvalConfig.backend
+    backend = TabletopBackend(cfg.layout) if cfg.layout else EvalConfig().backend
     if axis == "azimuth":
         azimuths = f"{value:g}"
     elif axis == "elevation":

@@ -2,12 +2,16 @@
 
 ``make_env("tabletop", task=..., ...)`` builds the MuJoCo tabletop (``tabletop.py``);
 other simulators (LIBERO) register a lazily imported factory in ``ENV_FACTORIES``.
+Every env built here offers ``icwm.envs.interface.Env`` (the one declared interface).
 """
 
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from icwm.envs.interface import Env
 
 from icwm.io import load_attr
 
@@ -26,7 +30,7 @@ def register_env(name: str, target: str) -> None:
     ENV_FACTORIES[name] = target
 
 
-def make_env(name: str = "tabletop", **kwargs: Any):
+def make_env(name: str = "tabletop", **kwargs: Any) -> Env:
     """Build an env by registry name; kwargs go to its factory (tabletop: the fields of
     ``TabletopConfig``)."""
     if name not in ENV_FACTORIES:

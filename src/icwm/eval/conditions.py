@@ -27,12 +27,15 @@ from pathlib import Path
 from typing import Any
 
 from icwm.errors import UserError
+from icwm.eval.backend import TabletopBackend
+from icwm.eval.backend_choice import backend_key
+from icwm.eval.libero_backend import LiberoBackend
 
 # env/layout recorded at training -> the EvalConfig backend that builds those scenes
 BACKENDS = {
-    ("tabletop", "box"): "icwm.eval.backend:TabletopBackend",
-    ("tabletop", "disc"): "icwm.eval.backend:TabletopDiscBackend",
-    ("libero", None): "icwm.eval.libero_backend:LiberoBackend",
+    ("tabletop", "box"): TabletopBackend("box"),
+    ("tabletop", "disc"): TabletopBackend("disc"),
+    ("libero", None): LiberoBackend(),
 }
 # EvalConfig field -> (recorded key, the library default used where nothing is known)
 DEFAULTS: dict[str, Any] = {
@@ -179,9 +182,11 @@ def record_conditions(results: str | Path, label: str, resolved: Resolved) -> Pa
 
     path = conditions_path(results)
     data = json.loads(path.read_text()) if path.is_file() else {}
+    values = {k: backend_key(v) if k == "backend" else v for k, v in resolved.values.items()}
     data[label] = {
-        "values": resolved.values, "source": resolved.source,
-        "overrides": [list(o) for o in resolved.overrides],
+        "values": values, "source": resolved.source,
+        "overrides": [[f, *(backend_key(x) if f == "backend" else x for x in o)]
+                      for f, *o in resolved.overrides],
     }  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     return write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True) + "\n")

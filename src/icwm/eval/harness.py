@@ -4,6 +4,8 @@ The main process owns the results file (the only writer, so lines never interlea
 it reads what is done, hands the remaining EpisodeSpecs to a process pool, and appends
 each outcome as it arrives. Workers build the env backend and the policy once, keep the
 last env (consecutive specs usually share task and viewpoint) and return plain records.
+Workers receive the EvalConfig, whose ``backend`` is a frozen config that builds the envs
+(``icwm.eval.backend``), never a name to import.
 """
 
 from __future__ import annotations
@@ -19,16 +21,18 @@ from tqdm import tqdm
 
 from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
 from icwm.errors import UserError
+from icwm.eval.backend_choice import build_backend
 from icwm.eval.conditions import record_conditions, resolve_conditions
 from icwm.eval.config import EvalConfig
 from icwm.eval.results import EpisodeRecord, ResultStore, episode_key
 from icwm.eval.rollout import EpisodeOutcome, EpisodeSpec, RolloutOptions, run_episode
-from icwm.io import atomic_path, load_attr
+from icwm.io import atomic_path
 
 
-def load_backend(spec: str):
-    """``module:Class`` -> an instance (the env/task source; tests plug in a fake)."""
-    return load_attr(spec, "backend")()
+def load_backend(backend):
+    """A backend config (``EvalConfig.backend``; deprecated: a ``module:Class`` string) ->
+    the object that makes tasks and envs (``icwm.eval.backend``)."""
+    return build_backend(backend)
 
 
 def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):

@@ -208,11 +208,19 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
     ).aligned()  # fmt: skip
 
 
-EVAL_BACKENDS = {
-    "box": "icwm.eval.backend:TabletopBackend",
-    "disc": "icwm.eval.backend:TabletopDiscBackend",
-    "libero": "icwm.eval.libero_backend:LiberoBackend",
-}
+def eval_backend(cfg: PipelineConfig):
+    """The backend config of the evaluation stages: LIBERO, or the data's tabletop layout."""
+    from icwm.eval.backend import TabletopBackend
+    from icwm.eval.libero_backend import LiberoBackend
+
+    return LiberoBackend() if cfg.data.env == "libero" else TabletopBackend(cfg.data.collect.layout)
+
+
+def _eval_hashed(e_cfg) -> dict[str, Any]:
+    """The eval stage's hashed fields; the backend as ``backend_key`` (earlier runs' hashes)."""
+    from icwm.eval.backend_choice import backend_key
+
+    return {**hashed_fields(e_cfg), "backend": backend_key(e_cfg.backend)}
 
 
 def eval_config(
@@ -238,7 +246,7 @@ def eval_config(
     return dataclasses.replace(
         e.harness, checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,
         episodes=episodes, ablation=ablation, **camera, label=variant, out=str(out),
-        backend=EVAL_BACKENDS["libero" if cfg.data.env == "libero" else cfg.data.collect.layout],
+        backend=eval_backend(cfg),
     )  # fmt: skip
 
 
@@ -365,7 +373,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             stages.append(
                 Stage(
                     name,
-                    config_hash("eval", h_train, hashed_fields(e_cfg)),
+                    config_hash("eval", h_train, _eval_hashed(e_cfg)),
                     lambda e_cfg=e_cfg: evaluate(e_cfg),
                     _rm(results, results.parent / "gifs" / f"{v}_{ablation}_random"),
                 )
