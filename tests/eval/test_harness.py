@@ -115,22 +115,18 @@ def test_worker_processes_and_a_dying_worker(tmp_path, fakes, monkeypatch):
 def test_execute_steps_replans_after_that_many_actions_of_each_chunk(fakes, execute_steps, calls):
     from icwm.envs.psi import SystemConfig
     from icwm.eval.rollout import EpisodeSpec, RolloutOptions, run_episode
+    from icwm.policy.base import Policy
 
-    class Backwards:  # moves away from the target: never succeeds, runs max_steps
-        reads_context = False
-
+    class Backwards(Policy):  # moves away from the target: never succeeds, runs max_steps
         def __init__(self):
             self.calls = 0
-
-        def reset(self):
-            pass
-
-        def set_context(self, pool):
-            pass
 
         def predict_action(self, obs, instruction):
             self.calls += 1
             return np.tile(np.array([-1, 0, 0, 0, 0, 0, -1], np.float32), (4, 1))
+
+        def metadata(self):
+            return {"variant": "backwards"}
 
     env = fakes.FakeBackend().make_env("far", SystemConfig(), "keypoints", 64)
     spec = EpisodeSpec("fake", "far", SystemConfig().to_dict(), 0, 0, max_steps=12)

@@ -78,7 +78,7 @@ def probe_context(env, policy: Policy, spec: EpisodeSpec, opts: RolloutOptions, 
     false_context: the pool is recorded with the camera rotated 180 degrees about the
     workspace, i.e. clips from a different configuration than the one acted in.
     """
-    if not getattr(policy, "uses_context", False):
+    if not policy.uses_context:
         return None
     psi = spec.system
     probe_psi = psi
@@ -105,14 +105,11 @@ def run_episode(
     frames: list[np.ndarray] = []
     try:
         rng = spec.rng()
-        policy.reset()
-        if hasattr(policy, "reseed"):
-            policy.reseed(rng)
-        if hasattr(policy, "bind"):  # the scripted expert reads the env's privileged state
-            policy.bind(env)
-        if hasattr(policy, "set_system"):  # the EXP baseline is told the camera angle
-            policy.set_system(spec.system)
-        failures0 = int(getattr(policy, "decode_failures", 0))
+        policy.reset()  # the hooks in icwm.policy.base's order; most are no-ops
+        policy.reseed(rng)
+        policy.bind(env)  # the scripted expert reads the env's privileged state
+        policy.set_system(spec.system)  # the EXP baselines are told the camera
+        failures0 = int(policy.decode_failures)
         obs = _obs(env.reset(seed=spec.seed, init_state=init_state))
         pool = probe_context(env, policy, spec, opts, rng)
         if pool is not None:
@@ -144,5 +141,5 @@ def run_episode(
         success = False
         tb = traceback.format_exc(limit=6)
         error = f"{type(e).__name__}: {e}\n{tb}"[-2000:]
-    failures = int(getattr(policy, "decode_failures", 0)) - failures0
+    failures = int(policy.decode_failures) - failures0
     return EpisodeOutcome(success, steps, failures, time.perf_counter() - t0, error, frames)

@@ -9,25 +9,14 @@ A batch is a dict of collated samples (keys: ``icwm.types.SAMPLE_KEYS``) plus
 from __future__ import annotations
 
 import abc
-from collections.abc import Sequence
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
-
-class ActionTokenizer(Protocol):
-    """What a model needs from an action tokenizer (FAST or binning, ``icwm.tokenizers``):
-    ids are ``0 .. vocab_size-1``; the model adds its own end token after them."""
-
-    vocab_size: int
-
-    def encode(self, chunk: np.ndarray) -> Sequence[int]:
-        """[T, 7] actions in [-1, 1] -> ids."""
-
-    def decode(self, ids: Sequence[int]) -> np.ndarray:
-        """ids -> [T, 7] actions."""
+if TYPE_CHECKING:  # the one tokenizer contract (FAST, binning, the models' stand-ins)
+    from icwm.tokenizers.protocol import ActionTokenizer
 
 
 def as_tensor(x: Any, device: torch.device) -> torch.Tensor:

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from icwm.types import ClipPool
+from icwm.policy.base import Policy
 
 
 def _default_factory(env):
@@ -17,21 +17,20 @@ def _default_factory(env):
     return expert_for(env)
 
 
-class ExpertPolicy:
-    """Privileged scripted expert: reads the env's true state, ignores context.
+class ExpertPolicy(Policy):
+    """Privileged scripted expert: reads the env's true state, ignores context (the
+    base class's ``uses_context`` False, ``set_context`` a no-op, no decode failures).
 
     ``bind(env)`` attaches the env of the episode (the harness calls it after ``reset``);
     the expert itself is created at the first action, i.e. after the env's reset, so a
-    stateful expert plans from the episode's initial layout.
+    stateful expert plans from the episode's initial layout. ``expert_factory(env)``
+    returns an expert with ``act(obs) -> [7]`` (``icwm.envs.experts.expert_for``'s).
     """
-
-    uses_context = False
 
     def __init__(self, expert_factory: Callable[[Any], Any] | None = None) -> None:
         self._factory = expert_factory or _default_factory
         self._env = None
         self._expert = None
-        self.decode_failures = 0  # no tokens to decode; kept for the harness's counters
 
     def bind(self, env) -> None:
         self._env = env
@@ -40,18 +39,13 @@ class ExpertPolicy:
     def reset(self) -> None:
         self._expert = None
 
-    def set_context(self, pool: ClipPool | None) -> None:
-        pass  # the expert knows the system; context is irrelevant
-
     def predict_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         """-> [1, 7]: one step, so the harness replans (re-asks the expert) every step."""
         if self._env is None:
             raise RuntimeError("ExpertPolicy needs bind(env) before predict_action")
         if self._expert is None:
             self._expert = self._factory(self._env)
-        act = self._expert.act if hasattr(self._expert, "act") else self._expert
-        action = np.asarray(act(obs), dtype=np.float32).reshape(-1, 7)
-        return action
+        return np.asarray(self._expert.act(obs), dtype=np.float32).reshape(-1, 7)
 
     def metadata(self) -> dict[str, Any]:
         return {"variant": "expert", "n_context": 0, "chunk_size": 1}

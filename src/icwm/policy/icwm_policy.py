@@ -14,7 +14,6 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
-import inspect
 from typing import Any, Literal
 
 import numpy as np
@@ -23,6 +22,8 @@ import torch
 from icwm.envs.psi import SystemConfig
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
+from icwm.policy.base import Policy
+from icwm.tokenizers.protocol import ActionTokenizer
 from icwm.types import ACTION_DIM, ClipPool
 
 ContextSampling = Literal["per_step", "per_episode"]
@@ -49,12 +50,13 @@ def to_model_obs(x: np.ndarray, obs_mode: str) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
 
-class ModelPolicy:
-    """Implements ``icwm.policy.base.Policy`` (plus ``probe``) over an ActionModel.
+class ModelPolicy(Policy):
+    """``icwm.policy.base.Policy`` over an ActionModel (every hook but ``bind``).
 
     model: an ActionModel (variant mv | exp | icwm); model.cfg is its ModelConfig.
-    tokenizer: the action tokenizer the model was trained with; ``decode(ids, strict=False)``
-      pads/truncates a wrong-length decode and counts it (``decode_failures``).
+    tokenizer: the action tokenizer the model was trained with (``icwm.tokenizers``'
+      ActionTokenizer); ``decode(ids, strict=False)`` pads/truncates a wrong-length decode
+      and counts it in its ``decode_failures``, which this policy mirrors.
     n_context: clips per step (None: what the model was trained with).
     ablation: context ablation at test time. ``false_context`` is data-side: give
       ``set_context`` a pool recorded under psi rotated 180 degrees (the harness does).
@@ -65,7 +67,7 @@ class ModelPolicy:
     def __init__(
         self,
         model: ActionModel,
-        tokenizer: Any,
+        tokenizer: ActionTokenizer,
         n_context: int | None = None,
         context_sampling: ContextSampling = "per_step",
         ablation: str = "none",
@@ -95,7 +97,6 @@ class ModelPolicy:
         omit = self.ablation_mode == "omit" and ablation in ("no_actions", "no_images")
         self._model_ablation = ablation if omit else "none"
         self.rng = np.random.default_rng(seed)
-        self._strict_kw = "strict" in inspect.signature(tokenizer.decode).parameters
         self.decode_failures = 0  # chunks whose ids decoded to the wrong length
         self.camera: tuple[float, float] | None = None  # EXP's oracle input
         self.ray_map: torch.Tensor | None = None  # EXP-ray's: [6, S, S] of the true camera
@@ -280,14 +281,8 @@ class ModelPolicy:
         }
 
     def _decode(self, ids: list[int]) -> np.ndarray:
-        before = getattr(self.tokenizer, "decode_failures", None)
-        chunk = (
-            self.tokenizer.decode(ids, strict=False)
-            if self._strict_kw
-            else self.tokenizer.decode(ids)
-        )
-        after = getattr(self.tokenizer, "decode_failures", None)
-        if before is not None and after is not None:
-            self.decode_failures += int(after) - int(before)
+        before = self.tokenizer.decode_failures
+        chunk = self.tokenizer.decode(ids, strict=False)
+        self.decode_failures += int(self.tokenizer.decode_failures) - int(before)
         chunk = np.asarray(chunk, dtype=np.float32).reshape(-1, ACTION_DIM)
         return np.clip(chunk, -1.0, 1.0)

@@ -125,8 +125,11 @@ def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
     """One forward pass for ``calls`` (ModelPolicy forks of one small model), or None when
     the first call cannot be batched (then no RNG has moved). Rows that were drawn but do
     not stack run one by one with the clips they drew."""
-    models = {id(getattr(c.policy, "model", None)) for c in calls}
-    if len(models) != 1 or len(calls) < 2:
+    from icwm.policy.icwm_policy import ModelPolicy
+
+    if len(calls) < 2 or not all(isinstance(c.policy, ModelPolicy) for c in calls):
+        return None
+    if len({id(c.policy.model) for c in calls}) != 1:
         return None
     rows = []
     for c in calls:

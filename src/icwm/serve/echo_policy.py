@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from icwm.policy.base import Policy
 from icwm.types import ClipPool
 
 
@@ -37,8 +38,9 @@ def expected_actions(pool: ClipPool | None, obs: np.ndarray, chunk_size: int) ->
     return out
 
 
-class ContextEchoPolicy:
-    """Implements ``icwm.policy.base.Policy``."""
+class ContextEchoPolicy(Policy):
+    """A ``icwm.policy.base.Policy`` with only the required methods and ``reset`` /
+    ``set_context``; every other hook is the base class's no-op."""
 
     def __init__(
         self,

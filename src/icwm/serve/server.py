@@ -49,7 +49,7 @@ from icwm.serve.protocol import (
     pack_openpi,
 )
 from icwm.serve.schema import ServerMetadata
-from icwm.serve.session import Session, SessionLimits, fork_policy
+from icwm.serve.session import Session, SessionLimits, check_policy, fork_policy
 
 log = logging.getLogger("icwm.serve")
 API_KEY_HEADER = "X-API-Key"  # or "Authorization: Bearer <key>" / "Authorization: Api-Key <key>"
@@ -112,6 +112,7 @@ class PolicyServer:
         metadata: ServerMetadata | None = None,
         policy_factory: Callable[[], Policy] | None = None,
     ):
+        check_policy(policy)
         self.options = options
         self.meta = metadata or ServerMetadata.from_policy(policy.metadata())
         # Each session gets its own policy copy; the base policy itself is never used.

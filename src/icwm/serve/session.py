@@ -6,14 +6,13 @@ policy with ``set_context`` once, when it changes, so the context cache (clip en
 key/value prefix) is computed once per session and reused by every ``infer``.
 
 Sessions are independent: each holds a shallow copy of the served policy (sharing the
-model weights) so that several robots with different viewpoints can be served at once.
-A policy may define ``fork() -> Policy`` to control what a per-session copy shares.
+model weights) so that several robots with different viewpoints can be served at once:
+``Policy.fork()`` (a shallow copy unless the policy says otherwise).
 """
 
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import threading
 import time
@@ -45,11 +44,20 @@ class SessionLimits:
     max_clip_steps: int = 256  # actions per clip when the policy does not fix clip_steps
 
 
+def check_policy(policy: Any) -> Policy:
+    """``policy`` if it is an ``icwm.policy.base.Policy``, else a TypeError saying how."""
+    if not isinstance(policy, Policy):
+        raise TypeError(
+            f"the server needs an icwm.policy.base.Policy, got {type(policy).__name__}: "
+            "subclass Policy (predict_action and metadata; the other hooks are optional)"
+        )
+    return policy
+
+
 def fork_policy(policy: Policy) -> Policy:
-    """A per-session policy: ``policy.fork()`` if it has one, else a shallow copy (shared
-    weights, own attributes, so ``set_context`` on one copy does not touch the others)."""
-    fork = getattr(policy, "fork", None)
-    return fork() if callable(fork) else copy.copy(policy)
+    """A per-session policy: ``policy.fork()`` (by default a shallow copy: shared weights,
+    own attributes, so ``set_context`` on one copy does not touch the others)."""
+    return check_policy(policy).fork()
 
 
 def system_config(psi: dict[str, Any]):
@@ -305,11 +313,10 @@ class Session:
 
     def _install_context(self) -> None:
         pool = self.pool()
-        set_system = getattr(self.policy, "set_system", None)
-        psi = system_config(self.psi) if callable(set_system) else None
+        psi = system_config(self.psi)
         with self.model_lock:
-            if psi is not None:  # the EXP baseline reads the camera angle from psi
-                set_system(psi)
+            if psi is not None:  # the EXP baselines read the camera from psi (others: no-op)
+                self.policy.set_system(psi)
             self.policy.set_context(pool)
         self._context_dirty = False
         self.context_installs += 1

@@ -1,4 +1,5 @@
-"""Action tokenizers: FAST (DCT + BPE) and uniform binning behind one interface.
+"""Action tokenizers: FAST (DCT + BPE) and uniform binning behind one interface
+(``ActionTokenizer``, ``icwm.tokenizers.protocol``; both subclass ``BaseTokenizer``).
 
 tok = FastTokenizer.fit(chunks)          # chunks: raw actions [M, T, D]
 ids = tok.encode(chunk)                  # [T, D] raw -> list[int] in [0, tok.vocab_size)
@@ -12,13 +13,14 @@ import os
 from pathlib import Path
 
 from icwm.errors import UserError
-from icwm.tokenizers.base import ActionTokenizer, TokenizerDecodeError, read_config
+from icwm.tokenizers.base import BaseTokenizer, read_config
 from icwm.tokenizers.binning import BinningTokenizer
 from icwm.tokenizers.chunks import sliding_chunks
 from icwm.tokenizers.fast import FastTokenizer
 from icwm.tokenizers.normalize import QuantileNormalizer
+from icwm.tokenizers.protocol import ActionTokenizer, TokenizerDecodeError
 
-KINDS: dict[str, type[ActionTokenizer]] = {"fast": FastTokenizer, "binning": BinningTokenizer}
+KINDS: dict[str, type[BaseTokenizer]] = {"fast": FastTokenizer, "binning": BinningTokenizer}
 
 
 def load_tokenizer(
@@ -26,7 +28,7 @@ def load_tokenizer(
     *,
     time_horizon: int | None = None,
     action_dim: int | None = None,
-) -> ActionTokenizer:
+) -> BaseTokenizer:
     """Load a saved tokenizer, dispatching on its config's ``kind``. A config without
     ``kind`` is a published FAST processor directory; ``time_horizon``/``action_dim``
     fill in what such a config leaves null."""
@@ -45,6 +47,7 @@ def load_tokenizer(
 __all__ = [
     "KINDS",
     "ActionTokenizer",
+    "BaseTokenizer",
     "BinningTokenizer",
     "FastTokenizer",
     "QuantileNormalizer",

@@ -1,4 +1,4 @@
-"""The action tokenizer interface shared by FAST and uniform binning.
+"""``BaseTokenizer``: the implementation FAST and uniform binning share.
 
 A tokenizer turns one raw action chunk ``a[T, D]`` into a list of integer ids in
 ``[0, vocab_size)`` and back. Normalisation lives inside it (saved in its directory), so
@@ -6,9 +6,10 @@ the model holds one object and never sees normalised actions.
 
 Decoding is where a generative model can go wrong: the ids it emits may decode to a
 number of values other than ``T * D``. ``strict`` decoding raises
-``TokenizerDecodeError``; relaxed decoding (what the policy uses) pads with the
-tokenizer's neutral value or truncates, and counts the event in ``decode_failures`` so
-the failure rate can be reported (``decode_failures / decode_calls``).
+``TokenizerDecodeError``; relaxed decoding (the default, what the policy uses) pads with
+the tokenizer's neutral value or truncates, and counts the event in ``decode_failures``
+so the failure rate can be reported (``decode_failures / decode_calls``). The contract
+itself (what models and policies may rely on) is ``icwm.tokenizers.protocol``.
 """
 
 from __future__ import annotations
@@ -26,15 +27,17 @@ import numpy as np
 
 from icwm.errors import MissingPathError, UserError
 from icwm.tokenizers.normalize import QuantileNormalizer
+from icwm.tokenizers.protocol import TokenizerDecodeError
+
+__all__ = ["CONFIG_NAME", "BaseTokenizer", "TokenizerDecodeError", "read_config"]
 
 CONFIG_NAME = "processor_config.json"  # the published FAST processor's file name
 
 
-class TokenizerDecodeError(ValueError):
-    """Ids decoded to the wrong number of values (strict mode)."""
+class BaseTokenizer(abc.ABC):
+    """Implements ``icwm.tokenizers.protocol.ActionTokenizer`` plus batching, id checks,
+    normalisation and persistence; a subclass supplies the id <-> value mapping."""
 
-
-class ActionTokenizer(abc.ABC):
     kind: ClassVar[str]
 
     def __init__(
@@ -87,7 +90,7 @@ class ActionTokenizer(abc.ABC):
 
     @classmethod
     @abc.abstractmethod
-    def _from_config(cls, config: dict[str, Any], directory: Path) -> ActionTokenizer: ...
+    def _from_config(cls, config: dict[str, Any], directory: Path) -> BaseTokenizer: ...
 
     # --- the public interface -----------------------------------------------------------
 
@@ -200,7 +203,7 @@ class ActionTokenizer(abc.ABC):
         return directory
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> ActionTokenizer:
+    def load(cls, directory: str | os.PathLike) -> BaseTokenizer:
         directory = Path(directory)
         config = read_config(directory)
         kind = config.get("kind", "fast")

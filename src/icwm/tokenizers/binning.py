@@ -12,11 +12,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from icwm.tokenizers.base import ActionTokenizer
+from icwm.tokenizers.base import BaseTokenizer
 from icwm.tokenizers.normalize import QuantileNormalizer
 
 
-class BinningTokenizer(ActionTokenizer):
+class BinningTokenizer(BaseTokenizer):
     kind: ClassVar[str] = "binning"
 
     def __init__(

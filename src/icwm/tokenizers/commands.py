@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from icwm.errors import UserError, check_min
-from icwm.tokenizers.base import ActionTokenizer
+from icwm.tokenizers.base import BaseTokenizer
 from icwm.tokenizers.chunks import sliding_chunks
 
 
@@ -117,7 +117,7 @@ def fit(cfg: FitConfig) -> None:
         f"fitting {cfg.kind} on {len(chunks)} chunks of {chunks.shape[1:]} "
         f"from {len(sequences)} sequences"
     )
-    tok: ActionTokenizer
+    tok: BaseTokenizer
     if cfg.kind == "fast":
         tok = FastTokenizer.fit(
             chunks, vocab_size=cfg.vocab_size, scale=cfg.scale, normalizer=normalizer
@@ -131,7 +131,7 @@ def fit(cfg: FitConfig) -> None:
     print(format_stats(measure(tok, chunks)))
 
 
-def measure(tok: ActionTokenizer, chunks: np.ndarray) -> dict[str, float]:
+def measure(tok: BaseTokenizer, chunks: np.ndarray) -> dict[str, float]:
     """Tokens per chunk, raw-unit reconstruction error and relaxed-decode failures over
     chunks [M, T, D]. Resets the tokenizer's failure counters."""
     tok.decode_calls = tok.decode_failures = 0

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.fft import dct, idct
 from tokenizers import Tokenizer, decoders, models, trainers
 
-from icwm.tokenizers.base import ActionTokenizer
+from icwm.tokenizers.base import BaseTokenizer
 from icwm.tokenizers.normalize import QuantileNormalizer
 
 BPE_NAME = "tokenizer.json"
@@ -44,7 +44,7 @@ def coefficient_bound(time_horizon: int, scale: float) -> int:
     return math.ceil(math.sqrt(time_horizon) * scale)
 
 
-class FastTokenizer(ActionTokenizer):
+class FastTokenizer(BaseTokenizer):
     kind: ClassVar[str] = "fast"
 
     def __init__(
@@ -86,7 +86,7 @@ class FastTokenizer(ActionTokenizer):
         coeffs = ints.reshape(*ints.shape[:-1], self.time_horizon, self.action_dim)
         return idct(coeffs / self.scale, type=2, axis=-2, norm="ortho")
 
-    # --- ActionTokenizer ------------------------------------------------------------------
+    # --- BaseTokenizer --------------------------------------------------------------------
 
     def _encode_normalized(self, chunk: np.ndarray) -> list[int]:
         return self._encode_normalized_batch(chunk[None])[0]
