@@ -13,11 +13,22 @@ the robot base frame, in [-1, 1]; gripper -1 open, +1 close.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 ACTION_DIM = 7
+
+# Choice sets that several layers share (envs, models, policy, eval, the CLI's flags), as
+# Literals so ``--help`` lists them; the runtime tuples derive from them (get_args).
+ObsMode = Literal["rgb", "keypoints"]  # see the module docstring
+OBS_MODES: tuple[str, ...] = get_args(ObsMode)
+# Context ablations at test time (what each does: icwm.models.ablations); the pipeline
+# runs the ContextAblations against "none", the unablated model.
+ContextAblation = Literal["no_actions", "no_images", "no_context", "false_context"]
+Ablation = Literal["none", ContextAblation]
+CONTEXT_ABLATIONS: tuple[str, ...] = get_args(ContextAblation)
+ABLATIONS: tuple[str, ...] = get_args(Ablation)
 
 
 @dataclasses.dataclass

@@ -32,6 +32,7 @@ from icwm.analysis.angle_probe import (
 )
 from icwm.analysis.common import csv_text, md_table, provenance, write_outputs
 from icwm.analysis.psi_states import Pooling, context_states
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import camera_rig, resolve_azimuths
 
 
@@ -50,7 +51,7 @@ class IdentifiabilityConfig:
     samples_per_pool: int = 20  # N-clip contexts drawn from each pool
     n_context: int | None = None  # clips per context; None: what the model was trained with
     n_probes: int = 20
-    strategy: str = "random"  # probing strategy: random | xy | z | r
+    strategy: ProbeStrategy = "random"  # probing strategy (icwm.envs.probe_targets)
     perplexity: float = 30.0
     ridge: float = 1.0  # probe regularisation (per sample, on standardised features)
     seed: int = 0

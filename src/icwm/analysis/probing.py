@@ -23,6 +23,7 @@ from icwm.analysis.common import (
     view_table,
     write_outputs,
 )
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import resolve_azimuths
 from icwm.eval.config import STRATEGIES
 
@@ -34,7 +35,7 @@ class ProbingConfig:
     icwm: str  # ICWM training run dir
     mv: str = ""  # MV training run dir ("" to leave MV out)
     out_dir: str = "runs/analysis"
-    strategies: tuple[str, ...] = STRATEGIES
+    strategies: tuple[ProbeStrategy, ...] = STRATEGIES
     eval: EvalSettings = EvalSettings()
 
     def __post_init__(self) -> None:

@@ -19,6 +19,7 @@ from typing import Literal
 
 from icwm.analysis.backends import perturbed_backend
 from icwm.analysis.common import csv_text, evaluate, md_table, success, write_outputs
+from icwm.envs.tasks import LayoutName
 from icwm.eval.config import EvalConfig
 
 Axis = Literal["azimuth", "elevation", "distance", "fov", "link_scale", "spacer_mm"]
@@ -56,7 +57,7 @@ class SweepConfig:
     episodes: int = 5  # per task, viewpoint and value
     execute_steps: int = 2  # actions executed per predicted chunk (the quickstart's)
     n_probes: int = 20
-    layout: Literal["box", "disc"] = "box"
+    layout: LayoutName = "box"
     seed: int = 7
     workers: int = 0
 

@@ -24,6 +24,7 @@ from icwm.data.rendering import ProbeConfig, RenderConfig, probe, render  # noqa
 from icwm.data.settings import check_settings
 from icwm.data.store import MANIFEST, DatasetError, Episode, EpisodeStore, remove_stale_tmp
 from icwm.envs.psi import Morphology, SystemConfig
+from icwm.envs.tasks import LayoutName
 from icwm.errors import check_choice, check_min, check_range
 
 
@@ -44,7 +45,7 @@ class CollectConfig:
     # Start the TCP up to this far from home (TabletopConfig.start_spread_m): longer demos
     # that cover the states a drifting policy visits. 0: the evaluation's home pose.
     start_spread_m: float = 0.0
-    layout: Literal["box", "disc"] = "box"  # object placement region (TabletopConfig.layout)
+    layout: LayoutName = "box"  # object placement region (TabletopConfig.layout)
     # Delete the dataset at --out first. Without it, a rerun resumes (finished seeds are
     # skipped) and is refused if the settings that shape an episode differ.
     overwrite: bool = False

@@ -23,7 +23,7 @@ from icwm.data.frames import FrameReader
 from icwm.data.store import DatasetError, EpisodeStore
 from icwm.envs.psi import AZIMUTH_SPLITS, SystemConfig
 from icwm.errors import UserError
-from icwm.types import SAMPLE_KEYS, ClipPool
+from icwm.types import SAMPLE_KEYS, ClipPool, ObsMode
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ class DatasetConfig:
     n_context: int = 5  # N clips per sample; 0 for the MV / EXP baselines
     clip_steps: int = 5  # k: frames between a clip's o_start and o_end (= probing clip length)
     chunk: int = 5  # T: length of the target action chunk
-    obs_mode: Literal["rgb", "keypoints"] = "rgb"
+    obs_mode: ObsMode = "rgb"
     context_source: Literal["segments", "probes"] = "segments"
     probe_strategy: str = "random"  # which stored probe pools, when context_source="probes"
     # The single-view reference: MV trained on this one azimuth only (overrides ``views``).

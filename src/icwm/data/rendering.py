@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from icwm.data.settings import check_settings, record_settings
 from icwm.data.store import EpisodeStore, open_array, remove_stale_tmp
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import CameraConfig, Morphology, SystemConfig, camera_rig, check_view_fields
 from icwm.errors import UserError, check_choice, check_min
 from icwm.types import ClipPool
@@ -210,7 +211,7 @@ class ProbeConfig:
 
     path: str
     azimuths: str = "train"
-    strategy: Literal["random", "xy", "z", "r"] = "random"
+    strategy: ProbeStrategy = "random"
     n_probes: int = 20  # clips per configuration, over n_probes / probes_per_scene scenes
     probes_per_scene: int = 20  # clips from one reset (seed + i) before the next scene
     clip_steps: int = 5

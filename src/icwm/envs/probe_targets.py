@@ -17,9 +17,12 @@ Rotations are [3, 3] matrices, quaternions wxyz, roll-pitch-yaw extrinsic x-y-z
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import numpy as np
 
-PROBE_STRATEGIES: tuple[str, ...] = ("random", "xy", "z", "r")
+ProbeStrategy = Literal["random", "xy", "z", "r"]  # see the module docstring
+PROBE_STRATEGIES: tuple[str, ...] = get_args(ProbeStrategy)
 ORIENT_TILT = 0.35  # max angle (rad) between a target's tool axis and home's
 ORIENT_YAW = 0.8  # max turn (rad) about the tool axis
 

@@ -18,7 +18,7 @@ spacer is accounted for), and afterwards the robot returns to its start pose.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +27,7 @@ from icwm.envs.probe_targets import (
     ORIENT_TILT,
     ORIENT_YAW,
     PROBE_STRATEGIES,
+    ProbeStrategy,
     check_strategy,
     quat_from_rot,
     strategy_tilt,
@@ -34,7 +35,6 @@ from icwm.envs.probe_targets import (
     target_rotation,
 )
 
-ProbeStrategy = Literal["random", "xy", "z", "r"]
 SAFE_CLEARANCE = 0.06  # metres between the fingertips' path and the tallest object top
 
 Clip = tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]

@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -45,6 +45,7 @@ from icwm.envs.scene import (
 )
 from icwm.envs.tasks import (
     LAYOUTS,
+    LayoutName,
     disc_offset,
     get_task,
     init_states,
@@ -54,8 +55,8 @@ from icwm.envs.tasks import (
     sample_layout,
 )
 from icwm.errors import UserError
+from icwm.types import OBS_MODES, ObsMode
 
-OBS_MODES = ("rgb", "keypoints")
 PROPRIO_DIM = 8
 N_KEYPOINTS = 1 + len(OBJECT_NAMES)
 _DOWN = np.eye(3)  # nominal-TCP rotation with the gripper pointing down (see scene.py)
@@ -67,7 +68,7 @@ _Q_SEED = np.array([0.0, 0.35, 1.9, 0.9, 0.0, 0.0])  # elbow-up guess for the ho
 class TabletopConfig:
     task: str
     image_size: int = 96
-    obs_mode: Literal["rgb", "keypoints"] = "rgb"
+    obs_mode: ObsMode = "rgb"
     wrist_camera: bool = False
     psi: SystemConfig = SystemConfig()
     max_steps: int | None = None  # None: the task family's default
@@ -81,7 +82,7 @@ class TabletopConfig:
     # starts give longer demos through the states a policy drifts into. 0: the home pose
     # (the fixed initial states used for evaluation).
     start_spread_m: float = 0.0
-    layout: str = "box"  # where objects are placed: box (default) | disc (icwm.envs.tasks)
+    layout: LayoutName = "box"  # where objects are placed (icwm.envs.tasks)
 
     def __post_init__(self) -> None:
         get_task(self.task)

@@ -13,6 +13,7 @@ analogue of LIBERO's fixed initial states).
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -36,7 +37,8 @@ HOME_TCP = np.array([-0.02, 0.0, 0.18])  # start TCP (world), jittered per layou
 # objects within 0.24 m (reach never needs to reach them).
 DISC_RADIUS = {"free": 0.14, "static": 0.24}
 DISC_CENTRE = np.array([0.0, 0.0])  # = CameraConfig.lookat: every azimuth sees the same disc
-LAYOUTS = ("box", "disc")
+LayoutName = Literal["box", "disc"]  # object placement regions (TabletopConfig.layout)
+LAYOUTS: tuple[str, ...] = get_args(LayoutName)
 
 
 @dataclasses.dataclass(frozen=True)

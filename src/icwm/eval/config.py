@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from icwm.envs.probe_targets import PROBE_STRATEGIES, ProbeStrategy
 from icwm.envs.psi import check_view_fields
 from icwm.errors import UserError, check_choice, check_min
+from icwm.policy.base import AblationMode, ContextSampling
+from icwm.types import ABLATIONS, Ablation
 
-ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
-STRATEGIES = ("random", "xy", "z", "r")
+STRATEGIES = PROBE_STRATEGIES  # (the one list: icwm.envs.probe_targets)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,14 +33,14 @@ class EvalConfig:
     wait_steps: int = 0  # no-op steps after reset before the policy acts
     # Actions of each predicted chunk executed before replanning; 0: the whole chunk.
     execute_steps: int = 0
-    ablation: str = "none"  # none | no_actions | no_images | no_context | false_context
+    ablation: Ablation = "none"  # context ablation (icwm.models.ablations)
     # no_actions / no_images: left out of the prompt (omit; Qwen, the paper) or zeroed
     # (zero); auto: omit where the model can (Qwen), else zero (the small backbone)
-    ablation_mode: Literal["auto", "omit", "zero"] = "auto"
-    strategy: str = "random"  # probing strategy: random | xy | z | r
+    ablation_mode: AblationMode = "auto"
+    strategy: ProbeStrategy = "random"  # probing strategy (icwm.envs.probe_targets)
     n_probes: int = 20  # probing actions per episode (the pool the context is drawn from)
     n_context: int | None = None  # clips in context; None: what the model was trained with
-    context_sampling: Literal["per_step", "per_episode"] = "per_step"  # paper: per step
+    context_sampling: ContextSampling = "per_step"  # paper: per step
     obs_mode: str = ""  # "": the checkpoint's; rgb | keypoints (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")

@@ -17,8 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import SystemConfig
 from icwm.policy.base import Policy
+from icwm.types import Ablation
 
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)  # hold still, gripper open
 FALSE_CONTEXT_ROTATION_DEG = 180.0
@@ -48,8 +50,8 @@ class EpisodeSpec:
 
 @dataclasses.dataclass(frozen=True)
 class RolloutOptions:
-    ablation: str = "none"  # context ablation (false_context: probe under psi + 180 deg)
-    strategy: str = "random"  # probing strategy: random | xy | z | r
+    ablation: Ablation = "none"  # context ablation (false_context: probe under psi + 180 deg)
+    strategy: ProbeStrategy = "random"  # probing strategy (icwm.envs.probe_targets)
     n_probes: int = 20
     wait_steps: int = 0  # no-op steps after reset (LIBERO lets objects settle for 10)
     execute_steps: int = 0  # actions of each chunk executed before replanning; 0: all

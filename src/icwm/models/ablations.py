@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
+from icwm.types import ABLATIONS, Ablation
+
 CONTEXT_KEYS = ("context_start", "context_actions", "context_end", "context_mask")
 
 
@@ -31,7 +32,7 @@ def _no_clips(x: Any) -> Any:
 
 
 def apply_context_ablation(
-    batch: dict[str, Any], name: str, false_clips: dict[str, Any] | None = None
+    batch: dict[str, Any], name: Ablation, false_clips: dict[str, Any] | None = None
 ) -> dict[str, Any]:
     """A shallow copy of ``batch`` with its context ablated as ``name`` says."""
     if name not in ABLATIONS:

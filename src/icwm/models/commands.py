@@ -21,18 +21,18 @@ from __future__ import annotations
 import dataclasses
 import statistics
 import time
-from typing import Literal
 
 import numpy as np
 import torch
 
 from icwm.models import ModelConfig, build_model
 from icwm.models.synthetic import UniformTokenizer
+from icwm.types import ObsMode
 
 
 @dataclasses.dataclass(frozen=True)
 class BenchLatencyConfig:
-    obs_mode: Literal["rgb", "keypoints"] = "rgb"
+    obs_mode: ObsMode = "rgb"
     image_size: int = 64
     d_model: int = 128
     n_layer: int = 4

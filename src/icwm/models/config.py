@@ -8,15 +8,18 @@ vocabulary of the small backbone.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, get_args
 
 from icwm.models.qwen.config import QwenConfig
+from icwm.types import OBS_MODES, ObsMode
 
-VARIANTS = ("mv", "exp", "exp_ray", "icwm")
-BACKBONES = ("small", "qwen")
-OBS_MODES = ("rgb", "keypoints")
-CLIP_LAYOUTS = ("fused", "separate")
-CONTEXT_ATTENTIONS = ("per_clip", "causal")
+# The choice sets of the fields below (tyro lists them in --help; __post_init__ names them).
+Variant = Literal["mv", "exp", "exp_ray", "icwm"]
+Backbone = Literal["small", "qwen"]
+ClipLayout = Literal["fused", "separate"]
+ContextAttention = Literal["per_clip", "causal"]
+VARIANTS, BACKBONES = get_args(Variant), get_args(Backbone)
+CLIP_LAYOUTS, CONTEXT_ATTENTIONS = get_args(ClipLayout), get_args(ContextAttention)
 
 # Words of the tabletop instructions (colors, objects, verbs) and of the EXP camera text.
 # Deterministic, so a model rebuilt from its config has the same embedding rows; words
@@ -76,15 +79,15 @@ DEFAULT_INSTRUCTION_VOCAB: tuple[str, ...] = tuple(
 class ModelConfig:
     # exp_ray: MV plus the true camera's Plücker ray map (icwm.envs.raymap) read by the
     # observation encoder (see ObsEncoder); no context and no camera words.
-    variant: Literal["mv", "exp", "exp_ray", "icwm"] = "icwm"
-    backbone: Literal["small", "qwen"] = "small"
-    obs_mode: Literal["rgb", "keypoints"] = "keypoints"
+    variant: Variant = "icwm"
+    backbone: Backbone = "small"
+    obs_mode: ObsMode = "keypoints"
     image_size: int = 64  # rgb: square H = W of the input images
     n_keypoints: int = 4  # keypoints: K points [K, 2] per observation
 
     # Context. fused = one clip encoder over [enc(o_s), a, enc(o_e), enc(o_e)-enc(o_s)]
     # (what learns on a CPU); separate = the paper's tokens for o_s, a and o_e.
-    clip_layout: Literal["fused", "separate"] = "fused"
+    clip_layout: ClipLayout = "fused"
     n_context: int = 5  # N clips per sample (ignored by mv, which always has 0)
     max_context: int = 16  # most clips per training sample (no parameter depends on N)
     clip_steps: int = 5  # Kc actions per clip
@@ -98,7 +101,7 @@ class ModelConfig:
     clip_bilinear: bool = False
     # per_clip: a context token sees only its own clip, so each clip's key/values can be
     # cached once per pool clip and any resampled subset reused; causal: the plain prefix.
-    context_attention: Literal["per_clip", "causal"] = "per_clip"
+    context_attention: ContextAttention = "per_clip"
     # One more query token: a ridge regression of the clips' commands on their feature
     # motions, applied to learned directions of the query's features (the command that
     # this camera's clips say moves the image that way; icwm.models.calibration). Every

@@ -12,13 +12,14 @@ import dataclasses
 from typing import Literal
 
 from icwm.envs.psi import CameraConfig, check_view_fields
+from icwm.envs.tasks import LayoutName
 from icwm.errors import check_min
-from icwm.models.config import ModelConfig
+from icwm.models.config import VARIANTS, ModelConfig, Variant
+from icwm.types import CONTEXT_ABLATIONS as ABLATIONS
+from icwm.types import ContextAblation
 
 # Selectable variants; a preset's train.variants picks which run (default: the paper's three).
-VARIANTS = ("mv", "exp", "exp_ray", "icwm")
-PAPER_VARIANTS = ("mv", "exp", "icwm")
-ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
+PAPER_VARIANTS: tuple[Variant, ...] = ("mv", "exp", "icwm")  # (VARIANTS: icwm.models.config)
 # A camera setting of the training rig: (elevation_deg, distance, fovy_deg).
 CameraSetting = tuple[float, float, float]
 # Camera axes a "configuration no training view had" moves (EvalConfig's field names).
@@ -45,7 +46,7 @@ class DataStage:
     # Demos start the TCP up to this far from home (collect): 150 demos from home were
     # memorised (train loss down, held-out NLL up); 1000 spread ones were not.
     start_spread_m: float = 0.08
-    layout: Literal["box", "disc"] = "box"  # object placement (demos and evaluation)
+    layout: LayoutName = "box"  # object placement (demos and evaluation)
     # The third-person camera's orbit radius and field of view (training and evaluation).
     camera_distance: float = CameraConfig.distance
     fovy_deg: float = CameraConfig.fovy_deg
@@ -96,7 +97,7 @@ class TrainStage:
         obs_mode="rgb", clip_layout="fused", d_model=64, n_layer=2, n_head=4,
         freeze_image_encoder=True, clip_bilinear=True,
     )  # fmt: skip
-    variants: tuple[str, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
+    variants: tuple[Variant, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
     # probes: the paper trains on demo segments, but the reach demos are short (median
     # 3 steps; 5% longer than a 5-step clip) and move unlike the random probes read at
     # evaluation, so icwm trains on probe pools recorded like the evaluation's.
@@ -138,7 +139,7 @@ class EvalStage:
 
     azimuths: str = "all"  # the 8 seen + 6 unseen
     episodes: int = 10  # per task and viewpoint (fixed initial states 0..episodes-1)
-    ablations: tuple[str, ...] = ABLATIONS
+    ablations: tuple[ContextAblation, ...] = ABLATIONS
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
     n_probes: int = 20
     max_steps: int = 0  # 0: the task family's limit

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import abc
 import copy
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 
@@ -27,6 +27,16 @@ from icwm.types import ClipPool
 
 if TYPE_CHECKING:
     from icwm.envs.psi import SystemConfig
+
+# How a context policy draws its N clips from the probe pool: every step (the paper's) or
+# once per episode.
+ContextSampling = Literal["per_step", "per_episode"]
+# How no_actions / no_images are applied: left out of the model's sequence ("omit", the
+# paper's, where the model can: model.omitted_ablations) or zeroed ("zero"); "auto" omits
+# where the model can and zeroes otherwise. no_context always removes the clips (N = 0).
+AblationMode = Literal["auto", "omit", "zero"]
+CONTEXT_SAMPLINGS: tuple[str, ...] = get_args(ContextSampling)
+ABLATION_MODES: tuple[str, ...] = get_args(AblationMode)
 
 
 class Policy(abc.ABC):

@@ -14,7 +14,7 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -22,17 +22,17 @@ import torch
 from icwm.envs.psi import SystemConfig
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
-from icwm.policy.base import Policy
+from icwm.policy.base import (
+    ABLATION_MODES,
+    CONTEXT_SAMPLINGS,
+    AblationMode,
+    ContextSampling,
+    Policy,
+)
 from icwm.tokenizers.protocol import ActionTokenizer
-from icwm.types import ACTION_DIM, ClipPool
+from icwm.types import ABLATIONS, ACTION_DIM, Ablation, ClipPool
 
-ContextSampling = Literal["per_step", "per_episode"]
-# How no_actions / no_images are applied: left out of the model's sequence ("omit", the
-# paper's, where the model can: model.omitted_ablations) or zeroed ("zero"); "auto" omits
-# where the model can and zeroes otherwise. no_context always removes the clips (N = 0).
-AblationMode = Literal["auto", "omit", "zero"]
-ABLATION_MODES = ("auto", "omit", "zero")
-POLICY_ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
+POLICY_ABLATIONS = ABLATIONS  # (icwm.types: the one list)
 
 
 def obs_key(obs_mode: str) -> str:
@@ -70,7 +70,7 @@ class ModelPolicy(Policy):
         tokenizer: ActionTokenizer,
         n_context: int | None = None,
         context_sampling: ContextSampling = "per_step",
-        ablation: str = "none",
+        ablation: Ablation = "none",
         use_cache: bool = True,
         seed: int = 0,
         ablation_mode: AblationMode = "auto",
@@ -81,9 +81,10 @@ class ModelPolicy(Policy):
             raise ValueError(
                 f"unknown ablation_mode {ablation_mode!r}; valid: {', '.join(ABLATION_MODES)}"
             )
-        if context_sampling not in ("per_step", "per_episode"):
+        if context_sampling not in CONTEXT_SAMPLINGS:
             raise ValueError(
-                f"unknown context_sampling {context_sampling!r}; valid: per_step, per_episode"
+                f"unknown context_sampling {context_sampling!r}; "
+                f"valid: {', '.join(CONTEXT_SAMPLINGS)}"
             )
         self.model, self.tokenizer, self.cfg = model, tokenizer, model.cfg
         self.variant = model.variant

@@ -5,18 +5,20 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from icwm.policy.base import AblationMode, ContextSampling
 from icwm.policy.icwm_policy import ModelPolicy
+from icwm.types import Ablation
 
 
 def load_policy(
     checkpoint_dir: str | os.PathLike,
     n_context: int | None = None,
-    context_sampling: str = "per_step",
-    ablation: str = "none",
+    context_sampling: ContextSampling = "per_step",
+    ablation: Ablation = "none",
     use_cache: bool = True,
     seed: int = 0,
     device: str = "cpu",
-    ablation_mode: str = "auto",
+    ablation_mode: AblationMode = "auto",
     **unknown: Any,
 ) -> ModelPolicy:
     """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint

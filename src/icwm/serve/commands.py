@@ -11,6 +11,7 @@ from typing import Literal
 
 from icwm.errors import UserError, check_choice, check_min, check_range
 from icwm.serve.server import PolicyServer, ServerOptions
+from icwm.types import ObsMode
 
 log = logging.getLogger("icwm.serve")
 
@@ -36,7 +37,7 @@ class ServeConfig:
     serialize_inference: bool = True  # model calls on one thread, batched across sessions
     max_batch: int = 16  # sessions' infer calls per forward pass (1: no batching)
     batch_window_ms: float = 20.0  # longest wait for the rest of the last batch (0: none)
-    echo_obs_mode: Literal["rgb", "keypoints"] = "rgb"
+    echo_obs_mode: ObsMode = "rgb"
     echo_obs_shape: tuple[int, ...] = (64, 64, 3)
     echo_delay_ms: float = 0.0  # the echo policy's stand-in for model compute (benchmarks)
     log_level: str = "INFO"

@@ -25,8 +25,8 @@ import torch.nn.functional as F
 
 from icwm.models.qwen.config import ACTION_END_TOKEN, ACTION_TOKEN, QwenConfig
 from icwm.models.qwen.vocab import ActionVocab
+from icwm.types import ABLATIONS
 
-ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
 IMAGE_PAD, VISION_START = "<|image_pad|>", "<|vision_start|>"
 
 

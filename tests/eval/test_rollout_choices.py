@@ -1,0 +1,68 @@
+"""Choice sets are Literals defined once: --help lists them, and a bad name is refused
+with the valid choices (from the CLI and from Python)."""
+
+import dataclasses
+from typing import get_args
+
+import pytest
+
+from icwm import cli
+from icwm.envs.probe_targets import ProbeStrategy
+from icwm.errors import UserError
+from icwm.eval.config import EvalConfig
+from icwm.types import Ablation, ContextAblation
+
+
+def braces(literal) -> str:
+    return "{" + ",".join(get_args(literal)) + "}"
+
+
+def help_text(capsys, monkeypatch, command: str) -> str:
+    monkeypatch.setenv("COLUMNS", "250")  # one flag per line in tyro's help
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([command, "--help"])
+    assert exit_info.value.code in (0, None)
+    return capsys.readouterr().out
+
+
+def test_eval_help_lists_the_literal_choices(capsys, monkeypatch):
+    out = help_text(capsys, monkeypatch, "eval")
+    assert f"--ablation {braces(Ablation)}" in out
+    assert "{none,no_actions,no_images,no_context,false_context}" in out
+    assert f"--strategy {braces(ProbeStrategy)}" in out and "{random,xy,z,r}" in out
+    assert "--ablation-mode {auto,omit,zero}" in out
+    assert "--context-sampling {per_step,per_episode}" in out
+
+
+def test_run_help_lists_variants_ablations_layouts_and_model_choices(capsys, monkeypatch):
+    out = help_text(capsys, monkeypatch, "run")
+    assert f"--eval.ablations [{braces(ContextAblation)}" in out
+    assert "--train.variants [{mv,exp,exp_ray,icwm}" in out
+    assert "--data.layout {box,disc}" in out
+    assert "--train.model.backbone {small,qwen}" in out
+    assert "--train.model.clip-layout {fused,separate}" in out
+    assert "--train.model.obs-mode {rgb,keypoints}" in out
+
+
+def test_a_bad_ablation_on_the_command_line_names_the_choices(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--policy", "expert", "--ablation", "sideways"])
+    err = capsys.readouterr().err
+    assert "sideways" in err
+    assert "none, no_actions, no_images, no_context, false_context" in err
+
+
+def test_a_bad_ablation_or_strategy_in_python_names_the_choices():
+    with pytest.raises(UserError, match="unknown ablation 'sideways'; valid: none, no_actions"):
+        EvalConfig(policy="expert", ablation="sideways")
+    with pytest.raises(UserError, match=r"'spiral'; valid: random, xy, z, r"):
+        EvalConfig(policy="expert", strategy="spiral")
+
+
+def test_the_pipeline_refuses_a_non_context_ablation_naming_the_valid_ones():
+    from icwm.pipeline.config import PipelineConfig
+
+    cfg = PipelineConfig()
+    bad = dataclasses.replace(cfg.eval, ablations=("none",))
+    with pytest.raises(ValueError, match="valid: no_actions, no_images, no_context, false_context"):
+        dataclasses.replace(cfg, eval=bad)
