@@ -55,3 +55,34 @@ def test_other_variants_do_not_build_a_map():
     policy = ModelPolicy(tiny_model(variant="exp", n_context=0), tokenizer())
     policy.set_system(dataclasses.replace(SystemConfig()))
     assert policy.ray_map is None
+
+
+def test_served_exp_ray_sessions_batch_with_their_own_ray_maps():
+    """The server's batching builds each row as predict_action does (query_batch), so an
+    EXP-ray row carries its session's ray map: batched chunks equal the ones alone."""
+    from icwm.serve.batching import InferCall, predict_batch
+
+    torch.manual_seed(0)
+    model = tiny_model(variant="exp_ray", n_context=0, image_size=24)
+    with torch.no_grad():  # large weights, so the camera visibly moves the chunk
+        for w in model.parameters():
+            w.mul_(8.0)
+    base = ModelPolicy(model, tokenizer())
+    policies = [base.fork() for _ in PSIS]
+    for p, psi in zip(policies, PSIS, strict=True):
+        p.set_system(psi)
+    obs = keypoint_obs(np.random.default_rng(1))
+    calls = [InferCall(p, obs, INSTR, 7, {}) for p in policies]
+    seen = []
+    real = model.generate
+
+    def spy(batch, **kw):
+        seen.append(batch)
+        return real(batch, **kw)
+
+    model.generate = spy
+    batched = predict_batch(calls)
+    assert batched is not None and len(seen) == 1 and seen[0]["ray_map"].shape[0] == len(PSIS)
+    alone = [p.predict_action(obs, INSTR) for p in policies]
+    for b, a in zip(batched, alone, strict=True):
+        np.testing.assert_array_equal(b, a)

@@ -199,6 +199,17 @@ class ModelPolicy(Policy):
 
     def predict_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         """obs (env layout) -> actions [T, 7] in [-1, 1]."""
+        batch = self.query_batch(obs, instruction)
+        cache = self._context(batch)
+        self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
+        ids = self.model.generate(batch, context_cache=cache)[0]
+        return self._decode(ids)
+
+    def query_batch(self, obs: dict[str, np.ndarray], instruction: str) -> dict[str, Any]:
+        """The model's batch-1 query row, without the context (``predict_action`` and the
+        server's batching add it): query_obs [1, ...obs], instruction, and camera [1, 2] /
+        ray_map [1, 6, S, S] / proprio [1, P] where the model reads them. ValueError when
+        ``obs`` or the oracle input is missing."""
         key = obs_key(self.cfg.obs_mode)
         if key not in obs:
             raise ValueError(
@@ -218,10 +229,7 @@ class ModelPolicy(Policy):
             batch["ray_map"] = self.ray_map[None]
         if self.cfg.use_proprio:
             batch["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
-        cache = self._context(batch)
-        self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
-        ids = self.model.generate(batch, context_cache=cache)[0]
-        return self._decode(ids)
+        return batch
 
     def metadata(self) -> dict[str, Any]:
         cfg = self.cfg

@@ -60,24 +60,14 @@ def _model_row(policy: Any, obs: dict[str, np.ndarray], instruction: str):
     draws the step's clips with the session's RNG), or None, before drawing, for a policy
     whose calls cannot join a batch."""
     from icwm.models.small import SmallICWM
-    from icwm.policy.icwm_policy import ModelPolicy, obs_key, to_model_obs
+    from icwm.policy.icwm_policy import ModelPolicy
 
     if type(policy) is not ModelPolicy or not isinstance(policy.model, SmallICWM):
         return None
-    import torch
-
-    cfg = policy.cfg
-    key = obs_key(cfg.obs_mode)
-    if key not in obs or (policy.variant == "exp" and policy.camera is None):
+    try:
+        row = policy.query_batch(obs, instruction)
+    except ValueError:
         return None  # predict_action names the problem
-    row: dict[str, Any] = {
-        "query_obs": to_model_obs(obs[key], cfg.obs_mode)[None],
-        "instruction": [instruction],
-    }
-    if policy.variant == "exp":
-        row["camera"] = torch.tensor([policy.camera], dtype=torch.float32)
-    if cfg.use_proprio:
-        row["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
     return row, policy._context(row)
 
 
