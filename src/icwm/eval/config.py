@@ -9,7 +9,7 @@ from icwm.envs.probe_targets import PROBE_STRATEGIES, ProbeStrategy
 from icwm.envs.psi import check_view_fields
 from icwm.errors import UserError, check_choice, check_min
 from icwm.policy.base import AblationMode, ContextSampling
-from icwm.types import ABLATIONS, Ablation
+from icwm.types import ABLATIONS, OBS_MODES, Ablation, ObsMode
 
 STRATEGIES = PROBE_STRATEGIES  # (the one list: icwm.envs.probe_targets)
 
@@ -41,7 +41,7 @@ class EvalConfig:
     n_probes: int = 20  # probing actions per episode (the pool the context is drawn from)
     n_context: int | None = None  # clips in context; None: what the model was trained with
     context_sampling: ContextSampling = "per_step"  # paper: per step
-    obs_mode: str = ""  # "": the checkpoint's; rgb | keypoints (expert default keypoints)
+    obs_mode: Literal["", ObsMode] = ""  # "": the checkpoint's (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
     out: str = "runs/eval/results.jsonl"  # appended to; an existing file resumes
@@ -91,7 +91,7 @@ class EvalConfig:
             check_min("EvalConfig", name, getattr(self, name), 0)
         if self.n_context is not None:
             check_min("EvalConfig", "n_context", self.n_context, 0)
-        check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", "rgb", "keypoints"))
+        check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", *OBS_MODES))
 
 
 @dataclasses.dataclass(frozen=True)

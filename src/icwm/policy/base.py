@@ -26,6 +26,7 @@ import numpy as np
 from icwm.types import ClipPool
 
 if TYPE_CHECKING:
+    from icwm.envs.probe_targets import ProbeStrategy
     from icwm.envs.psi import SystemConfig
 
 # How a context policy draws its N clips from the probe pool: every step (the paper's) or
@@ -88,7 +89,7 @@ class Policy(abc.ABC):
         return copy.copy(self)
 
     def probe(
-        self, env: Any, n_probes: int = 20, strategy: str = "random",
+        self, env: Any, n_probes: int = 20, strategy: ProbeStrategy = "random",
         rng: np.random.Generator | None = None, restore: bool = True,
     ) -> ClipPool:  # fmt: skip
         """Record the probe pool under env's current psi (policies whose ``uses_context``

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import SystemConfig
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
@@ -149,7 +150,7 @@ class ModelPolicy(Policy):
         return other
 
     def probe(
-        self, env, n_probes: int = 20, strategy: str = "random",
+        self, env, n_probes: int = 20, strategy: ProbeStrategy = "random",
         rng: np.random.Generator | None = None, restore: bool = True,
     ) -> ClipPool:  # fmt: skip
         """Record the probe pool under env's current psi (``icwm.envs.probing``): targets
