@@ -114,7 +114,7 @@ CASES: list[tuple[str, tuple[str, ...]]] = [
     ("run --preset tiny --data.azimuths 999 --out {N}", ("999", "[0, 360)")),
     ("run --preset nope", ("'nope'", "tiny")),
     ("quickstart --eval.episodes 0 --out {N}", ("eval.episodes", "0")),
-    ("quickstart --train.variants big --out {N}", ("big", "'mv', 'exp', 'exp_ray', 'icwm'")),
+    ("quickstart --train.variants big --out {N}", ("'big'", "valid: mv, exp, exp_ray, icwm")),
     ("analyze identifiability --checkpoint {N}/nowhere", ("{N}/nowhere",)),
     ("bench latency --obs-mode depth", ("'depth'", "rgb, keypoints")),
     ("nope", ("'nope'", "data collect", "tokenizer fit")),
