@@ -41,6 +41,7 @@ from icwm.analysis.common import (
     write_outputs,
 )
 from icwm.analysis.psi_states import Pooling, context_states
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import resolve_azimuths
 from icwm.io import atomic_path, save_figure
 
@@ -61,7 +62,7 @@ class IdentifiabilityConfig:
     n_context: int | None = None  # clips per context; None: what the model was trained with
     n_probes: int | None = None  # probes per pool; None: the checkpoint's
     allow_overrides: bool = False  # a task / n_probes the checkpoint was not trained with
-    strategy: str = "random"  # probing strategy: random | xy | z | r
+    strategy: ProbeStrategy = "random"  # probing strategy (icwm.envs.probe_targets)
     perplexity: float = 30.0
     ridge: float = 1.0  # probe regularisation (per sample, on standardised features)
     seed: int = 0

@@ -27,6 +27,7 @@ from icwm.analysis.common import (
     tabletop_layout,
     write_outputs,
 )
+from icwm.envs.tasks import LayoutName
 from icwm.eval.backend import TabletopBackend
 from icwm.eval.config import EvalConfig
 from icwm.io import save_figure
@@ -66,7 +67,7 @@ class SweepConfig:
     episodes: int = 5  # per task, viewpoint and value
     execute_steps: int | None = None  # actions run per predicted chunk; None: the checkpoint's
     n_probes: int | None = None  # None: the checkpoint's
-    layout: Literal["", "box", "disc"] = ""  # "": each checkpoint's
+    layout: Literal["", LayoutName] = ""  # "": each checkpoint's
     allow_overrides: bool = False  # suite / execute_steps / ... other than a checkpoint's
     seed: int = 7
     workers: int = 0

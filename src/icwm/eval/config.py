@@ -7,14 +7,16 @@ from typing import Annotated, Literal
 
 import tyro
 
+from icwm.envs.probe_targets import PROBE_STRATEGIES, ProbeStrategy
 from icwm.envs.psi import check_view_fields
 from icwm.errors import UserError, check_choice, check_min
 from icwm.eval.backend import TabletopBackend
 from icwm.eval.backend_choice import BackendConfig, normalize_backend
 from icwm.hashing import hashed_as, not_hashed
+from icwm.policy.base import AblationMode, ContextSampling
+from icwm.types import ABLATIONS, OBS_MODES, Ablation, ObsMode
 
-ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
-STRATEGIES = ("random", "xy", "z", "r")
+STRATEGIES = PROBE_STRATEGIES  # (the one list: icwm.envs.probe_targets)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,17 +42,17 @@ class EvalConfig:
     # Actions of each predicted chunk executed before replanning; 0: the whole chunk;
     # None: what the checkpoint's experiment evaluated with (else 0).
     execute_steps: int | None = None
-    ablation: str = "none"  # none | no_actions | no_images | no_context | false_context
+    ablation: Ablation = "none"  # context ablation (icwm.models.ablations)
     # no_actions / no_images: left out of the prompt (omit; Qwen, the paper) or zeroed
     # (zero); auto: omit where the model can (Qwen), else zero (the small backbone)
-    ablation_mode: Literal["auto", "omit", "zero"] = "auto"
-    strategy: str = "random"  # probing strategy: random | xy | z | r
+    ablation_mode: AblationMode = "auto"
+    strategy: ProbeStrategy = "random"  # probing strategy (icwm.envs.probe_targets)
     # probing actions per episode (the pool the context is drawn from); None: the
     # checkpoint's experiment's (else 20)
     n_probes: int | None = None
     n_context: int | None = None  # clips in context; None: what the model was trained with
-    context_sampling: Literal["per_step", "per_episode"] = "per_step"  # paper: per step
-    obs_mode: str = ""  # "": the checkpoint's; rgb | keypoints (expert default keypoints)
+    context_sampling: ContextSampling = "per_step"  # paper: per step
+    obs_mode: Literal["", ObsMode] = ""  # "": the checkpoint's (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
     out: str = not_hashed("runs/eval/results.jsonl")  # appended to; an existing file resumes
@@ -110,7 +112,7 @@ class EvalConfig:
             check_min("EvalConfig", name, getattr(self, name), 0)
         if self.n_context is not None:
             check_min("EvalConfig", "n_context", self.n_context, 0)
-        check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", "rgb", "keypoints"))
+        check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", *OBS_MODES))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,8 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import SystemConfig
 from icwm.policy.base import Policy
+from icwm.types import Ablation
 
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)  # hold still, gripper open
 FALSE_CONTEXT_ROTATION_DEG = 180.0
@@ -48,8 +50,8 @@ class EpisodeSpec:
 
 @dataclasses.dataclass(frozen=True)
 class RolloutOptions:
-    ablation: str = "none"  # context ablation (false_context: probe under psi + 180 deg)
-    strategy: str = "random"  # probing strategy: random | xy | z | r
+    ablation: Ablation = "none"  # context ablation (false_context: probe under psi + 180 deg)
+    strategy: ProbeStrategy = "random"  # probing strategy (icwm.envs.probe_targets)
     n_probes: int = 20
     wait_steps: int = 0  # no-op steps after reset (LIBERO lets objects settle for 10)
     execute_steps: int = 0  # actions of each chunk executed before replanning; 0: all
@@ -78,7 +80,7 @@ def probe_context(env, policy: Policy, spec: EpisodeSpec, opts: RolloutOptions, 
     false_context: the pool is recorded with the camera rotated 180 degrees about the
     workspace, i.e. clips from a different configuration than the one acted in.
     """
-    if not getattr(policy, "uses_context", False):
+    if not policy.uses_context:
         return None
     psi = spec.system
     probe_psi = psi
@@ -105,14 +107,11 @@ def run_episode(
     frames: list[np.ndarray] = []
     try:
         rng = spec.rng()
-        policy.reset()
-        if hasattr(policy, "reseed"):
-            policy.reseed(rng)
-        if hasattr(policy, "bind"):  # the scripted expert reads the env's privileged state
-            policy.bind(env)
-        if hasattr(policy, "set_system"):  # the EXP baseline is told the camera angle
-            policy.set_system(spec.system)
-        failures0 = int(getattr(policy, "decode_failures", 0))
+        policy.reset()  # the hooks in icwm.policy.base's order; most are no-ops
+        policy.reseed(rng)
+        policy.bind(env)  # the scripted expert reads the env's privileged state
+        policy.set_system(spec.system)  # the EXP baselines are told the camera
+        failures0 = int(policy.decode_failures)
         obs = _obs(env.reset(seed=spec.seed, init_state=init_state))
         pool = probe_context(env, policy, spec, opts, rng)
         if pool is not None:
@@ -144,5 +143,5 @@ def run_episode(
         success = False
         tb = traceback.format_exc(limit=6)
         error = f"{type(e).__name__}: {e}\n{tb}"[-2000:]
-    failures = int(getattr(policy, "decode_failures", 0)) - failures0
+    failures = int(policy.decode_failures) - failures0
     return EpisodeOutcome(success, steps, failures, time.perf_counter() - t0, error, frames)

@@ -22,14 +22,14 @@ from icwm.data.rendering import ProbeConfig, RenderConfig
 from icwm.envs.psi import check_view_fields
 from icwm.errors import check_min
 from icwm.eval.config import EvalConfig
-from icwm.models.config import ModelConfig
+from icwm.models.config import VARIANTS, ModelConfig, Variant
 from icwm.registry import deprecated
 from icwm.tokenizers.commands import FitConfig
+from icwm.types import CONTEXT_ABLATIONS as ABLATIONS
+from icwm.types import ContextAblation
 
 # Selectable variants; a preset's train.variants picks which run (default: the paper's three).
-VARIANTS = ("mv", "exp", "exp_ray", "icwm")
-PAPER_VARIANTS = ("mv", "exp", "icwm")
-ABLATIONS = ("no_actions", "no_images", "no_context", "false_context")
+PAPER_VARIANTS: tuple[Variant, ...] = ("mv", "exp", "icwm")  # (VARIANTS: icwm.models.config)
 # A camera setting of the training rig: (elevation_deg, distance, fovy_deg).
 CameraSetting = tuple[float, float, float]
 # Camera axes a "configuration no training view had" moves (EvalConfig's field names;
@@ -107,7 +107,7 @@ class TrainStage:
         obs_mode="rgb", clip_layout="fused", d_model=64, n_layer=2, n_head=4,
         freeze_image_encoder=True, clip_bilinear=True,
     )  # fmt: skip
-    variants: tuple[str, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
+    variants: tuple[Variant, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
     # probes: the paper trains on demo segments, but the reach demos are short (median
     # 3 steps; 5% longer than a 5-step clip) and move unlike the random probes read at
     # evaluation, so icwm trains on probe pools recorded like the evaluation's.
@@ -156,7 +156,7 @@ class EvalStage:
     harness: Annotated[EvalConfig, tyro.conf.arg(name="")] = EvalConfig(
         checkpoint=PIPELINE, azimuths="all", episodes=10, execute_steps=2, workers=2
     )
-    ablations: tuple[str, ...] = ABLATIONS
+    ablations: tuple[ContextAblation, ...] = ABLATIONS
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
     # Configurations no training view had, at the training azimuths: each (axis, value)
     # moves one camera setting away from the nominal; ``shift_episodes`` per task x view.

@@ -14,24 +14,26 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
-import inspect
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
+from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import SystemConfig
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
-from icwm.types import ACTION_DIM, ClipPool
+from icwm.policy.base import (
+    ABLATION_MODES,
+    CONTEXT_SAMPLINGS,
+    AblationMode,
+    ContextSampling,
+    Policy,
+)
+from icwm.tokenizers.protocol import ActionTokenizer
+from icwm.types import ABLATIONS, ACTION_DIM, Ablation, ClipPool
 
-ContextSampling = Literal["per_step", "per_episode"]
-# How no_actions / no_images are applied: left out of the model's sequence ("omit", the
-# paper's, where the model can: model.omitted_ablations) or zeroed ("zero"); "auto" omits
-# where the model can and zeroes otherwise. no_context always removes the clips (N = 0).
-AblationMode = Literal["auto", "omit", "zero"]
-ABLATION_MODES = ("auto", "omit", "zero")
-POLICY_ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
+POLICY_ABLATIONS = ABLATIONS  # (icwm.types: the one list)
 
 
 def obs_key(obs_mode: str) -> str:
@@ -49,12 +51,13 @@ def to_model_obs(x: np.ndarray, obs_mode: str) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
 
-class ModelPolicy:
-    """Implements ``icwm.policy.base.Policy`` (plus ``probe``) over an ActionModel.
+class ModelPolicy(Policy):
+    """``icwm.policy.base.Policy`` over an ActionModel (every hook but ``bind``).
 
     model: an ActionModel (variant mv | exp | icwm); model.cfg is its ModelConfig.
-    tokenizer: the action tokenizer the model was trained with; ``decode(ids, strict=False)``
-      pads/truncates a wrong-length decode and counts it (``decode_failures``).
+    tokenizer: the action tokenizer the model was trained with (``icwm.tokenizers``'
+      ActionTokenizer); ``decode(ids, strict=False)`` pads/truncates a wrong-length decode
+      and counts it in its ``decode_failures``, which this policy mirrors.
     n_context: clips per step (None: what the model was trained with).
     ablation: context ablation at test time. ``false_context`` is data-side: give
       ``set_context`` a pool recorded under psi rotated 180 degrees (the harness does).
@@ -65,10 +68,10 @@ class ModelPolicy:
     def __init__(
         self,
         model: ActionModel,
-        tokenizer: Any,
+        tokenizer: ActionTokenizer,
         n_context: int | None = None,
         context_sampling: ContextSampling = "per_step",
-        ablation: str = "none",
+        ablation: Ablation = "none",
         use_cache: bool = True,
         seed: int = 0,
         ablation_mode: AblationMode = "auto",
@@ -79,9 +82,10 @@ class ModelPolicy:
             raise ValueError(
                 f"unknown ablation_mode {ablation_mode!r}; valid: {', '.join(ABLATION_MODES)}"
             )
-        if context_sampling not in ("per_step", "per_episode"):
+        if context_sampling not in CONTEXT_SAMPLINGS:
             raise ValueError(
-                f"unknown context_sampling {context_sampling!r}; valid: per_step, per_episode"
+                f"unknown context_sampling {context_sampling!r}; "
+                f"valid: {', '.join(CONTEXT_SAMPLINGS)}"
             )
         self.model, self.tokenizer, self.cfg = model, tokenizer, model.cfg
         self.variant = model.variant
@@ -95,7 +99,6 @@ class ModelPolicy:
         omit = self.ablation_mode == "omit" and ablation in ("no_actions", "no_images")
         self._model_ablation = ablation if omit else "none"
         self.rng = np.random.default_rng(seed)
-        self._strict_kw = "strict" in inspect.signature(tokenizer.decode).parameters
         self.decode_failures = 0  # chunks whose ids decoded to the wrong length
         self.camera: tuple[float, float] | None = None  # EXP's oracle input
         self.ray_map: torch.Tensor | None = None  # EXP-ray's: [6, S, S] of the true camera
@@ -147,7 +150,7 @@ class ModelPolicy:
         return other
 
     def probe(
-        self, env, n_probes: int = 20, strategy: str = "random",
+        self, env, n_probes: int = 20, strategy: ProbeStrategy = "random",
         rng: np.random.Generator | None = None, restore: bool = True,
     ) -> ClipPool:  # fmt: skip
         """Record the probe pool under env's current psi (``icwm.envs.probing``): targets
@@ -197,6 +200,17 @@ class ModelPolicy:
 
     def predict_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         """obs (env layout) -> actions [T, 7] in [-1, 1]."""
+        batch = self.query_batch(obs, instruction)
+        cache = self._context(batch)
+        self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
+        ids = self.model.generate(batch, context_cache=cache)[0]
+        return self._decode(ids)
+
+    def query_batch(self, obs: dict[str, np.ndarray], instruction: str) -> dict[str, Any]:
+        """The model's batch-1 query row, without the context (``predict_action`` and the
+        server's batching add it): query_obs [1, ...obs], instruction, and camera [1, 2] /
+        ray_map [1, 6, S, S] / proprio [1, P] where the model reads them. ValueError when
+        ``obs`` or the oracle input is missing."""
         key = obs_key(self.cfg.obs_mode)
         if key not in obs:
             raise ValueError(
@@ -216,10 +230,7 @@ class ModelPolicy:
             batch["ray_map"] = self.ray_map[None]
         if self.cfg.use_proprio:
             batch["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
-        cache = self._context(batch)
-        self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
-        ids = self.model.generate(batch, context_cache=cache)[0]
-        return self._decode(ids)
+        return batch
 
     def metadata(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -280,14 +291,8 @@ class ModelPolicy:
         }
 
     def _decode(self, ids: list[int]) -> np.ndarray:
-        before = getattr(self.tokenizer, "decode_failures", None)
-        chunk = (
-            self.tokenizer.decode(ids, strict=False)
-            if self._strict_kw
-            else self.tokenizer.decode(ids)
-        )
-        after = getattr(self.tokenizer, "decode_failures", None)
-        if before is not None and after is not None:
-            self.decode_failures += int(after) - int(before)
+        before = self.tokenizer.decode_failures
+        chunk = self.tokenizer.decode(ids, strict=False)
+        self.decode_failures += int(self.tokenizer.decode_failures) - int(before)
         chunk = np.asarray(chunk, dtype=np.float32).reshape(-1, ACTION_DIM)
         return np.clip(chunk, -1.0, 1.0)

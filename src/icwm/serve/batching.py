@@ -60,24 +60,14 @@ def _model_row(policy: Any, obs: dict[str, np.ndarray], instruction: str):
     draws the step's clips with the session's RNG), or None, before drawing, for a policy
     whose calls cannot join a batch."""
     from icwm.models.small import SmallICWM
-    from icwm.policy.icwm_policy import ModelPolicy, obs_key, to_model_obs
+    from icwm.policy.icwm_policy import ModelPolicy
 
     if type(policy) is not ModelPolicy or not isinstance(policy.model, SmallICWM):
         return None
-    import torch
-
-    cfg = policy.cfg
-    key = obs_key(cfg.obs_mode)
-    if key not in obs or (policy.variant == "exp" and policy.camera is None):
+    try:
+        row = policy.query_batch(obs, instruction)
+    except ValueError:
         return None  # predict_action names the problem
-    row: dict[str, Any] = {
-        "query_obs": to_model_obs(obs[key], cfg.obs_mode)[None],
-        "instruction": [instruction],
-    }
-    if policy.variant == "exp":
-        row["camera"] = torch.tensor([policy.camera], dtype=torch.float32)
-    if cfg.use_proprio:
-        row["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
     return row, policy._context(row)
 
 
@@ -125,8 +115,11 @@ def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
     """One forward pass for ``calls`` (ModelPolicy forks of one small model), or None when
     the first call cannot be batched (then no RNG has moved). Rows that were drawn but do
     not stack run one by one with the clips they drew."""
-    models = {id(getattr(c.policy, "model", None)) for c in calls}
-    if len(models) != 1 or len(calls) < 2:
+    from icwm.policy.icwm_policy import ModelPolicy
+
+    if len(calls) < 2 or not all(isinstance(c.policy, ModelPolicy) for c in calls):
+        return None
+    if len({id(c.policy.model) for c in calls}) != 1:
         return None
     rows = []
     for c in calls:

@@ -26,8 +26,8 @@ import torch.nn.functional as F
 from icwm.models.qwen.config import ACTION_END_TOKEN, ACTION_TOKEN, QwenConfig
 from icwm.models.qwen.raymap import RAY_TOKEN
 from icwm.models.qwen.vocab import ActionVocab
+from icwm.types import ABLATIONS
 
-ABLATIONS = ("none", "no_actions", "no_images", "no_context", "false_context")
 IMAGE_PAD, VISION_START = "<|image_pad|>", "<|vision_start|>"
 IMAGE_TEXT = "<|vision_start|><|image_pad|><|vision_end|>"  # the template's image item
 CLIPS_MARK = "<<icwm-clips>>"  # where the parallel layout's clip windows go
