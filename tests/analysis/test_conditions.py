@@ -5,7 +5,6 @@ import json
 import pytest
 
 from icwm import cli
-from icwm.analysis.backends import Perturbation
 from icwm.eval.results import ResultStore
 from icwm.train.conditions import CONDITIONS_FILE, FORMAT
 from support.evalkit import TINY_EVAL
@@ -43,7 +42,7 @@ def test_probing_runs_on_the_recorded_task_layout_and_camera(recorded_run, tmp_p
     assert recs and {r.task for r in recs} == {"reach_red_block"}
     assert {r.psi["camera"]["elevation_deg"] for r in recs} == {30.0}
     md = (out / "analysis_probing.md").read_text()
-    assert "suite reach_red_block" in md and "TabletopDiscBackend" in md
+    assert "suite reach_red_block" in md and "TabletopBackend(layout='disc')" in md
     assert "execute_steps 2" in md and "overridden" not in md
     assert "pool of 3 probes" in md
 
@@ -69,6 +68,7 @@ def test_perturbations_keep_the_checkpoints_layout(recorded_run, tmp_path):
     cli.main(["analyze", "semantic", "--icwm", recorded_run, "--out-dir", str(out),
               "--distractors", "2", "--textures", "unseen_dark", *flags])  # fmt: skip
     backends = json.loads((out / "results.jsonl.conditions.json").read_text())
-    specs = {v["values"]["backend"] for v in backends.values()}
-    assert specs and all(Perturbation.parse(s.split(":")[1]).layout == "disc" for s in specs)
+    specs = [v["values"]["backend"] for v in backends.values()]  # backend_key: the config
+    assert specs and all(s["type"] == "PerturbedBackend" for s in specs)
+    assert all(s["base"]["layout"] == "disc" for s in specs)
     assert {r.task for r in ResultStore(out / "results.jsonl").records()} == {"reach_red_block"}

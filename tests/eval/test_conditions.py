@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from icwm.eval.backend import TabletopBackend
 from icwm.eval.conditions import (
     ConditionsMismatch,
     conditions_path,
@@ -39,7 +40,7 @@ def runs(tmp_path_factory):
 
 def test_unset_fields_take_the_recorded_conditions(runs):
     cfg, res = resolve_conditions(EvalConfig(checkpoint=runs["new"]))
-    assert cfg.suite == "reach_red_block" and cfg.backend.endswith(":TabletopDiscBackend")
+    assert cfg.suite == "reach_red_block" and cfg.backend == TabletopBackend("disc")
     assert (cfg.execute_steps, cfg.n_probes, cfg.elevation_deg, cfg.fovy_deg) == (2, 4, 30, 50)
     assert res.overrides == () and set(res.source.values()) == {"recorded"}
     # a checkpoint directory inside the run reads the run's conditions
@@ -77,7 +78,7 @@ def test_an_older_checkpoint_falls_back_to_the_defaults_with_a_warning(runs):
         cfg, res = resolve_conditions(EvalConfig(checkpoint=runs["old"]))
     assert "current defaults for" in str(w[0].message) and "'suite'" in str(w[0].message)
     assert (cfg.suite, cfg.n_probes, cfg.execute_steps) == ("reach", 20, 0)
-    assert cfg.backend.endswith(":TabletopBackend") and res.source["suite"] == "default"
+    assert cfg.backend == TabletopBackend() and res.source["suite"] == "default"
     assert res.source["obs_mode"] == "inferred" and cfg.obs_mode == "keypoints"
     # anything explicit goes: there is nothing recorded to contradict
     cfg, res = resolve_conditions(EvalConfig(checkpoint=runs["old"], suite="reach_blue_block"))

@@ -2,13 +2,13 @@
 
 import numpy as np
 import pytest
-from policy_toys import tiny_model, tokenizer
 
 from icwm.policy.base import Policy
 from icwm.policy.expert import ExpertPolicy
 from icwm.policy.icwm_policy import ModelPolicy
 from icwm.serve.echo_policy import ContextEchoPolicy
 from icwm.tokenizers import ActionTokenizer, TokenizerDecodeError
+from support.policy_toys import tiny_model, tokenizer
 
 
 def test_every_policy_subclasses_the_base_class():

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from serve_testkit import OBS_SHAPE
 
 from icwm.client import PolicyClient
 from icwm.envs.psi import SystemConfig
 from icwm.policy.base import Policy
 from icwm.serve.server import PolicyServer, ServerOptions, ServerThread
+from support.serve_testkit import OBS_SHAPE
 
 IMAGE = np.full(OBS_SHAPE, 102, np.uint8)
 

@@ -119,7 +119,7 @@ def condition(cfg: SweepConfig, run: str, label: str, axis: str, value: float) -
               "fovy_deg": cfg.fovy_deg}  # fmt: skip
     expert = run == "expert"  # the scripted expert: a check of the sweep itself
     azimuths = cfg.at_azimuths
-    backend = TabletopBackend(cfg.layout) if cfg.layout else EvalConfig().backend
+    backend = TabletopBackend(cfg.layout or "box")  # the default: "the checkpoint's layout"
     if axis == "azimuth":
         azimuths = f"{value:g}"
     elif axis == "elevation":
