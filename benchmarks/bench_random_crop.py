@@ -23,7 +23,7 @@ import torch
 from icwm.envs.psi import CameraConfig
 from icwm.envs.raymap import ray_map
 from icwm.models import build_model
-from icwm.models.synthetic import UniformTokenizer
+from icwm.models.uniform import UniformTokenizer
 from icwm.pipeline.config import PipelineConfig
 from icwm.train.augment import random_shift, step_generator
 

@@ -44,7 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tokenizer fit": ("icwm.tokenizers.commands:fit", "fit a FAST (or binning) tokenizer"),
     "tokenizer stats": ("icwm.tokenizers.commands:stats", "tokens/chunk, error, failures"),
     "train": ("icwm.train.commands:train", "train mv / exp / icwm"),
-    "train encoder": ("icwm.models.pretrain:pretrain", "pretrain the RGB encoder on keypoints"),
+    "train encoder": ("icwm.train.pretrain:pretrain", "pretrain the RGB encoder on keypoints"),
     "bench latency": ("icwm.models.commands:bench_latency", "ms per inference step"),
     "eval": ("icwm.eval.commands:evaluate", "closed-loop evaluation across viewpoints"),
     "report": ("icwm.eval.commands:report", "tables (Wilson 95% CI) and figures"),
@@ -181,8 +181,10 @@ def main(argv: list[str] | None = None) -> None:
 def _run(name: str, rest: list[str]) -> None:
     import tyro
 
+    from icwm.models.config import rewrite_legacy_flags  # --model.d-model (one release)
+
     fn, config_type, presets = load_command(name)
-    preset, rest = _pop_preset(rest)
+    preset, rest = _pop_preset(rewrite_legacy_flags(rest))
     default = None
     if preset is not None:
         if preset not in presets:

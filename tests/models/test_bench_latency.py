@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from icwm.models.commands import BenchLatencyConfig, bench_latency
+from icwm.models.config import SmallBackboneConfig
 
 
 def test_bench_latency_reports_every_mode(capsys):
@@ -35,18 +36,16 @@ def test_bench_latency_reports_every_mode(capsys):
 @pytest.mark.parametrize("n", [0, 4])
 def test_min_new_tokens_fixes_the_generated_length(n):
     from icwm.models import ModelConfig, build_model
-    from icwm.models.synthetic import UniformTokenizer
+    from icwm.models.uniform import UniformTokenizer
 
     torch.manual_seed(0)
     model = build_model(
         ModelConfig(
             variant="mv",
             n_keypoints=4,
-            d_model=16,
-            n_layer=1,
-            n_head=2,
             chunk=1,
             max_action_tokens=7,
+            small=SmallBackboneConfig(d_model=16, n_layer=1, n_head=2),
         ),
         UniformTokenizer(1),
     ).eval()

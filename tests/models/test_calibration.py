@@ -12,7 +12,8 @@ import torch
 from icwm.models import ModelConfig, build_model
 from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration
-from icwm.models.synthetic import SyntheticReach, UniformTokenizer
+from icwm.models.config import SmallBackboneConfig
+from icwm.train.synthetic import SyntheticReach, UniformTokenizer
 
 
 def _identity_directions(cal: InContextCalibration) -> None:
@@ -62,10 +63,21 @@ def test_cache_select_and_expand_carry_the_motions():
 ENV = SyntheticReach(n_context=3, chunk=2)
 TOKENIZER = UniformTokenizer(chunk=2)
 CFG = ModelConfig(
-    variant="icwm", n_keypoints=ENV.n_keypoints, n_context=3, chunk=2, d_model=32, n_layer=2,
-    n_head=2, keypoint_hidden=32, max_action_tokens=16, max_instruction_words=10,
-    clip_bilinear=True, context_calibration=True,
-)  # fmt: skip
+    variant="icwm",
+    n_keypoints=ENV.n_keypoints,
+    n_context=3,
+    chunk=2,
+    max_action_tokens=16,
+    small=SmallBackboneConfig(
+        d_model=32,
+        n_layer=2,
+        n_head=2,
+        keypoint_hidden=32,
+        max_instruction_words=10,
+        clip_bilinear=True,
+        context_calibration=True,
+    ),
+)
 
 
 def _model(variant: str):

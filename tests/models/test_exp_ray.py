@@ -12,20 +12,39 @@ from icwm.envs.camera import project
 from icwm.envs.psi import CameraConfig
 from icwm.envs.raymap import ray_map, ray_point_distance
 from icwm.models import ModelConfig, build_model
+from icwm.models.config import SmallBackboneConfig
 from icwm.models.encoders import read_rays
-from icwm.models.synthetic import SyntheticReach, UniformTokenizer
+from icwm.train.synthetic import SyntheticReach, UniformTokenizer
 
 ENV = SyntheticReach(n_context=0, chunk=2)
 TOKENIZER = UniformTokenizer(chunk=2)
 KEYPOINTS = ModelConfig(
-    variant="exp_ray", n_keypoints=ENV.n_keypoints, n_context=0, chunk=2, d_model=32,
-    n_layer=1, n_head=2, keypoint_hidden=32, max_action_tokens=16, max_instruction_words=10,
-)  # fmt: skip
+    variant="exp_ray",
+    n_keypoints=ENV.n_keypoints,
+    n_context=0,
+    chunk=2,
+    max_action_tokens=16,
+    small=SmallBackboneConfig(
+        d_model=32, n_layer=1, n_head=2, keypoint_hidden=32, max_instruction_words=10
+    ),
+)
 RGB = ModelConfig(
-    variant="exp_ray", obs_mode="rgb", image_size=32, conv_channels=(8, 8), spatial_keypoints=4,
-    n_context=0, chunk=2, d_model=32, n_layer=1, n_head=2, keypoint_hidden=32,
-    max_action_tokens=16, max_instruction_words=10,
-)  # fmt: skip
+    variant="exp_ray",
+    obs_mode="rgb",
+    image_size=32,
+    n_context=0,
+    chunk=2,
+    max_action_tokens=16,
+    small=SmallBackboneConfig(
+        conv_channels=(8, 8),
+        spatial_keypoints=4,
+        d_model=32,
+        n_layer=1,
+        n_head=2,
+        keypoint_hidden=32,
+        max_instruction_words=10,
+    ),
+)
 
 
 @pytest.fixture(autouse=True)
@@ -60,14 +79,14 @@ def rgb_batch(n: int = 3, seed: int = 0) -> dict:
 
 
 @pytest.mark.parametrize(
-    "cfg", [KEYPOINTS, RGB, dataclasses.replace(KEYPOINTS, keypoint_tokens=True)]
+    "cfg", [KEYPOINTS, RGB, KEYPOINTS.with_small(keypoint_tokens=True)]
 )
 def test_parameters_are_mvs_plus_the_wider_first_layer(cfg):
     mv = make(dataclasses.replace(cfg, variant="mv"))
     ray = make(cfg)
     n_mv, n_ray = (sum(p.numel() for p in m.parameters()) for m in (mv, ray))
-    points = cfg.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
-    extra = 6 * cfg.keypoint_hidden * (1 if cfg.keypoint_tokens else points)
+    points = cfg.small.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
+    extra = 6 * cfg.small.keypoint_hidden * (1 if cfg.small.keypoint_tokens else points)
     assert n_ray - n_mv == extra
 
 
@@ -91,7 +110,7 @@ def test_psi_enters_only_through_the_map(cfg, make_batch):
 
 
 def test_frozen_features_and_images_give_the_same_tokens():
-    cfg = dataclasses.replace(RGB, freeze_image_encoder=True)
+    cfg = RGB.with_small(freeze_image_encoder=True)
     model, b = make(cfg), rgb_batch()
     feats = model.obs_encoder.frame_features(b["query_obs"].permute(0, 2, 3, 1).numpy())
     with torch.no_grad():

@@ -1,6 +1,6 @@
 """Evidence that the model learns to use its context (slow: ~8 CPU minutes per variant).
 
-Synthetic ``reach`` in keypoints mode (``icwm.models.synthetic``: the tabletop's orbit-camera
+Synthetic ``reach`` in keypoints mode (``icwm.train.synthetic``: the tabletop's orbit-camera
 geometry without MuJoCo), no base keypoint and no proprio, so a single observation does not
 reveal the azimuth. MV, EXP and ICWM train on the 8 training azimuths; closed-loop success
 is measured on the held-out ones. Asserted on the held-out azimuths inside the training
@@ -21,7 +21,8 @@ import torch
 
 from icwm.envs.psi import HELDOUT_AZIMUTHS, TRAIN_AZIMUTHS
 from icwm.models import ModelConfig, build_model
-from icwm.models.synthetic import SyntheticReach, UniformTokenizer, rollout_success, train_quick
+from icwm.models.config import SmallBackboneConfig
+from icwm.train.synthetic import SyntheticReach, UniformTokenizer, rollout_success, train_quick
 
 INSIDE_RANGE = (45.0, 255.0, 285.0, 315.0)
 # Measured with exactly these settings (1 thread; ~8 min per variant at load ~5), mean
@@ -45,14 +46,16 @@ CFG = ModelConfig(
     n_keypoints=ENV.n_keypoints,
     n_context=5,
     chunk=1,
-    d_model=64,
-    n_layer=2,
-    n_head=4,
-    keypoint_hidden=64,
-    keypoint_tokens=True,
-    keypoint_frequencies=4,
-    max_instruction_words=8,
     max_action_tokens=7,
+    small=SmallBackboneConfig(
+        d_model=64,
+        n_layer=2,
+        n_head=4,
+        keypoint_hidden=64,
+        keypoint_tokens=True,
+        keypoint_frequencies=4,
+        max_instruction_words=8,
+    ),
 )
 
 

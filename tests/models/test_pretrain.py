@@ -9,8 +9,9 @@ import torch
 from icwm.data.store import Episode, EpisodeStore
 from icwm.envs.psi import camera_rig
 from icwm.models import ModelConfig, build_model
+from icwm.models.config import SmallBackboneConfig
 from icwm.models.pretrain import EncoderPretrainConfig, load_encoder_init, pretrain_encoder
-from icwm.models.synthetic import UniformTokenizer
+from icwm.train.synthetic import UniformTokenizer
 
 
 def make_store(root, azimuths=(30.0, 60.0), lengths=(4, 3), keypoints=True):
@@ -42,9 +43,14 @@ def test_pretrained_encoder_is_saved_and_loads_into_a_matching_model(tmp_path):
     out = pretrain_encoder(cfg)
     assert (out / "encoder.safetensors").is_file() and (out / "encoder.json").is_file()
     model_cfg = ModelConfig(
-        variant="exp", obs_mode="rgb", image_size=8, conv_channels=(4, 4), spatial_keypoints=4,
-        d_model=16, n_layer=1, n_head=2, chunk=2,
-    )  # fmt: skip
+        variant="exp",
+        obs_mode="rgb",
+        image_size=8,
+        chunk=2,
+        small=SmallBackboneConfig(
+            conv_channels=(4, 4), spatial_keypoints=4, d_model=16, n_layer=1, n_head=2
+        ),
+    )
     model = build_model(model_cfg, UniformTokenizer(chunk=2))
     before = {k: v.clone() for k, v in model.obs_encoder.backbone.state_dict().items()}
     load_encoder_init(model, out)
@@ -76,9 +82,20 @@ def test_frozen_encoder_takes_its_features_in_place_of_images_and_gets_no_gradie
     output gives exactly the loss that feeding the images does (what training relies on)."""
     tok = UniformTokenizer(chunk=2)
     cfg = ModelConfig(
-        variant="icwm", obs_mode="rgb", image_size=8, conv_channels=(4, 4), spatial_keypoints=4,
-        d_model=16, n_layer=1, n_head=2, chunk=2, n_context=2, freeze_image_encoder=True,
-    )  # fmt: skip
+        variant="icwm",
+        obs_mode="rgb",
+        image_size=8,
+        chunk=2,
+        n_context=2,
+        small=SmallBackboneConfig(
+            conv_channels=(4, 4),
+            spatial_keypoints=4,
+            d_model=16,
+            n_layer=1,
+            n_head=2,
+            freeze_image_encoder=True,
+        ),
+    )
     torch.manual_seed(0)
     model = build_model(cfg, tok)
     rng = np.random.default_rng(0)
@@ -104,4 +121,4 @@ def test_frozen_encoder_takes_its_features_in_place_of_images_and_gets_no_gradie
     assert all(p.grad is None for p in model.obs_encoder.backbone.parameters())
     assert model.obs_encoder.to_tokens[0].weight.grad is not None  # the rest trains
     with pytest.raises(ValueError, match="obs_mode='rgb' only"):
-        ModelConfig(obs_mode="keypoints", freeze_image_encoder=True)
+        ModelConfig(obs_mode="keypoints", small=SmallBackboneConfig(freeze_image_encoder=True))

@@ -38,10 +38,10 @@ def make_model(checkpoint, action_tokenizer, variant="icwm", qcfg=QCFG, seed=0):
         variant=variant,
         backbone="qwen",
         obs_mode="rgb",
-        qwen_path=str(checkpoint),
         n_context=N_CLIPS,
         chunk=CHUNK,
         max_action_tokens=12,
+        qwen=QwenConfig(path=str(checkpoint)),
     )
     return build_qwen_model(cfg, action_tokenizer, qcfg)
 
@@ -301,10 +301,10 @@ def test_bad_configs_raise_clear_errors(tmp_path, action_tokenizer):
     with pytest.raises(ValueError, match="image_size=64"):
         build_qwen_model(ModelConfig(backbone="qwen", obs_mode="rgb"), action_tokenizer)
     cfg = ModelConfig(backbone="qwen", obs_mode="rgb", image_size=224)
-    with pytest.raises(ValueError, match="qwen_path"):
+    with pytest.raises(ValueError, match=r"qwen\.path"):
         build_qwen_model(cfg, action_tokenizer)
     with pytest.raises(FileNotFoundError, match="not a Qwen2.5-VL checkpoint"):
-        build_qwen_model(dataclasses.replace(cfg, qwen_path=str(tmp_path)), action_tokenizer)
+        build_qwen_model(cfg.with_qwen(path=str(tmp_path)), action_tokenizer)
     with pytest.raises(ValueError, match="obs_mode must be 'rgb'"):
         build_qwen_model(ModelConfig(backbone="qwen"), action_tokenizer)
 

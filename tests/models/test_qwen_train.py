@@ -11,7 +11,10 @@ pytest.importorskip("transformers", minversion="5.0")
 
 from icwm.data.dataset import DatasetConfig, collate  # noqa: E402
 from icwm.models import build_model  # noqa: E402
-from icwm.models.config import ModelConfig  # noqa: E402
+from icwm.models.config import (
+    ModelConfig,  # noqa: E402
+    QwenConfig,
+)
 from icwm.models.qwen.tiny import write_tiny_checkpoint  # noqa: E402
 from icwm.tokenizers.binning import BinningTokenizer  # noqa: E402
 from icwm.train.checkpoint import load_model  # noqa: E402
@@ -55,8 +58,8 @@ def test_fit_checkpoint_and_reload_the_qwen_backbone(tmp_path):
         backbone="qwen",
         obs_mode="rgb",
         image_size=56,
-        qwen_path=str(checkpoint),
         n_context=2,
+        qwen=QwenConfig(path=str(checkpoint)),
     )
     cfg = TrainConfig(
         model=model_cfg,

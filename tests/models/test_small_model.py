@@ -11,7 +11,8 @@ import torch.nn.functional as F
 
 from icwm.models import ModelConfig, build_model
 from icwm.models.ablations import ABLATIONS, apply_context_ablation
-from icwm.models.synthetic import SyntheticReach, UniformTokenizer
+from icwm.models.config import SmallBackboneConfig
+from icwm.train.synthetic import SyntheticReach, UniformTokenizer
 
 ENV = SyntheticReach(n_context=3, chunk=2)
 TOKENIZER = UniformTokenizer(chunk=2)
@@ -20,12 +21,10 @@ TINY = ModelConfig(
     n_keypoints=ENV.n_keypoints,
     n_context=3,
     chunk=2,
-    d_model=32,
-    n_layer=2,
-    n_head=2,
-    keypoint_hidden=32,
     max_action_tokens=16,
-    max_instruction_words=10,
+    small=SmallBackboneConfig(
+        d_model=32, n_layer=2, n_head=2, keypoint_hidden=32, max_instruction_words=10
+    ),
 )
 
 
@@ -93,7 +92,7 @@ def test_cached_and_uncached_give_same_logits_and_ids():
 
 @pytest.mark.parametrize("attention", ["per_clip", "causal"])
 def test_pool_cache_select_equals_encoding_the_selected_clips(attention):
-    model = make(dataclasses.replace(TINY, context_attention=attention))
+    model = make(TINY.with_small(context_attention=attention))
     pool = batch(1, seed=3)
     big = SyntheticReach(n_context=8, chunk=2).batch(1, (30.0,), np.random.default_rng(3))
     pool = {**pool, **{k: big[k] for k in big if k.startswith("context")}}
@@ -182,7 +181,7 @@ def test_exp_reads_the_camera_angle_as_numbers():
 @pytest.mark.parametrize("layout", ["fused", "separate"])
 @pytest.mark.parametrize("obs_mode", ["keypoints", "rgb"])
 def test_variants_have_equal_parameter_counts(layout, obs_mode):
-    cfg = dataclasses.replace(TINY, clip_layout=layout, obs_mode=obs_mode, image_size=16)
+    cfg = dataclasses.replace(TINY, obs_mode=obs_mode, image_size=16).with_small(clip_layout=layout)
     counts = {
         v: sum(p.numel() for p in make(dataclasses.replace(cfg, variant=v)).parameters())
         for v in ("mv", "exp", "icwm")
@@ -214,15 +213,13 @@ def test_rgb_and_separate_layout_run_and_cache_matches():
 
 @pytest.mark.parametrize("layout", ["fused", "separate"])
 def test_keypoint_tokens_one_token_per_keypoint_with_fourier_features(layout):
-    cfg = dataclasses.replace(
-        TINY, clip_layout=layout, keypoint_tokens=True, keypoint_frequencies=3
-    )
+    cfg = TINY.with_small(clip_layout=layout, keypoint_tokens=True, keypoint_frequencies=3)
     model, b = make(cfg), batch()
     k = ENV.n_keypoints
-    assert cfg.image_tokens == k and model.query_len == k + cfg.max_instruction_words + 1
+    assert cfg.image_tokens == k and model.query_len == k + cfg.small.max_instruction_words + 1
     assert model.tokens_per_clip == (2 * k + 1 if layout == "separate" else 1)
     features, tokens = model.obs_encoder(torch.as_tensor(b["query_obs"]))
-    assert features.shape == (4, 2 * k * 7) and tokens.shape == (4, k, cfg.d_model)
+    assert features.shape == (4, 2 * k * 7) and tokens.shape == (4, k, cfg.small.d_model)
     # a keypoint's token depends on that keypoint only (plus its index embedding)
     moved = torch.as_tensor(b["query_obs"]).clone()
     moved[:, 1] += 0.3
@@ -271,9 +268,9 @@ def test_bad_config_and_bad_input_raise_clear_errors():
     with pytest.raises(ValueError, match="variant"):
         ModelConfig(variant="bc")
     with pytest.raises(ValueError, match="clip_layout"):
-        ModelConfig(clip_layout="three")
+        ModelConfig(small=SmallBackboneConfig(clip_layout="three"))
     with pytest.raises(ValueError, match="divisible"):
-        ModelConfig(d_model=30, n_head=4)
+        ModelConfig(small=SmallBackboneConfig(d_model=30, n_head=4))
     with pytest.raises(ValueError, match="n_context"):
         ModelConfig(n_context=20, max_context=16)
     model, b = make(), batch()
@@ -320,7 +317,7 @@ def test_synthetic_reach_is_well_posed_keypoints_and_camera_fix_the_expert_actio
     """Given the camera, the keypoints determine the scene (targets on the table, the ee above
     its shadow), so the expert's label is a function of the inputs; without those cues a
     free 3-D point is ambiguous along its ray and no model can fit the labels."""
-    from icwm.models.synthetic import COLORS, expert_chunk
+    from icwm.train.synthetic import COLORS, expert_chunk
 
     env = SyntheticReach(n_context=0, chunk=3)
     b = env.batch(16, (45.0, 300.0), np.random.default_rng(3))
@@ -348,7 +345,7 @@ def test_clip_bilinear_feeds_commanded_times_seen_motion():
     an x command that moved feature 1 lights product (x, 1) only, a y command (y, 1)."""
     from icwm.models.encoders import FusedClipEncoder
 
-    cfg = dataclasses.replace(TINY, clip_bilinear=True)
+    cfg = TINY.with_small(clip_bilinear=True)
     enc = FusedClipEncoder(cfg, feature_dim=4)
     assert enc.mlp[0].in_features == 4 * 3 + cfg.clip_steps * 7 + 6 * 4
     start, end = torch.zeros(2, 4), torch.tensor([[0.0, 1.0, 0.0, 0.0]] * 2)
@@ -361,6 +358,6 @@ def test_clip_bilinear_feeds_commanded_times_seen_motion():
     assert products[0, 0, 1] == 1.0 and products[0].abs().sum() == 1.0
     assert products[1, 1, 1] == 1.0 and products[1].abs().sum() == 1.0
     model = make(cfg)
-    assert model.encode_context(batch()).clip_tokens.shape[-1] == cfg.d_model
+    assert model.encode_context(batch()).clip_tokens.shape[-1] == cfg.small.d_model
     with pytest.raises(ValueError, match="clip_layout='fused' only"):
-        dataclasses.replace(cfg, clip_layout="separate")
+        cfg.with_small(clip_layout="separate")

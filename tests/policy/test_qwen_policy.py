@@ -63,11 +63,16 @@ def qwen_run(tmp_path_factory) -> Path:
     tokenizer = BinningTokenizer(time_horizon=5, action_dim=7, normalizer=None, n_bins=16)
     tokenizer.save(tmp / "tok")
     model_cfg = ModelConfig(
-        variant="icwm", backbone="qwen", obs_mode="rgb", image_size=SIZE, n_context=N,
-        max_action_tokens=35,  # binning: 5 x 7 ids per chunk
-        qwen_path=str(write_tiny_checkpoint(tmp / "tiny-qwen")),
-        qwen=QwenConfig(dtype="float32", image_size=56),  # the env's 64 px resized to 56
-    )  # fmt: skip
+        variant="icwm",
+        backbone="qwen",
+        obs_mode="rgb",
+        image_size=SIZE,
+        n_context=N,
+        max_action_tokens=35,  # binning: 5 x 7 ids per chunk; the env's 64 px resized to 56
+        qwen=QwenConfig(
+            dtype="float32", image_size=56, path=str(write_tiny_checkpoint(tmp / "tiny-qwen"))
+        ),
+    )
     cfg = TrainConfig(
         model=model_cfg, data=DatasetConfig(path="unused", obs_mode="rgb"),
         tokenizer=str(tmp / "tok"), out=str(tmp / "run"), steps=1, batch_size=2, lr=1e-3,

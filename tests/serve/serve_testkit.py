@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from icwm.models.config import SmallBackboneConfig
 from icwm.serve.echo_policy import ContextEchoPolicy
 from icwm.serve.server import PolicyServer, ServerOptions
 
@@ -93,13 +94,10 @@ def train_tiny_checkpoint(tmp: Path) -> Path:
         obs_mode="keypoints",
         n_keypoints=K,
         n_context=2,
-        clip_steps=5,
-        d_model=32,
-        n_layer=1,
-        n_head=2,
-        keypoint_hidden=32,
+        clip_steps=5,  # the default 16 cannot hold a 20-clip probe pool
         max_context=24,
-    )  # the default 16 cannot hold a 20-clip probe pool
+        small=SmallBackboneConfig(d_model=32, n_layer=1, n_head=2, keypoint_hidden=32),
+    )
     cfg = TrainConfig(
         model=model, tokenizer=str(tmp / "tok"), out=str(tmp / "run"), steps=4, batch_size=4,
         data=DatasetConfig(path=str(make_dataset(tmp / "ds")), views="stored",

@@ -12,7 +12,7 @@ from icwm.data.dataset import DatasetConfig, DemoDataset, collate
 from icwm.data.store import Episode, EpisodeStore
 from icwm.envs.psi import camera_rig
 from icwm.envs.raymap import ray_map
-from icwm.models.config import ModelConfig
+from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.train.augment import random_shift, step_generator
 from icwm.train.batches import RayMapCollate
 from icwm.train.checkpoint import load_model
@@ -129,10 +129,19 @@ def test_rgb_training_with_random_crop(tmp_path, variant="exp_ray"):
     base = tiny_config(tmp_path, variant)
     data = _rgb_dataset(tmp_path / "rgb")
     model = ModelConfig(
-        variant=variant, obs_mode="rgb", image_size=16, conv_channels=(4, 4),
-        spatial_keypoints=2, d_model=32, n_layer=1, n_head=2, keypoint_hidden=16,
+        variant=variant,
+        obs_mode="rgb",
+        image_size=16,
         n_context=0,
-    )  # fmt: skip
+        small=SmallBackboneConfig(
+            conv_channels=(4, 4),
+            spatial_keypoints=2,
+            d_model=32,
+            n_layer=1,
+            n_head=2,
+            keypoint_hidden=16,
+        ),
+    )
     cfg = TrainConfig(
         model=model,
         data=DatasetConfig(path=str(data), views="stored", obs_mode="rgb", in_memory=True),

@@ -19,7 +19,7 @@ def trained(tmp_path):
 def test_config_round_trips_through_json(tmp_path):
     cfg = toy_config(tmp_path, betas=(0.8, 0.9), mixed_precision="bf16")
     back = config_from_dict(TrainConfig, json.loads(json.dumps(config_to_dict(cfg))))
-    assert back == cfg and isinstance(back.model.conv_channels, tuple)
+    assert back == cfg and isinstance(back.model.small.conv_channels, tuple)
     with pytest.raises(ValueError, match="unknown fields"):
         config_from_dict(TrainConfig, {**config_to_dict(cfg), "stepz": 3})
 

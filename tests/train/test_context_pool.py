@@ -11,16 +11,23 @@ import torch
 
 from icwm.data.dataset import collate
 from icwm.models import ModelConfig, build_model
-from icwm.models.synthetic import SyntheticReach, UniformTokenizer
+from icwm.models.config import SmallBackboneConfig
 from icwm.train.batches import SharedContextPool
 from icwm.train.config import TrainConfig
+from icwm.train.synthetic import SyntheticReach, UniformTokenizer
 
 N = 3
 ENV = SyntheticReach(n_context=N, chunk=2)
 CFG = ModelConfig(
-    variant="icwm", n_keypoints=ENV.n_keypoints, n_context=N, chunk=2, d_model=32,
-    n_layer=2, n_head=2, keypoint_hidden=32, max_action_tokens=16, max_instruction_words=10,
-)  # fmt: skip
+    variant="icwm",
+    n_keypoints=ENV.n_keypoints,
+    n_context=N,
+    chunk=2,
+    max_action_tokens=16,
+    small=SmallBackboneConfig(
+        d_model=32, n_layer=2, n_head=2, keypoint_hidden=32, max_instruction_words=10
+    ),
+)
 VIEWS = ["az030", "az120", "az030", "az030", "az120"]
 
 
@@ -62,7 +69,7 @@ def test_pool_holds_each_views_first_clips_and_rows_read_distinct_clips_of_their
 @pytest.mark.parametrize("attention", ["per_clip", "causal"])
 def test_model_on_pool_equals_model_on_the_gathered_clips(attention):
     torch.manual_seed(0)
-    model = build_model(dataclasses.replace(CFG, context_attention=attention), UniformTokenizer(2))
+    model = build_model(CFG.with_small(context_attention=attention), UniformTokenizer(2))
     model.eval()
     pooled = SharedContextPool(collate, per_view=4)(samples())
     index = pooled["context_index"]

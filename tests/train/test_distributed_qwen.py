@@ -44,8 +44,8 @@ class Samples:
 root, out, stop = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]) or None
 tok = load_tokenizer(str(root / "tok"))
 model_cfg = ModelConfig(variant="icwm", backbone="qwen", obs_mode="rgb", image_size=56,
-                        n_context=2, qwen_path=str(root / "tiny-qwen"),
-                        qwen=QwenConfig(dtype="float32"))
+                        n_context=2,
+                        qwen=QwenConfig(dtype="float32", path=str(root / "tiny-qwen")))
 cfg = TrainConfig(model=model_cfg, data=DatasetConfig(path="unused", obs_mode="rgb"),
                   tokenizer=str(root / "tok"), out=out, steps=4, batch_size=4, lr=1e-3,
                   warmup_steps=1, log_every=1, ckpt_every=2, resume=True)

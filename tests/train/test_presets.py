@@ -35,7 +35,7 @@ def test_a_frozen_image_encoder_needs_a_pretrained_one():
     import dataclasses
 
     base = PRESETS["cpu-small"]
-    frozen = dataclasses.replace(base.model, obs_mode="rgb", freeze_image_encoder=True)
+    frozen = dataclasses.replace(base.model, obs_mode="rgb").with_small(freeze_image_encoder=True)
     with pytest.raises(ValueError, match="--encoder-init"):
         dataclasses.replace(base, model=frozen, encoder_init="")
     assert dataclasses.replace(base, model=frozen, encoder_init="runs/enc").encoder_init

@@ -28,8 +28,8 @@ def test_run_training_then_load_model_generates(tmp_path, variant):
     assert cfg.model.variant == variant and not model.training
     assert cfg.data.n_context == (2 if variant == "icwm" else 0)  # data follows the model
     saved = json.loads((run_dir / "config.json").read_text())
-    assert saved["model"]["instruction_vocab"] == list(cfg.model.instruction_vocab)
-    assert "red" in cfg.model.instruction_vocab
+    assert saved["model"]["small"]["instruction_vocab"] == list(cfg.model.small.instruction_vocab)
+    assert "red" in cfg.model.small.instruction_vocab
     batch = collate([DemoDataset(cfg.data)[i] for i in range(2)])
     ids = model.generate(batch, max_new_tokens=8)
     assert len(ids) == 2 and all(0 <= i < tokenizer.vocab_size for row in ids for i in row)
@@ -64,12 +64,14 @@ def test_icwm_train_command_line(tmp_path, capsys):
     cfg = tiny_config(tmp_path)
     args = ["train", "--preset", "cpu-small", "--data.path", cfg.data.path]
     args += ["--data.views", "stored", "--tokenizer", cfg.tokenizer, "--out", cfg.out]
-    args += ["--model.n-keypoints", "3", "--model.n-layer", "1", "--model.d-model", "32"]
+    args += ["--model.n-keypoints", "3", "--model.small.n-layer", "1"]
+    args += ["--model.small.d-model", "32"]
     args += ["--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]
     cli.main(args)
     assert "run directory" in capsys.readouterr().out
     _, _, saved = load_model(cfg.out)
-    assert saved.steps == 2 and saved.lr == 1e-3 and saved.model.n_layer == 1  # preset + flags
+    assert saved.steps == 2 and saved.lr == 1e-3  # preset + flags
+    assert saved.model.small.n_layer == 1 and saved.model.small.d_model == 32
     with pytest.raises(SystemExit, match="--resume"):  # an input error: one line, status 2
         cli.main(args)
     assert "Traceback" not in capsys.readouterr().err

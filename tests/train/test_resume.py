@@ -46,8 +46,8 @@ def test_existing_run_without_resume_is_refused(tmp_path):
 def test_resume_with_other_model_config_is_refused(tmp_path):
     cfg = toy_config(tmp_path, steps=4, resume=True)
     fit_toy(cfg)
-    other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, d_model=64))
-    with pytest.raises(CheckpointError, match=r"model\.d_model"):
+    other = dataclasses.replace(cfg, model=cfg.model.with_small(d_model=64))
+    with pytest.raises(CheckpointError, match=r"model\.small\.d_model"):
         fit_toy(other)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 from icwm.data.dataset import DatasetConfig
 from icwm.data.store import Episode, EpisodeStore
 from icwm.envs.psi import camera_rig
-from icwm.models.config import ModelConfig
+from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.tokenizers import BinningTokenizer
 from icwm.train.config import TrainConfig
 
@@ -57,11 +57,7 @@ def tiny_config(tmp_path: Path, variant: str = "icwm", **changes) -> TrainConfig
         obs_mode="keypoints",
         n_keypoints=K,
         n_context=2,
-        d_model=32,
-        n_layer=1,
-        n_head=2,
-        keypoint_hidden=32,
-        dropout=0.1,
+        small=SmallBackboneConfig(d_model=32, n_layer=1, n_head=2, keypoint_hidden=32, dropout=0.1),
     )
     cfg = TrainConfig(
         model=model,

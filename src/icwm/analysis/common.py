@@ -129,12 +129,13 @@ def checkpoint_summary(checkpoint: str) -> dict[str, Any]:
     ckpt = resolve_checkpoint(checkpoint)
     cfg = json.loads((ckpt / "config.json").read_text())
     model, data = cfg.get("model", {}), cfg.get("data", {})
+    small = model.get("small", model)  # configs saved before ModelConfig.small are flat
     info: dict[str, Any] = {
         "checkpoint": str(checkpoint),
         "variant": model.get("variant"),
         "backbone": model.get("backbone"),
         "obs_mode": model.get("obs_mode"),
-        "size": f"d_model {model.get('d_model')}, {model.get('n_layer')} layers",
+        "size": f"d_model {small.get('d_model')}, {small.get('n_layer')} layers",
         "train_steps": cfg.get("steps"),
         "batch_size": cfg.get("batch_size"),
         "dataset": data.get("path"),

@@ -92,7 +92,7 @@ class ActionModel(nn.Module, abc.ABC):
         m, limit = batch["context_actions"].shape[1], self.cfg.max_context
         if m <= limit:
             return self.encode_context(batch)
-        if self.cfg.context_attention != "per_clip":
+        if self.cfg.small.context_attention != "per_clip":
             return None
         parts = [
             self.encode_context({k: v[:, i : i + limit] for k, v in batch.items()})

@@ -26,7 +26,7 @@ class ContextCache:
     clip_valid: torch.Tensor  # [B, N] bool, False for padding clips
     kv: list[KV] | None  # per layer ([B, H, N * tokens_per_clip, hd],) * 2; None: not run yet
     per_clip: bool  # whether kv of a clip is independent of the other clips
-    # ModelConfig.context_calibration: each clip's feature motion [B, N, F] and summed
+    # SmallBackboneConfig.context_calibration: each clip's feature motion [B, N, F] and summed
     # commanded motion [B, N, 6] (icwm.models.calibration); None without it.
     clip_motion: torch.Tensor | None = None
     clip_moves: torch.Tensor | None = None

@@ -2,7 +2,7 @@
 
 Under one camera, how the image features move is close to linear in the commanded motion,
 with a matrix that the viewpoint sets (a least-squares fit of it named the view of 5
-random probes every time; ``ModelConfig.clip_bilinear``). A policy at a view unlike any
+random probes every time; ``SmallBackboneConfig.clip_bilinear``). A policy at a view unlike any
 training image needs the inverse of that map: which command moves the gripper's image
 *this* way. The clips give it in closed form. With clip i's feature motion
 ``m_i = f(o_e) - f(o_s)`` [F] and summed command ``u_i = sum_t a_t[:6]`` [6], ridge

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from icwm.models import ModelConfig, build_model
-from icwm.models.synthetic import UniformTokenizer
+from icwm.models.small_config import SmallBackboneConfig
+from icwm.models.uniform import UniformTokenizer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,10 +67,12 @@ def bench_latency(cfg: BenchLatencyConfig) -> dict[str, float]:
         image_size=cfg.image_size,
         n_keypoints=4,
         chunk=cfg.chunk,
-        d_model=cfg.d_model,
-        n_layer=cfg.n_layer,
-        n_head=cfg.n_head,
-        tokens_per_image=cfg.tokens_per_image,
+        small=SmallBackboneConfig(
+            d_model=cfg.d_model,
+            n_layer=cfg.n_layer,
+            n_head=cfg.n_head,
+            tokens_per_image=cfg.tokens_per_image,
+        ),
         max_action_tokens=max(cfg.action_ids, 7 * cfg.chunk),
     )
     icwm = build_model(model_cfg, tokenizer).eval()

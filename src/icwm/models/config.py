@@ -1,75 +1,53 @@
 """ModelConfig: one frozen value that fixes the architecture of an action model.
 
 The trainer, evaluator and server rebuild a model from this config alone (it is saved with
-every run), so everything that shapes parameters lives here, including the instruction
-vocabulary of the small backbone.
+every run), so everything that shapes parameters lives here. Fields both backbones read
+(the variant, the observation format, the context and action-chunk sizes) are
+``ModelConfig``'s own; each backbone's settings are a sub-config, as openpi's per-model
+configs: ``small`` (``SmallBackboneConfig``: width, depth, encoders, instruction vocabulary)
+and ``qwen`` (``QwenConfig``: checkpoint path, LoRA, dtype, ...). On the CLI they are
+``--model.small.d-model 64`` and ``--model.qwen.lora-rank 16``.
+
+Compatibility for one release: the old flat names (``ModelConfig(d_model=64)``,
+``dataclasses.replace(cfg, qwen_path=...)``, ``cfg.d_model``, ``--model.d-model``) still
+work with a DeprecationWarning (or a stderr line on the CLI), and a checkpoint's flat
+``config.json`` loads through ``ModelConfig.upgrade_dict``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import functools
+import re
+import sys
+import warnings
+from typing import Any, Literal
 
 from icwm.models.qwen.config import QwenConfig
+from icwm.models.small_config import (
+    CLIP_LAYOUTS,
+    CONTEXT_ATTENTIONS,
+    DEFAULT_INSTRUCTION_VOCAB,
+    SmallBackboneConfig,
+)
+
+__all__ = [
+    "BACKBONES",
+    "CLIP_LAYOUTS",
+    "CONTEXT_ATTENTIONS",
+    "DEFAULT_INSTRUCTION_VOCAB",
+    "OBS_MODES",
+    "VARIANTS",
+    "ModelConfig",
+    "QwenConfig",
+    "SmallBackboneConfig",
+    "rewrite_legacy_flags",
+    "with_instruction_vocab",
+]
 
 VARIANTS = ("mv", "exp", "exp_ray", "icwm")
 BACKBONES = ("small", "qwen")
 OBS_MODES = ("rgb", "keypoints")
-CLIP_LAYOUTS = ("fused", "separate")
-CONTEXT_ATTENTIONS = ("per_clip", "causal")
-
-# Words of the tabletop instructions (colors, objects, verbs) and of the EXP camera text.
-# Deterministic, so a model rebuilt from its config has the same embedding rows; words
-# outside it map to <unk>, numbers to <num> (see icwm.models.text).
-DEFAULT_INSTRUCTION_VOCAB: tuple[str, ...] = tuple(
-    sorted(
-        set(
-            [
-                "a",
-                "above",
-                "and",
-                "at",
-                "azimuth",
-                "basket",
-                "bin",
-                "black",
-                "block",
-                "blue",
-                "bowl",
-                "box",
-                "camera",
-                "cube",
-                "cylinder",
-                "elevation",
-                "gray",
-                "green",
-                "gripper",
-                "in",
-                "into",
-                "it",
-                "move",
-                "of",
-                "on",
-                "onto",
-                "orange",
-                "pick",
-                "place",
-                "plate",
-                "purple",
-                "push",
-                "put",
-                "red",
-                "reach",
-                "the",
-                "to",
-                "toward",
-                "white",
-                "yellow",
-                "zone",
-            ]
-        )
-    )
-)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,67 +60,21 @@ class ModelConfig:
     image_size: int = 64  # rgb: square H = W of the input images
     n_keypoints: int = 4  # keypoints: K points [K, 2] per observation
 
-    # Context. fused = one clip encoder over [enc(o_s), a, enc(o_e), enc(o_e)-enc(o_s)]
-    # (what learns on a CPU); separate = the paper's tokens for o_s, a and o_e.
-    clip_layout: Literal["fused", "separate"] = "fused"
+    # Context.
     n_context: int = 5  # N clips per sample (ignored by mv, which always has 0)
     max_context: int = 16  # most clips per training sample (no parameter depends on N)
     clip_steps: int = 5  # Kc actions per clip
-    clip_tokens: int = 1  # tokens a fused clip emits
-    clip_delta: bool = True  # fused: also feed enc(o_e) - enc(o_s)
-    # fused: also feed the outer product of the clip's summed action (6 motion dims) with
-    # enc(o_e) - enc(o_s). The image motion is close to linear in the commanded motion with
-    # a matrix set by the viewpoint (a least-squares fit of it named the training view of
-    # 5 random keypoint probes 100% of the time); the products make that matrix linear in
-    # the clip encoder's input instead of something its MLP has to discover.
-    clip_bilinear: bool = False
-    # per_clip: a context token sees only its own clip, so each clip's key/values can be
-    # cached once per pool clip and any resampled subset reused; causal: the plain prefix.
-    context_attention: Literal["per_clip", "causal"] = "per_clip"
-    # One more query token: a ridge regression of the clips' commands on their feature
-    # motions, applied to learned directions of the query's features (the command that
-    # this camera's clips say moves the image that way; icwm.models.calibration). Every
-    # variant builds it (equal parameters); only a model given clips can use it.
-    context_calibration: bool = False
-    calibration_heads: int = 4
-    calibration_ridge: float = 0.1  # relative to the clips' mean squared feature motion
 
     chunk: int = 5  # T actions predicted per step
     max_action_tokens: int = 48  # longest action-token sequence (end token excluded)
     use_proprio: bool = False  # off by default: proprio + one image reveals the azimuth
     proprio_dim: int = 8
 
-    # Transformer decoder.
-    d_model: int = 128
-    n_layer: int = 4
-    n_head: int = 4
-    dropout: float = 0.0
-
-    # Observation encoders.
-    conv_channels: tuple[int, ...] = (16, 32, 32)
-    spatial_keypoints: int = 16  # learned spatial-softmax keypoints per image (rgb)
-    # rgb: keep the conv stem and its spatial softmax fixed (no gradient, no backward
-    # pass), as a pretrained vision tower is often kept frozen; needs an encoder_init.
-    # The stem's backward pass was most of an RGB step's cost on the CPU.
-    freeze_image_encoder: bool = False
-    tokens_per_image: int = 1
-    keypoint_hidden: int = 128  # MLP width of the keypoints-mode encoder
-    # keypoints: Fourier features sin/cos(2^k pi x), k < keypoint_frequencies, of every
-    # coordinate beside the raw value (0: raw coordinates only)
-    keypoint_frequencies: int = 0
-    # keypoints: one token per keypoint (an MLP of its coordinates plus a learned embedding
-    # of its index) instead of ``tokens_per_image`` tokens from one MLP over all K points
-    keypoint_tokens: bool = False
-
-    # Instruction.
-    instruction_vocab: tuple[str, ...] = DEFAULT_INSTRUCTION_VOCAB
-    max_instruction_words: int = 16
-    number_frequencies: int = 8  # Fourier features of a <num> value
-
-    # Qwen2.5-VL backbone (owned by icwm.models.qwen).
-    qwen_path: str | None = None
-    # Its settings (LoRA rank, dtype, frozen vision tower, gradient checkpointing, image
-    # size, ...), e.g. --model.qwen.lora-rank 16; saved with the run, restored by load_model.
+    # The small CPU backbone's architecture (icwm.models.small), e.g. --model.small.d-model.
+    small: SmallBackboneConfig = SmallBackboneConfig()
+    # The Qwen2.5-VL backbone's settings (path, LoRA rank, dtype, frozen vision tower,
+    # gradient checkpointing, image size, ...; icwm.models.qwen), e.g.
+    # --model.qwen.lora-rank 16; saved with the run, restored by load_model.
     qwen: QwenConfig = QwenConfig()
 
     def __post_init__(self) -> None:
@@ -150,8 +82,6 @@ class ModelConfig:
             ("variant", VARIANTS),
             ("backbone", BACKBONES),
             ("obs_mode", OBS_MODES),
-            ("clip_layout", CLIP_LAYOUTS),
-            ("context_attention", CONTEXT_ATTENTIONS),
         ):
             value = getattr(self, name)
             if value not in valid:
@@ -161,18 +91,9 @@ class ModelConfig:
             "n_keypoints",
             "max_context",
             "clip_steps",
-            "clip_tokens",
             "chunk",
             "max_action_tokens",
             "proprio_dim",
-            "d_model",
-            "n_layer",
-            "n_head",
-            "spatial_keypoints",
-            "tokens_per_image",
-            "keypoint_hidden",
-            "max_instruction_words",
-            "number_frequencies",
         ]
         for name in positive:
             if getattr(self, name) < 1:
@@ -182,51 +103,153 @@ class ModelConfig:
                 f"ModelConfig.n_context={self.n_context} must be in [0, max_context="
                 f"{self.max_context}]"
             )
-        if self.d_model % self.n_head:
-            raise ValueError(f"d_model={self.d_model} must be divisible by n_head={self.n_head}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if not self.conv_channels or min(self.conv_channels) < 1:
-            raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
-        if self.calibration_heads < 1 or self.calibration_ridge <= 0:
-            raise ValueError(
-                f"need calibration_heads >= 1 and calibration_ridge > 0, got "
-                f"{self.calibration_heads}, {self.calibration_ridge}"
-            )
-        if self.clip_bilinear and self.clip_layout != "fused":
-            raise ValueError("clip_bilinear feeds the fused clip encoder: clip_layout='fused' only")
-        if self.freeze_image_encoder and self.obs_mode != "rgb":
+        for name, cls in (("small", SmallBackboneConfig), ("qwen", QwenConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(f"ModelConfig.{name} must be a {cls.__name__}")
+        small = self.small
+        if small.freeze_image_encoder and self.obs_mode != "rgb":
             raise ValueError("freeze_image_encoder freezes the RGB conv stem: obs_mode='rgb' only")
         if self.variant == "exp_ray" and self.backbone != "small":
             raise ValueError(
                 "variant='exp_ray' is built on the small backbone (Qwen: icwm.models.qwen.raymap)"
             )
-        if self.obs_mode == "rgb" and self.image_size < 2 ** len(self.conv_channels):
+        if (
+            self.backbone == "small"
+            and self.obs_mode == "rgb"
+            and self.image_size < 2 ** len(small.conv_channels)
+        ):
             raise ValueError(
-                f"image_size={self.image_size} too small for {len(self.conv_channels)} conv layers"
+                f"image_size={self.image_size} too small for {len(small.conv_channels)} conv layers"
             )
 
     @property
     def image_tokens(self) -> int:
-        """Transformer tokens per observation."""
-        if self.obs_mode == "keypoints" and self.keypoint_tokens:
+        """Transformer tokens per observation (small backbone)."""
+        if self.obs_mode == "keypoints" and self.small.keypoint_tokens:
             return self.n_keypoints
-        return self.tokens_per_image
+        return self.small.tokens_per_image
 
     @property
     def context_size(self) -> int:
         """Clips per sample for this variant: mv, exp and exp_ray see none."""
         return self.n_context if self.variant == "icwm" else 0
 
+    def with_small(self, **changes: Any) -> ModelConfig:
+        """This config with ``changes`` to its small backbone's settings."""
+        return dataclasses.replace(self, small=dataclasses.replace(self.small, **changes))
+
+    def with_qwen(self, **changes: Any) -> ModelConfig:
+        """This config with ``changes`` to its Qwen settings."""
+        return dataclasses.replace(self, qwen=dataclasses.replace(self.qwen, **changes))
+
+    @classmethod
+    def upgrade_dict(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """A saved ModelConfig dict (``dataclasses.asdict``) in today's shape: the flat
+        fields of configs saved before ``small`` existed move into ``small``, ``qwen_path``
+        into ``qwen.path``. Today's dicts come back unchanged."""
+        return _nest_legacy(dict(data), as_dicts=True)
+
+
+# Old flat name -> (sub-config, its field). One release of compatibility.
+_SMALL_FIELDS = tuple(f.name for f in dataclasses.fields(SmallBackboneConfig))
+LEGACY_FIELDS: dict[str, tuple[str, str]] = {n: ("small", n) for n in _SMALL_FIELDS}
+LEGACY_FIELDS["qwen_path"] = ("qwen", "path")
+_SUB_TYPES = {"small": SmallBackboneConfig, "qwen": QwenConfig}
+
+
+def _nest_legacy(kwargs: dict[str, Any], as_dicts: bool = False) -> dict[str, Any]:
+    """Move flat legacy keys of ``kwargs`` into their sub-configs (instances, or dicts of
+    a saved config where ``as_dicts``)."""
+    moved: dict[str, dict[str, Any]] = {}
+    for name in [k for k in kwargs if k in LEGACY_FIELDS]:
+        sub, field = LEGACY_FIELDS[name]
+        value = kwargs.pop(name)
+        if name == "qwen_path" and value is None:
+            continue  # the old default; qwen.path decides
+        moved.setdefault(sub, {})[field] = value
+    for sub, changes in moved.items():
+        current = kwargs.get(sub)
+        if isinstance(current, dict) or (current is None and as_dicts):
+            kwargs[sub] = {**(current or {}), **changes}
+        else:
+            kwargs[sub] = dataclasses.replace(current or _SUB_TYPES[sub](), **changes)
+    return kwargs
+
+
+_dataclass_init = ModelConfig.__init__
+
+
+@functools.wraps(_dataclass_init)
+def _init(self: ModelConfig, *args: Any, **kwargs: Any) -> None:
+    flat = sorted(k for k in kwargs if k in LEGACY_FIELDS)
+    if flat:
+        new = ", ".join(".".join(LEGACY_FIELDS[k]) for k in flat)
+        warnings.warn(
+            f"ModelConfig({', '.join(flat)}=...) is deprecated: these settings moved to "
+            f"ModelConfig.{new} (e.g. ModelConfig(small=SmallBackboneConfig(d_model=64)))",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        kwargs = _nest_legacy(kwargs)
+    _dataclass_init(self, *args, **kwargs)
+
+
+ModelConfig.__init__ = _init  # type: ignore[method-assign]
+
+
+def _legacy_property(name: str) -> property:
+    sub, field = LEGACY_FIELDS[name]
+
+    def get(self: ModelConfig) -> Any:
+        warnings.warn(
+            f"ModelConfig.{name} is deprecated: read ModelConfig.{sub}.{field}",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(getattr(self, sub), field)
+
+    return property(get, doc=f"Deprecated alias of ``{sub}.{field}``.")
+
+
+for _name in LEGACY_FIELDS:
+    setattr(ModelConfig, _name, _legacy_property(_name))
+
+# --model.d-model, --train.model.no-freeze-image-encoder, --model.qwen-path=... (old flags)
+_FLAG = re.compile(r"^--((?:[\w-]+\.)*model\.)(no-|no_)?([\w-]+)(=.*)?$")
+
+
+def rewrite_legacy_flags(argv: list[str]) -> list[str]:
+    """``argv`` with each old flat model flag renamed to its sub-config's, saying so on
+    stderr (``--model.d-model`` -> ``--model.small.d-model``, ``--model.qwen-path`` ->
+    ``--model.qwen.path``); other arguments unchanged."""
+    out = []
+    for arg in argv:
+        m = _FLAG.match(arg)
+        name = m and m.group(3).replace("-", "_")
+        if not m or name not in LEGACY_FIELDS:
+            out.append(arg)
+            continue
+        sub, field = LEGACY_FIELDS[name]
+        spelled = field if "_" in m.group(3) else field.replace("_", "-")
+        new = f"--{m.group(1)}{sub}.{m.group(2) or ''}{spelled}{m.group(4) or ''}"
+        flag = new.split("=", 1)[0]
+        print(
+            f"icwm: {arg.split('=', 1)[0]} is deprecated and will be removed; use {flag}",
+            file=sys.stderr,
+        )
+        out.append(new)
+    return out
+
 
 def with_instruction_vocab(cfg: ModelConfig, instructions: list[str]) -> ModelConfig:
-    """``cfg`` with its vocabulary extended by the words of ``instructions`` (sorted)."""
+    """``cfg`` with its small backbone's vocabulary extended by the words of
+    ``instructions`` (sorted)."""
     from icwm.models.text import words_of
 
-    words = set(cfg.instruction_vocab)
+    words = set(cfg.small.instruction_vocab)
     for text in instructions:
         words.update(w for w in words_of(text) if not _is_number(w))
-    return dataclasses.replace(cfg, instruction_vocab=tuple(sorted(words)))
+    return cfg.with_small(instruction_vocab=tuple(sorted(words)))
 
 
 def _is_number(word: str) -> bool:

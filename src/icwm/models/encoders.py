@@ -45,12 +45,12 @@ class RGBEncoder(nn.Module):
         super().__init__()
         layers: list[nn.Module] = []
         in_channels = 3
-        for i, out_channels in enumerate(cfg.conv_channels):
+        for i, out_channels in enumerate(cfg.small.conv_channels):
             # The first layer halves the resolution; later ones keep it for localisation.
             stride = 2 if i == 0 else 1
             layers += [nn.Conv2d(in_channels, out_channels, 3, stride, 1), nn.GELU()]
             in_channels = out_channels
-        layers.append(nn.Conv2d(in_channels, cfg.spatial_keypoints, 1))
+        layers.append(nn.Conv2d(in_channels, cfg.small.spatial_keypoints, 1))
         self.stem = nn.Sequential(*layers)
         # PyTorch's default conv init shrinks the signal at every layer (std 0.003 after
         # this stem on real frames), which leaves every spatial softmax uniform: all
@@ -62,10 +62,10 @@ class RGBEncoder(nn.Module):
                 nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
                 nn.init.zeros_(module.bias)
         self.log_temperature = nn.Parameter(
-            torch.full((cfg.spatial_keypoints, 1, 1), math.log(10.0))
+            torch.full((cfg.small.spatial_keypoints, 1, 1), math.log(10.0))
         )
         self.softmax = SpatialSoftmax()
-        self.out_dim = 2 * cfg.spatial_keypoints
+        self.out_dim = 2 * cfg.small.spatial_keypoints
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = images.float() / 255.0 - 0.5
@@ -77,7 +77,7 @@ class KeypointEncoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.n_frequencies, self.n_keypoints = cfg.keypoint_frequencies, cfg.n_keypoints
+        self.n_frequencies, self.n_keypoints = cfg.small.keypoint_frequencies, cfg.n_keypoints
         self.out_dim = 2 * cfg.n_keypoints * (1 + 2 * self.n_frequencies)
         self.register_buffer(
             "frequencies", math.pi * 2.0 ** torch.arange(self.n_frequencies), persistent=False
@@ -132,23 +132,25 @@ class ObsEncoder(nn.Module):
         self.cfg = cfg
         self.backbone = RGBEncoder(cfg) if cfg.obs_mode == "rgb" else KeypointEncoder(cfg)
         self.feature_dim = self.backbone.out_dim
-        self.frozen = cfg.freeze_image_encoder
+        self.frozen = cfg.small.freeze_image_encoder
         if self.frozen:
             self.backbone.requires_grad_(False)
-        self.per_keypoint = cfg.obs_mode == "keypoints" and cfg.keypoint_tokens
+        self.per_keypoint = cfg.obs_mode == "keypoints" and cfg.small.keypoint_tokens
         self.reads_rays = cfg.variant == "exp_ray"
-        self.n_points = cfg.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
-        n_in, n_out = self.feature_dim, cfg.image_tokens * cfg.d_model
+        self.n_points = cfg.small.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
+        n_in, n_out = self.feature_dim, cfg.image_tokens * cfg.small.d_model
         if self.reads_rays:
             n_in += RAY_CHANNELS * self.n_points
         if self.per_keypoint:  # one token per keypoint from its own features
             n_in = self.feature_dim // cfg.n_keypoints + RAY_CHANNELS * self.reads_rays
-            n_out = cfg.d_model
-            self.keypoint_index = nn.Parameter(0.02 * torch.randn(cfg.n_keypoints, cfg.d_model))
+            n_out = cfg.small.d_model
+            self.keypoint_index = nn.Parameter(
+                0.02 * torch.randn(cfg.n_keypoints, cfg.small.d_model)
+            )
         self.to_tokens = nn.Sequential(
-            nn.Linear(n_in, cfg.keypoint_hidden),
+            nn.Linear(n_in, cfg.small.keypoint_hidden),
             nn.GELU(),
-            nn.Linear(cfg.keypoint_hidden, n_out),
+            nn.Linear(cfg.small.keypoint_hidden, n_out),
         )
 
     def check(self, obs: torch.Tensor, what: str) -> None:
@@ -215,7 +217,7 @@ class ObsEncoder(nn.Module):
                 own = torch.cat([own, ray_feats], dim=-1)
             return features, self.to_tokens(own) + self.keypoint_index
         x = features if ray_feats is None else torch.cat([features, ray_feats.flatten(1)], 1)
-        tokens = self.to_tokens(x).view(len(obs), self.cfg.image_tokens, self.cfg.d_model)
+        tokens = self.to_tokens(x).view(len(obs), self.cfg.image_tokens, self.cfg.small.d_model)
         return features, tokens
 
 
@@ -231,15 +233,15 @@ class FusedClipEncoder(nn.Module):
     def __init__(self, cfg: ModelConfig, feature_dim: int):
         super().__init__()
         self.cfg = cfg
-        n_in = feature_dim * (3 if cfg.clip_delta else 2) + cfg.clip_steps * ACTION_DIM
-        n_in += MOTION_DIM * feature_dim if cfg.clip_bilinear else 0
-        hidden = 2 * cfg.d_model
+        n_in = feature_dim * (3 if cfg.small.clip_delta else 2) + cfg.clip_steps * ACTION_DIM
+        n_in += MOTION_DIM * feature_dim if cfg.small.clip_bilinear else 0
+        hidden = 2 * cfg.small.d_model
         self.mlp = nn.Sequential(
             nn.Linear(n_in, hidden),
             nn.GELU(),
             nn.Linear(hidden, hidden),
             nn.GELU(),
-            nn.Linear(hidden, cfg.clip_tokens * cfg.d_model),
+            nn.Linear(hidden, cfg.small.clip_tokens * cfg.small.d_model),
         )
 
     def forward(
@@ -247,13 +249,13 @@ class FusedClipEncoder(nn.Module):
     ) -> torch.Tensor:
         """start, end: [M, F] features; actions [M, Kc, 7] -> [M, clip_tokens, d]."""
         parts = [start, actions.flatten(1), end]
-        if self.cfg.clip_delta:
+        if self.cfg.small.clip_delta:
             parts.append(end - start)
-        if self.cfg.clip_bilinear:  # [M, 6, 1] * [M, 1, F]: motion commanded x motion seen
+        if self.cfg.small.clip_bilinear:  # [M, 6, 1] * [M, 1, F]: motion commanded x motion seen
             moved = actions[..., :MOTION_DIM].sum(1)
             parts.append((moved[:, :, None] * (end - start)[:, None, :]).flatten(1))
         out = self.mlp(torch.cat(parts, dim=-1))
-        return out.view(len(start), self.cfg.clip_tokens, self.cfg.d_model)
+        return out.view(len(start), self.cfg.small.clip_tokens, self.cfg.small.d_model)
 
 
 class ActionEmbedding(nn.Module):
@@ -262,9 +264,9 @@ class ActionEmbedding(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.mlp = nn.Sequential(
-            nn.Linear(cfg.clip_steps * ACTION_DIM, cfg.d_model),
+            nn.Linear(cfg.clip_steps * ACTION_DIM, cfg.small.d_model),
             nn.GELU(),
-            nn.Linear(cfg.d_model, cfg.d_model),
+            nn.Linear(cfg.small.d_model, cfg.small.d_model),
         )
 
     def forward(self, actions: torch.Tensor) -> torch.Tensor:

@@ -45,37 +45,40 @@ class SmallICWM(ActionModel):
         self.cfg, self.variant, self.tokenizer = cfg, cfg.variant, tokenizer
         self.action_vocab = int(tokenizer.vocab_size)
         self.end_id = self.action_vocab  # the head's last row
-        d = cfg.d_model
+        d = cfg.small.d_model
 
         self.obs_encoder = ObsEncoder(cfg)
-        if cfg.clip_layout == "fused":
+        if cfg.small.clip_layout == "fused":
             self.clip_encoder = FusedClipEncoder(cfg, self.obs_encoder.feature_dim)
-            self.tokens_per_clip = cfg.clip_tokens
+            self.tokens_per_clip = cfg.small.clip_tokens
         else:
             self.clip_action = ActionEmbedding(cfg)
             self.tokens_per_clip = 2 * cfg.image_tokens + 1
         self.clip_slot = nn.Embedding(self.tokens_per_clip, d)  # position inside one clip
-        self.words = WordTokenizer(cfg.instruction_vocab)
-        self.instruction = InstructionEmbedding(len(self.words), d, cfg.number_frequencies)
+        self.words = WordTokenizer(cfg.small.instruction_vocab)
+        self.instruction = InstructionEmbedding(len(self.words), d, cfg.small.number_frequencies)
         self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.use_proprio else None
         self.type_embedding = nn.Embedding(8, d)
         self.calibration = (
             InContextCalibration(
-                self.obs_encoder.feature_dim, d, cfg.calibration_heads, cfg.calibration_ridge
+                self.obs_encoder.feature_dim,
+                d,
+                cfg.small.calibration_heads,
+                cfg.small.calibration_ridge,
             )
-            if cfg.context_calibration
+            if cfg.small.context_calibration
             else None
         )
         self.query_len = (
             cfg.image_tokens
-            + cfg.max_instruction_words
+            + cfg.small.max_instruction_words
             + int(cfg.use_proprio)
-            + int(cfg.context_calibration)
+            + int(cfg.small.context_calibration)
             + 1
         )
         self.tail_position = nn.Embedding(self.query_len + cfg.max_action_tokens, d)
         self.action_embedding = nn.Embedding(self.action_vocab + 1, d)
-        self.decoder = Decoder(d, cfg.n_layer, cfg.n_head, cfg.dropout)
+        self.decoder = Decoder(d, cfg.small.n_layer, cfg.small.n_head, cfg.small.dropout)
         self.head = nn.Linear(d, self.action_vocab + 1, bias=False)
         self.apply(_init_weights)
         # The observation-to-token MLP keeps PyTorch's default (fan-in) init: at std 0.02
@@ -131,7 +134,7 @@ class SmallICWM(ActionModel):
         features, tokens = self.obs_encoder(images)
         f_start, f_end = features[: b * n], features[b * n :]
         t_start, t_end = tokens[: b * n], tokens[b * n :]
-        if cfg.clip_layout == "fused":
+        if cfg.small.clip_layout == "fused":
             clip = self.clip_encoder(f_start, actions.flatten(0, 1), f_end)
             types = torch.full((self.tokens_per_clip,), CLIP, device=device)
         else:
@@ -147,10 +150,10 @@ class SmallICWM(ActionModel):
                 f_start.view(b, n, f_start.shape[-1]), f_end.view(b, n, f_end.shape[-1]), actions
             )
         return ContextCache(
-            clip.view(b, n, self.tokens_per_clip, cfg.d_model),
+            clip.view(b, n, self.tokens_per_clip, cfg.small.d_model),
             valid,
             None,
-            cfg.context_attention == "per_clip",
+            cfg.small.context_attention == "per_clip",
             motion,
             moves,
         )
@@ -202,7 +205,9 @@ class SmallICWM(ActionModel):
             rays = as_tensor(batch["ray_map"], device)
         features, obs = self.obs_encoder(query, rays)
         obs = obs + self.type_embedding.weight[QUERY]
-        ids, values = self.words.encode(self.instruction_texts(batch), cfg.max_instruction_words)
+        ids, values = self.words.encode(
+            self.instruction_texts(batch), cfg.small.max_instruction_words
+        )
         ids, values = ids.to(device), values.to(device)
         words = self.instruction(ids, values) + self.type_embedding.weight[INSTRUCTION]
         parts, valid = (
@@ -217,7 +222,7 @@ class SmallICWM(ActionModel):
                 )
                 seen = context.clip_valid.any(1)
             else:
-                token = torch.zeros(b, 1, cfg.d_model, device=device)
+                token = torch.zeros(b, 1, cfg.small.d_model, device=device)
                 seen = torch.zeros(b, dtype=torch.bool, device=device)
             parts.append(token + self.type_embedding.weight[CLIP])
             valid.append(seen[:, None])

@@ -8,23 +8,23 @@ and the LIBERO and Qwen presets.
 
 from __future__ import annotations
 
-import dataclasses
-
-from icwm.models.config import ModelConfig
+from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.models.qwen.config import QwenConfig
 from icwm.pipeline.config import DataStage, EvalStage, PipelineConfig, TokenizerStage, TrainStage
 
 _TINY_MODEL = ModelConfig(
     obs_mode="rgb",
-    clip_layout="fused",
-    d_model=32,
-    n_layer=1,
-    n_head=2,
-    conv_channels=(8, 8),
-    spatial_keypoints=4,
     n_context=2,
-    freeze_image_encoder=True,
-    clip_bilinear=True,
+    small=SmallBackboneConfig(
+        clip_layout="fused",
+        d_model=32,
+        n_layer=1,
+        n_head=2,
+        conv_channels=(8, 8),
+        spatial_keypoints=4,
+        freeze_image_encoder=True,
+        clip_bilinear=True,
+    ),
 )
 
 # LIBERO (DataStage.env="libero"): libero_object's instructions are "pick up the <item>
@@ -34,13 +34,10 @@ _LIBERO_WORDS = (
     "cheese", "salad", "dressing", "bbq", "sauce", "ketchup", "tomato", "butter", "milk",
     "chocolate", "pudding", "orange", "juice",
 )  # fmt: skip
-_LIBERO_SMALL = dataclasses.replace(
-    PipelineConfig().train.model,
-    instruction_vocab=ModelConfig().instruction_vocab + _LIBERO_WORDS,
+_LIBERO_SMALL = PipelineConfig().train.model.with_small(
+    instruction_vocab=SmallBackboneConfig().instruction_vocab + _LIBERO_WORDS
 )
-_LIBERO_TINY_MODEL = dataclasses.replace(
-    _TINY_MODEL, instruction_vocab=_LIBERO_SMALL.instruction_vocab
-)
+_LIBERO_TINY_MODEL = _TINY_MODEL.with_small(instruction_vocab=_LIBERO_SMALL.small.instruction_vocab)
 
 PRESETS: dict[str, PipelineConfig] = {
     # The paper's backbone end to end on a CPU: the tiny random Qwen2.5-VL (2 layers, 64
@@ -108,7 +105,7 @@ PRESETS: dict[str, PipelineConfig] = {
         out="runs/quickstart-large",
         data=DataStage(tasks="reach", episodes=1000),
         train=TrainStage(
-            model=dataclasses.replace(PipelineConfig().train.model, n_layer=4),
+            model=PipelineConfig().train.model.with_small(n_layer=4),
             steps=4000,
             batch_size=64,
         ),
@@ -125,12 +122,14 @@ PRESETS: dict[str, PipelineConfig] = {
         train=TrainStage(
             model=ModelConfig(
                 obs_mode="rgb",
-                clip_layout="fused",
-                d_model=256,
-                n_layer=6,
-                n_head=8,
-                conv_channels=(32, 64, 64),
-                spatial_keypoints=32,
+                small=SmallBackboneConfig(
+                    clip_layout="fused",
+                    d_model=256,
+                    n_layer=6,
+                    n_head=8,
+                    conv_channels=(32, 64, 64),
+                    spatial_keypoints=32,
+                ),
             ),
             steps=30_000,
             batch_size=256,
@@ -192,17 +191,19 @@ PRESETS: dict[str, PipelineConfig] = {
         train=TrainStage(
             model=ModelConfig(
                 obs_mode="keypoints",
-                clip_layout="fused",
-                d_model=64,
-                n_layer=2,
-                n_head=4,
-                keypoint_hidden=64,
-                keypoint_tokens=True,
-                keypoint_frequencies=4,
-                # without the products icwm's loss tracked mv's for all 700 steps (1.25 vs
-                # 1.24 at step 570, probe context); with them it fell below exp's (0.88 vs
-                # 0.94): offline runs of this preset's data, 2026-12-13.
-                clip_bilinear=True,
+                small=SmallBackboneConfig(
+                    clip_layout="fused",
+                    d_model=64,
+                    n_layer=2,
+                    n_head=4,
+                    keypoint_hidden=64,
+                    keypoint_tokens=True,
+                    keypoint_frequencies=4,
+                    # without the products icwm's loss tracked mv's for all 700 steps (1.25 vs
+                    # 1.24 at step 570, probe context); with them it fell below exp's (0.88 vs
+                    # 0.94): offline runs of this preset's data, 2026-12-13.
+                    clip_bilinear=True,
+                ),
             ),
             steps=700,
             batch_size=256,
@@ -285,13 +286,13 @@ PRESETS: dict[str, PipelineConfig] = {
         train=TrainStage(
             model=ModelConfig(
                 backbone="qwen",
-                qwen_path="Qwen/Qwen2.5-VL-3B-Instruct",
                 obs_mode="rgb",
                 image_size=224,
-                clip_layout="separate",
                 n_context=5,
                 chunk=5,
                 max_action_tokens=64,
+                small=SmallBackboneConfig(clip_layout="separate"),
+                qwen=QwenConfig(path="Qwen/Qwen2.5-VL-3B-Instruct"),
             ),
             steps=30_000,
             batch_size=32,

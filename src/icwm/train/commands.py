@@ -13,7 +13,7 @@ from pathlib import Path
 
 from icwm.data.dataset import DatasetConfig
 from icwm.errors import UserError
-from icwm.models.config import ModelConfig
+from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.train.config import TrainConfig
 
 # (dataset, encoder, its file's mtime) -> {(episode, view): features [L, F]}
@@ -21,7 +21,7 @@ _FEATURES: dict[tuple, dict] = {}
 
 
 def _features_key(cfg: TrainConfig) -> tuple:
-    from icwm.models.pretrain import WEIGHTS
+    from icwm.train.pretrain import WEIGHTS
 
     weights = Path(cfg.encoder_init) / WEIGHTS
     stamp = weights.stat().st_mtime_ns if weights.exists() else None
@@ -64,10 +64,10 @@ def run_training(cfg: TrainConfig) -> Path:
     set_seed(cfg.seed)  # python, numpy, torch (and cuda): model init is seeded
     model = build_model(cfg.model, tokenizer)
     if cfg.encoder_init:  # a resumed run then restores its own weights over these
-        from icwm.models.pretrain import load_encoder_init
+        from icwm.train.pretrain import load_encoder_init
 
         load_encoder_init(model, cfg.encoder_init)
-    if cfg.model.freeze_image_encoder and not cfg.random_crop:
+    if cfg.model.small.freeze_image_encoder and not cfg.random_crop:
         # A frozen encoder's features of a frame never change: compute each one once, and
         # once per process (the pipeline trains mv, exp and icwm in one). Random crops
         # change the frames every step, so they are then encoded on the fly.
@@ -96,9 +96,9 @@ PRESETS: dict[str, TrainConfig] = {
             backbone="qwen",
             obs_mode="rgb",
             image_size=224,
-            clip_layout="separate",
             n_context=5,
             chunk=5,
+            small=SmallBackboneConfig(clip_layout="separate"),
         ),
         data=DatasetConfig(path="data/libero", obs_mode="rgb", n_context=5, chunk=5),
         tokenizer="data/tokenizer",
@@ -119,7 +119,9 @@ PRESETS: dict[str, TrainConfig] = {
     # that left the no-information plateau after ~200 steps on this CPU (MISSION.md).
     "cpu-small": TrainConfig(
         model=ModelConfig(
-            variant="icwm", obs_mode="keypoints", clip_layout="fused", d_model=128, n_layer=4
+            variant="icwm",
+            obs_mode="keypoints",
+            small=SmallBackboneConfig(clip_layout="fused", d_model=128, n_layer=4),
         ),
         # in_memory: keypoints are small, and reading 2N+1 frames per sample from zarr
         # otherwise costs more than the model step (measured: ~30 ms/sample, shared cores).
@@ -140,9 +142,7 @@ PRESETS: dict[str, TrainConfig] = {
             variant="icwm",
             obs_mode="rgb",
             image_size=64,
-            clip_layout="fused",
-            d_model=128,
-            n_layer=2,
+            small=SmallBackboneConfig(clip_layout="fused", d_model=128, n_layer=2),
         ),
         data=DatasetConfig(path="data/reach", obs_mode="rgb", in_memory=True),
         tokenizer="data/tokenizer",

@@ -81,7 +81,7 @@ class TrainConfig:
             raise UserError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise UserError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
-        if self.model.freeze_image_encoder and not self.encoder_init:
+        if self.model.small.freeze_image_encoder and not self.encoder_init:
             raise UserError(
                 "model.freeze_image_encoder keeps the conv stem fixed: pass --encoder-init "
                 "with a pretrained encoder (icwm train encoder), or unfreeze it"
@@ -117,7 +117,12 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 
 def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
     """Rebuild dataclass ``cls`` from ``config_to_dict`` output; unknown keys are an error
-    (a config from a newer or different version should not load silently)."""
+    (a config from a newer or different version should not load silently). A class with a
+    ``upgrade_dict(data) -> data`` classmethod first brings older saved shapes up to date
+    (``ModelConfig``: the flat fields of checkpoints written before ``ModelConfig.small``)."""
+    upgrade = getattr(cls, "upgrade_dict", None)  # a config that changed shape (ModelConfig)
+    if upgrade is not None:
+        data = upgrade(data)
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names

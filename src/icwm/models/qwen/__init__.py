@@ -19,18 +19,19 @@ __all__ = ["QwenConfig", "build_qwen_model"]
 def build_qwen_model(model_cfg: Any, tokenizer: Any, qwen_cfg: QwenConfig | None = None):
     """A QwenActionModel for ``model_cfg`` (an icwm ModelConfig) and the action tokenizer.
 
-    The Qwen settings come from ``qwen_cfg``, else ``model_cfg.qwen`` if the ModelConfig has
-    that field, else defaults with ``model_cfg.image_size``; the checkpoint directory from
-    ``model_cfg.qwen_path`` (or ``QwenConfig.path``).
+    The Qwen settings come from ``qwen_cfg``, else ``model_cfg.qwen``; the checkpoint
+    directory from their ``path`` (``model_cfg.qwen.path`` where ``qwen_cfg`` has none); an
+    image_size of 0 means ``model_cfg.image_size``.
     """
     _check_transformers()
     from icwm.models.qwen.loading import load_backbone
 
     _check_obs_mode(model_cfg)
-    qcfg = qwen_cfg or getattr(model_cfg, "qwen", None) or QwenConfig()
+    qcfg = qwen_cfg or model_cfg.qwen
+    if not qcfg.path and model_cfg.qwen.path:
+        qcfg = dataclasses.replace(qcfg, path=model_cfg.qwen.path)
     qcfg = resolve_image_size(qcfg, model_cfg)
-    path = getattr(model_cfg, "qwen_path", None) or qcfg.path
-    backbone, hf_tokenizer, spec = load_backbone(qcfg, path)
+    backbone, hf_tokenizer, spec = load_backbone(qcfg, qcfg.path)
     return assemble_qwen_model(backbone, hf_tokenizer, spec, tokenizer, model_cfg, qcfg)
 
 

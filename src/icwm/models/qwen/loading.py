@@ -29,8 +29,8 @@ _DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torc
 def check_checkpoint_dir(path: str | None) -> Path:
     if not path:
         raise ValueError(
-            "the qwen backbone needs a local Qwen2.5-VL directory: set ModelConfig.qwen_path "
-            "(or QwenConfig.path), e.g. to a copy of Qwen2.5-VL-3B-Instruct; no hub downloads"
+            "the qwen backbone needs a local Qwen2.5-VL directory: set ModelConfig.qwen.path "
+            "(--model.qwen.path), e.g. to a copy of Qwen2.5-VL-3B-Instruct; no hub downloads"
         )
     directory = Path(path).expanduser()
     missing = [

@@ -1,5 +1,9 @@
 """A self-contained synthetic ``reach`` in keypoints mode, for model tests and benchmarks.
 
+Training-side (it reads the env's camera geometry, which models may not import):
+``SyntheticReach`` makes batches, ``train_quick`` fits a model on them and
+``rollout_success`` runs it in closed loop.
+
 It mimics the tabletop's geometry without MuJoCo: an end-effector point and three colored
 target points in the robot base frame, seen as their pixel projections through an orbit
 camera at azimuth psi (``icwm.envs.psi.CameraConfig``). There is no base keypoint and no
@@ -27,7 +31,11 @@ import math
 import numpy as np
 
 from icwm.envs.psi import CameraConfig
+from icwm.models.uniform import UniformTokenizer
 from icwm.types import ACTION_DIM
+
+__all__ = ["COLORS", "SyntheticReach", "UniformTokenizer", "expert_chunk", "rollout_success",
+           "train_quick"]  # fmt: skip
 
 COLORS = ("red", "green", "blue")
 STEP_M = 0.05  # metres moved by a unit action
@@ -156,24 +164,6 @@ class SyntheticReach:
                 ]
             ),
         }
-
-
-class UniformTokenizer:
-    """Stand-in action tokenizer (``n_bins`` bins per value in [-1, 1], time-major), so the
-    model's tests do not depend on ``icwm.tokenizers``."""
-
-    def __init__(self, chunk: int, n_bins: int = 21):
-        self.chunk, self.vocab_size = chunk, n_bins
-
-    def encode(self, chunk: np.ndarray) -> list[int]:
-        scaled = (np.clip(chunk, -1, 1) + 1) / 2 * (self.vocab_size - 1)
-        return np.rint(scaled).astype(int).ravel().tolist()
-
-    def decode(self, ids) -> np.ndarray:
-        values = np.zeros(self.chunk * ACTION_DIM)
-        ids = np.asarray(ids[: len(values)], dtype=float)
-        values[: len(ids)] = ids / (self.vocab_size - 1) * 2 - 1
-        return values.reshape(self.chunk, ACTION_DIM)
 
 
 def train_quick(

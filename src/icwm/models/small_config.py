@@ -1,0 +1,159 @@
+"""SmallBackboneConfig: the settings of the small CPU backbone (``icwm.models.small``).
+
+``ModelConfig.small`` holds them: the transformer's width and depth, the observation and
+clip encoders, the in-context calibration token and the instruction vocabulary. Qwen
+ignores all of them (its own settings are ``ModelConfig.qwen``, ``icwm.models.qwen.config``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+CLIP_LAYOUTS = ("fused", "separate")
+CONTEXT_ATTENTIONS = ("per_clip", "causal")
+
+# Words of the tabletop instructions (colors, objects, verbs) and of the EXP camera text.
+# Deterministic, so a model rebuilt from its config has the same embedding rows; words
+# outside it map to <unk>, numbers to <num> (see icwm.models.text).
+DEFAULT_INSTRUCTION_VOCAB: tuple[str, ...] = tuple(
+    sorted(
+        set(
+            [
+                "a",
+                "above",
+                "and",
+                "at",
+                "azimuth",
+                "basket",
+                "bin",
+                "black",
+                "block",
+                "blue",
+                "bowl",
+                "box",
+                "camera",
+                "cube",
+                "cylinder",
+                "elevation",
+                "gray",
+                "green",
+                "gripper",
+                "in",
+                "into",
+                "it",
+                "move",
+                "of",
+                "on",
+                "onto",
+                "orange",
+                "pick",
+                "place",
+                "plate",
+                "purple",
+                "push",
+                "put",
+                "red",
+                "reach",
+                "the",
+                "to",
+                "toward",
+                "white",
+                "yellow",
+                "zone",
+            ]
+        )
+    )
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class SmallBackboneConfig:
+    """The small backbone's architecture (``--model.small.d-model 64`` on the CLI)."""
+
+    # Context. fused = one clip encoder over [enc(o_s), a, enc(o_e), enc(o_e)-enc(o_s)]
+    # (what learns on a CPU); separate = the paper's tokens for o_s, a and o_e.
+    clip_layout: Literal["fused", "separate"] = "fused"
+    clip_tokens: int = 1  # tokens a fused clip emits
+    clip_delta: bool = True  # fused: also feed enc(o_e) - enc(o_s)
+    # fused: also feed the outer product of the clip's summed action (6 motion dims) with
+    # enc(o_e) - enc(o_s). The image motion is close to linear in the commanded motion with
+    # a matrix set by the viewpoint (a least-squares fit of it named the training view of
+    # 5 random keypoint probes 100% of the time); the products make that matrix linear in
+    # the clip encoder's input instead of something its MLP has to discover.
+    clip_bilinear: bool = False
+    # per_clip: a context token sees only its own clip, so each clip's key/values can be
+    # cached once per pool clip and any resampled subset reused; causal: the plain prefix.
+    context_attention: Literal["per_clip", "causal"] = "per_clip"
+    # One more query token: a ridge regression of the clips' commands on their feature
+    # motions, applied to learned directions of the query's features (the command that
+    # this camera's clips say moves the image that way; icwm.models.calibration). Every
+    # variant builds it (equal parameters); only a model given clips can use it.
+    context_calibration: bool = False
+    calibration_heads: int = 4
+    calibration_ridge: float = 0.1  # relative to the clips' mean squared feature motion
+
+    # Transformer decoder.
+    d_model: int = 128
+    n_layer: int = 4
+    n_head: int = 4
+    dropout: float = 0.0
+
+    # Observation encoders.
+    conv_channels: tuple[int, ...] = (16, 32, 32)
+    spatial_keypoints: int = 16  # learned spatial-softmax keypoints per image (rgb)
+    # rgb: keep the conv stem and its spatial softmax fixed (no gradient, no backward
+    # pass), as a pretrained vision tower is often kept frozen; needs an encoder_init.
+    # The stem's backward pass was most of an RGB step's cost on the CPU.
+    freeze_image_encoder: bool = False
+    tokens_per_image: int = 1
+    keypoint_hidden: int = 128  # MLP width of the keypoints-mode encoder
+    # keypoints: Fourier features sin/cos(2^k pi x), k < keypoint_frequencies, of every
+    # coordinate beside the raw value (0: raw coordinates only)
+    keypoint_frequencies: int = 0
+    # keypoints: one token per keypoint (an MLP of its coordinates plus a learned embedding
+    # of its index) instead of ``tokens_per_image`` tokens from one MLP over all K points
+    keypoint_tokens: bool = False
+
+    # Instruction.
+    instruction_vocab: tuple[str, ...] = DEFAULT_INSTRUCTION_VOCAB
+    max_instruction_words: int = 16
+    number_frequencies: int = 8  # Fourier features of a <num> value
+
+    def __post_init__(self) -> None:
+        for name, valid in (
+            ("clip_layout", CLIP_LAYOUTS),
+            ("context_attention", CONTEXT_ATTENTIONS),
+        ):
+            value = getattr(self, name)
+            if value not in valid:
+                raise ValueError(f"SmallBackboneConfig.{name}={value!r} is not one of {valid}")
+        positive = [
+            "clip_tokens",
+            "d_model",
+            "n_layer",
+            "n_head",
+            "spatial_keypoints",
+            "tokens_per_image",
+            "keypoint_hidden",
+            "max_instruction_words",
+            "number_frequencies",
+        ]
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(
+                    f"SmallBackboneConfig.{name} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.d_model % self.n_head:
+            raise ValueError(f"d_model={self.d_model} must be divisible by n_head={self.n_head}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not self.conv_channels or min(self.conv_channels) < 1:
+            raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
+        if self.calibration_heads < 1 or self.calibration_ridge <= 0:
+            raise ValueError(
+                f"need calibration_heads >= 1 and calibration_ridge > 0, got "
+                f"{self.calibration_heads}, {self.calibration_ridge}"
+            )
+        if self.clip_bilinear and self.clip_layout != "fused":
+            raise ValueError("clip_bilinear feeds the fused clip encoder: clip_layout='fused' only")
