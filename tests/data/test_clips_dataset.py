@@ -183,29 +183,3 @@ def test_frame_reader_reads_keypoints_of_one_frame_episodes(store_factory, tmp_p
             ref = store.view_array(eid, psi.key, "keypoints")[...]
             assert reader.frame(eid, psi.key, 0)[0, 0] == v
             np.testing.assert_array_equal(reader.frame(eid, psi.key, 0), ref[0])
-
-
-def test_encode_frames_swaps_every_frame_for_its_features(small_store):
-    """A frozen encoder's features replace the frames once: queries, segment clips and
-    probe pools all carry encode(frame), and the rest of the sample is unchanged."""
-    store, rig = small_store
-
-    def encode(frames):  # [L, 8, 8, 3] -> [L, 3]: the (view, episode, t) tag, as float
-        return frames[:, 0, 0, :].astype(np.float32) + 0.5
-
-    cfg = DatasetConfig(path=str(store.root), views="stored", n_context=2, in_memory=True)
-    raw, ds = DemoDataset(cfg), DemoDataset(cfg)
-    ds.encode_frames(encode)
-    for i in (0, 17, len(ds) - 1):
-        a, b = raw[i], ds[i]
-        assert b["query_obs"].shape == (3,) and b["context_start"].shape == (2, 3)
-        tag = a["query_obs"][:, 0, 0].numpy().astype(np.float32) + 0.5  # [3, H, W] image
-        np.testing.assert_array_equal(b["query_obs"].numpy(), tag)
-        np.testing.assert_array_equal(
-            b["context_end"].numpy(), a["context_end"][:, :, 0, 0].numpy() + 0.5
-        )
-        assert torch.equal(a["actions"], b["actions"]) and a["psi_key"] == b["psi_key"]
-    with pytest.raises(ValueError, match="already encoded"):
-        ds.encode_frames(encode)
-    with pytest.raises(ValueError, match="in_memory"):
-        DemoDataset(DatasetConfig(path=str(store.root), views="stored")).encode_frames(encode)

@@ -78,9 +78,7 @@ def rgb_batch(n: int = 3, seed: int = 0) -> dict:
     }
 
 
-@pytest.mark.parametrize(
-    "cfg", [KEYPOINTS, RGB, KEYPOINTS.with_small(keypoint_tokens=True)]
-)
+@pytest.mark.parametrize("cfg", [KEYPOINTS, RGB, KEYPOINTS.with_small(keypoint_tokens=True)])
 def test_parameters_are_mvs_plus_the_wider_first_layer(cfg):
     mv = make(dataclasses.replace(cfg, variant="mv"))
     ray = make(cfg)
@@ -115,8 +113,10 @@ def test_frozen_features_and_images_give_the_same_tokens():
     feats = model.obs_encoder.frame_features(b["query_obs"].permute(0, 2, 3, 1).numpy())
     with torch.no_grad():
         from_images = model(b)[0]
-        from_features = model({**b, "query_obs": torch.from_numpy(feats)})[0]
+        from_features = model({**b, "query_features": torch.from_numpy(feats)})[0]
     torch.testing.assert_close(from_images, from_features)
+    with pytest.raises(ValueError, match="need a frozen image encoder"):
+        make(RGB)({**b, "query_features": torch.from_numpy(feats)})
 
 
 def test_keypoints_read_the_ray_through_their_point():

@@ -110,13 +110,19 @@ def test_frozen_encoder_takes_its_features_in_place_of_images_and_gets_no_gradie
     images = {**common, "query_obs": chw(query), "context_start": chw(start),
               "context_end": chw(end)}  # fmt: skip
     feats = model.obs_encoder.frame_features
+    clip_feats = lambda x: torch.from_numpy(feats(x.reshape(6, 8, 8, 3)).reshape(3, 2, -1))  # noqa: E731
     features = {
-        **common, "query_obs": torch.from_numpy(feats(query)),
-        "context_start": torch.from_numpy(feats(start.reshape(6, 8, 8, 3)).reshape(3, 2, -1)),
-        "context_end": torch.from_numpy(feats(end.reshape(6, 8, 8, 3)).reshape(3, 2, -1)),
+        **images, "query_features": torch.from_numpy(feats(query)),
+        "context_start_features": clip_feats(start), "context_end_features": clip_feats(end),
     }  # fmt: skip
     loss_images, loss_features = model.loss(images), model.loss(features)
     torch.testing.assert_close(loss_images, loss_features)
+    # the features keys are what is read: other features give another loss
+    other = {**features, "query_features": features["query_features"] + 0.5}
+    assert not torch.allclose(model.loss(other), loss_features)
+    # no guessing from the tensor: features where images belong are refused
+    with pytest.raises(ValueError, match="query_obs has shape"):
+        model.loss({**images, "query_obs": features["query_features"]})
     loss_images.backward()
     assert all(p.grad is None for p in model.obs_encoder.backbone.parameters())
     assert model.obs_encoder.to_tokens[0].weight.grad is not None  # the rest trains

@@ -3,8 +3,6 @@ model reading (pool, context_index) computes exactly what it computes on the gat
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch

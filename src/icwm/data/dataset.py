@@ -116,7 +116,6 @@ class DemoDataset(torch.utils.data.Dataset):
                 raise UserError(f"DatasetConfig.{name} must be positive, got {getattr(cfg, name)}")
         self.cfg = cfg
         self.epoch = 0
-        self.obs_are_features = False  # encode_frames: frames replaced by encoder features
         store = EpisodeStore(cfg.path)
         episodes = store.episode_ids()
         if cfg.tasks is not None:
@@ -175,22 +174,10 @@ class DemoDataset(torch.utils.data.Dataset):
                 sources[k] = SegmentClips(k, psi, self.reader, eps, cfg.clip_steps)
         return ClipSampler(sources)
 
-    def encode_frames(self, encode: Any, memo: dict | None = None) -> None:
-        """Replace every frame by ``encode(frames [L, H, W, 3] uint8) -> [L, F] float32``,
-        once: what a frozen image encoder computes for a frame never changes, so training
-        need not run it 2N+1 times per sample and step. Samples then carry features [F]
-        (and context features [N, F]) where they carried images. ``memo``: see
-        ``FrameReader.map_loaded`` (results of the same ``encode`` on this store only)."""
-        if not self.cfg.in_memory:
-            raise ValueError("encode_frames needs DatasetConfig.in_memory=True (views in RAM)")
-        if self.obs_are_features:
-            raise ValueError("the frames are already encoded")
-        self.reader.map_loaded(encode, memo)
-        for source in self.sampler.sources.values() if self.sampler else ():
-            if isinstance(source, ProbeClips):
-                p = source.pool
-                source.pool = ClipPool(encode(p.start_obs), p.actions, encode(p.end_obs), p.psi)
-        self.obs_are_features = True
+    def probe_pools(self) -> list[ClipPool]:
+        """The recorded probe pools the sampler draws context from (in RAM)."""
+        sources = self.sampler.sources.values() if self.sampler else ()
+        return [s.pool for s in sources if isinstance(s, ProbeClips)]
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -199,8 +186,8 @@ class DemoDataset(torch.utils.data.Dataset):
         return len(self.index)
 
     def _obs(self, x: np.ndarray) -> torch.Tensor:
-        """[..., H, W, 3] uint8 -> [..., 3, H, W]; keypoints and features unchanged."""
-        if self.cfg.obs_mode == "rgb" and not self.obs_are_features:
+        """[..., H, W, 3] uint8 -> [..., 3, H, W]; keypoints unchanged."""
+        if self.cfg.obs_mode == "rgb":
             return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, -3)))
         return torch.from_numpy(np.asarray(x, dtype=np.float32))
 
@@ -233,6 +220,24 @@ class DemoDataset(torch.utils.data.Dataset):
         }
         assert sample.keys() == SAMPLE_KEYS.keys()
         return sample
+
+
+class TransformedDataset(torch.utils.data.Dataset):
+    """``dataset[i]`` passed through ``transform(sample) -> sample`` (e.g. one that adds
+    keys, as ``icwm.train.features.FrozenFeatures``); epochs are forwarded."""
+
+    def __init__(self, dataset: Any, transform: Any):
+        self.dataset, self.transform = dataset, transform
+
+    def set_epoch(self, epoch: int) -> None:
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.transform(self.dataset[i])
 
 
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:

@@ -85,18 +85,10 @@ class FrameReader:
             self._open.pop((e, k), None)
         return sum(a.nbytes for a in self._ram.values())
 
-    def map_loaded(self, fn: Any, memo: dict | None = None) -> None:
-        """Replace every in-RAM view ``[L, ...obs]`` by ``fn(all frames)[its rows]`` (e.g.
-        features [L, F]); one call over every frame, so ``fn`` can batch across views.
-        ``memo`` {(episode, view): result} is read first and filled with what was computed."""
-        memo = {} if memo is None else memo
-        pairs = [p for p in self._ram if p not in memo]
-        if pairs:
-            lengths = [len(self._ram[p]) for p in pairs]
-            out = fn(np.concatenate([self._ram[p] for p in pairs]))
-            memo.update(zip(pairs, np.split(out, np.cumsum(lengths)[:-1]), strict=True))
-        for p in self._ram:
-            self._ram[p] = memo[p]
+    def loaded_views(self) -> dict[tuple[str, str], np.ndarray]:
+        """The views ``load_views`` holds in RAM: {(episode id, view key): [L, ...obs]}
+        (a new dict of the same arrays; do not write to them)."""
+        return dict(self._ram)
 
     def _array(self, episode_id: str, key: str) -> Any:
         arr = self._ram.get((episode_id, key))

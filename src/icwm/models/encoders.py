@@ -155,8 +155,6 @@ class ObsEncoder(nn.Module):
 
     def check(self, obs: torch.Tensor, what: str) -> None:
         cfg = self.cfg
-        if self._is_features(obs):
-            return
         if cfg.obs_mode == "rgb":
             expected = (3, cfg.image_size, cfg.image_size)
         else:
@@ -167,14 +165,24 @@ class ObsEncoder(nn.Module):
                 f"{', '.join(map(str, expected))}] for obs_mode={cfg.obs_mode!r}"
             )
 
-    def _is_features(self, obs: torch.Tensor) -> bool:
-        """A frozen encoder's precomputed features [..., F] (float; images are uint8)."""
-        return self.frozen and obs.is_floating_point() and obs.shape[-1:] == (self.feature_dim,)
+    def check_features(self, features: torch.Tensor, what: str) -> None:
+        """Precomputed features [..., F] are only for a frozen encoder (``frame_features``)."""
+        if not self.frozen:
+            raise ValueError(
+                f"{what}: precomputed features need a frozen image encoder "
+                "(freeze_image_encoder); this one trains, so it must see the images"
+            )
+        if features.shape[-1:] != (self.feature_dim,) or not features.is_floating_point():
+            raise ValueError(
+                f"{what} has shape {tuple(features.shape)} ({features.dtype}), expected "
+                f"float [..., {self.feature_dim}] (ObsEncoder.frame_features)"
+            )
 
     @torch.no_grad()
     def frame_features(self, frames: np.ndarray, batch: int = 256) -> np.ndarray:
         """Frozen encoder: frames [L, H, W, 3] uint8 -> features [L, F] float32 (numpy),
-        which ``forward`` then accepts in place of the images (training reads them once)."""
+        which ``forward(features=...)`` takes instead of the images (training computes them
+        once: ``icwm.train.features``)."""
         if not self.frozen:
             raise ValueError("frame_features is for a frozen encoder (freeze_image_encoder)")
         device = next(self.to_tokens.parameters()).device
@@ -198,13 +206,19 @@ class ObsEncoder(nn.Module):
         return read_rays(rays.float(), points, align_corners=self.cfg.obs_mode == "rgb")
 
     def forward(
-        self, obs: torch.Tensor, rays: torch.Tensor | None = None
+        self,
+        obs: torch.Tensor | None = None,
+        rays: torch.Tensor | None = None,
+        features: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs: images [M, 3, H, W] (uint8) or keypoints [M, K, 2]; a frozen encoder also
-        takes its precomputed features [M, F] (``frame_features``). rays: [M, 6, H', W']
-        ray maps of the images' cameras (exp_ray only; any H', W')."""
-        if self._is_features(obs):
-            features = obs
+        """obs: images [M, 3, H, W] (uint8) or keypoints [M, K, 2]; or, for a frozen
+        encoder, ``features`` [M, F] precomputed by ``frame_features`` instead (exactly one
+        of the two). rays: [M, 6, H', W'] ray maps of the images' cameras (exp_ray only;
+        any H', W')."""
+        if (obs is None) == (features is None):
+            raise ValueError("ObsEncoder takes obs or precomputed features (one of the two)")
+        if features is not None:
+            self.check_features(features, "features")
         else:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
                 features = self.backbone(obs)
@@ -217,7 +231,7 @@ class ObsEncoder(nn.Module):
                 own = torch.cat([own, ray_feats], dim=-1)
             return features, self.to_tokens(own) + self.keypoint_index
         x = features if ray_feats is None else torch.cat([features, ray_feats.flatten(1)], 1)
-        tokens = self.to_tokens(x).view(len(obs), self.cfg.image_tokens, self.cfg.small.d_model)
+        tokens = self.to_tokens(x).view(len(x), self.cfg.image_tokens, self.cfg.small.d_model)
         return features, tokens
 
 

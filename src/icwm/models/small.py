@@ -127,11 +127,19 @@ class SmallICWM(ActionModel):
             if mask is None
             else as_tensor(mask, device).bool()
         )
-        self.obs_encoder.check(start, "context_start")
-        self.obs_encoder.check(end, "context_end")
-        # One encoder call for every clip image (start and end frames together).
-        images = torch.cat([start.flatten(0, 1), end.flatten(0, 1)])
-        features, tokens = self.obs_encoder(images)
+        # One encoder call for every clip image (start and end frames together). Frozen
+        # features precomputed for the batch (icwm.train.features) stand in for the images.
+        if batch.get("context_start_features") is not None:
+            start = as_tensor(batch["context_start_features"], device)
+            end = as_tensor(batch["context_end_features"], device)
+            joined = torch.cat([start.flatten(0, 1), end.flatten(0, 1)])
+            self.obs_encoder.check_features(joined, "context_start/end_features")
+            features, tokens = self.obs_encoder(features=joined)
+        else:
+            self.obs_encoder.check(start, "context_start")
+            self.obs_encoder.check(end, "context_end")
+            images = torch.cat([start.flatten(0, 1), end.flatten(0, 1)])
+            features, tokens = self.obs_encoder(images)
         f_start, f_end = features[: b * n], features[b * n :]
         t_start, t_end = tokens[: b * n], tokens[b * n :]
         if cfg.small.clip_layout == "fused":
@@ -192,8 +200,12 @@ class SmallICWM(ActionModel):
         """-> tokens [B, query_len, d] and key validity [B, query_len]. ``context`` (the
         run cache, batch B) feeds the calibration token; without it that token is masked."""
         cfg, device = self.cfg, self.device
-        query = as_tensor(batch["query_obs"], device)
-        self.obs_encoder.check(query, "query_obs")
+        precomputed = batch.get("query_features") is not None
+        query = as_tensor(batch["query_features" if precomputed else "query_obs"], device)
+        if precomputed:
+            self.obs_encoder.check_features(query, "query_features")
+        else:
+            self.obs_encoder.check(query, "query_obs")
         b = len(query)
         rays = None
         if self.variant == "exp_ray":  # the camera, as a ray map only (no camera words)
@@ -203,7 +215,10 @@ class SmallICWM(ActionModel):
                     "map of each query's camera (icwm.envs.raymap.ray_map)"
                 )
             rays = as_tensor(batch["ray_map"], device)
-        features, obs = self.obs_encoder(query, rays)
+        if precomputed:
+            features, obs = self.obs_encoder(rays=rays, features=query)
+        else:
+            features, obs = self.obs_encoder(query, rays)
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(
             self.instruction_texts(batch), cfg.small.max_instruction_words

@@ -28,6 +28,9 @@ import numpy as np
 import torch
 
 IGNORE_INDEX = -100
+# Per-clip batch keys [B, N, ...] (FrozenFeatures adds the two *_features ones).
+CONTEXT_KEYS = ("context_start", "context_actions", "context_end", "context_mask",
+                "context_start_features", "context_end_features")  # fmt: skip
 
 
 def epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:
@@ -173,7 +176,8 @@ class SharedContextPool:
     each pool clip is encoded once, and row j of the view reads pool clips (j + r) mod P,
     r < N (distinct clips, a different combination per row; no RNG, so an exact resume
     sees the same batch). The model gets ``context_start`` / ``context_actions`` /
-    ``context_end`` / ``context_mask`` as one pool [1, P, ...] and ``context_index`` [B, N]
+    ``context_end`` / ``context_mask`` (and frozen features, ``context_*_features``) as one
+    pool [1, P, ...] and ``context_index`` [B, N]
     into it (``SmallICWM.encode_context``). Across steps every clip is still drawn.
     """
 
@@ -200,8 +204,9 @@ class SharedContextPool:
                 index[b] = offset + (j + torch.arange(n)) % len(clips)
         rows_t = torch.tensor([b for b, _ in pool_rows])
         clips_t = torch.tensor([c for _, c in pool_rows])
-        for name in ("context_start", "context_actions", "context_end", "context_mask"):
-            batch[name] = batch[name][rows_t, clips_t][None]
+        for name in CONTEXT_KEYS:
+            if name in batch:  # the *_features keys only with frozen features
+                batch[name] = batch[name][rows_t, clips_t][None]
         batch["context_index"] = index
         return batch
 

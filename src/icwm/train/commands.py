@@ -16,17 +16,6 @@ from icwm.errors import UserError
 from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.train.config import TrainConfig
 
-# (dataset, encoder, its file's mtime) -> {(episode, view): features [L, F]}
-_FEATURES: dict[tuple, dict] = {}
-
-
-def _features_key(cfg: TrainConfig) -> tuple:
-    from icwm.train.pretrain import WEIGHTS
-
-    weights = Path(cfg.encoder_init) / WEIGHTS
-    stamp = weights.stat().st_mtime_ns if weights.exists() else None
-    return (str(Path(cfg.data.path).resolve()), str(Path(cfg.encoder_init).resolve()), stamp)
-
 
 def run_training(cfg: TrainConfig) -> Path:
     """Train (or resume) the run ``cfg.out``; returns the run directory."""
@@ -67,16 +56,22 @@ def run_training(cfg: TrainConfig) -> Path:
         from icwm.train.pretrain import load_encoder_init
 
         load_encoder_init(model, cfg.encoder_init)
+    psis = dataset.psis
     if cfg.model.small.freeze_image_encoder and not cfg.random_crop:
         # A frozen encoder's features of a frame never change: compute each one once, and
-        # once per process (the pipeline trains mv, exp and icwm in one). Random crops
-        # change the frames every step, so they are then encoded on the fly.
-        memo = _FEATURES.setdefault(_features_key(cfg), {})
-        dataset.encode_frames(model.obs_encoder.frame_features, memo)
+        # once per process (the pipeline trains mv, exp and icwm in one: FROZEN_FEATURES).
+        # Random crops change the frames every step, so they are then encoded on the fly.
+        from icwm.data.dataset import TransformedDataset
+        from icwm.train.features import FrozenFeatures, features_cache_key
+
+        encoder = model.obs_encoder
+        key = features_cache_key(cfg.data.path, encoder.backbone)
+        features = FrozenFeatures.compute(dataset, encoder.frame_features, key)
+        dataset = TransformedDataset(dataset, features)
     if cfg.model.variant == "exp_ray":  # each sample's camera as a ray map (psi_key -> psi)
         from icwm.train.batches import RayMapCollate
 
-        collate = RayMapCollate(collate, dataset.psis, cfg.model.image_size)
+        collate = RayMapCollate(collate, psis, cfg.model.image_size)
     return fit(cfg, model, dataset, collate, tokenizer)
 
 
