@@ -49,7 +49,8 @@ class TinyRgbSamples:
 
 
 @pytest.mark.slow  # three optimiser steps of the loop plus a checkpoint: ~20-60 s here
-def test_fit_checkpoint_and_reload_the_qwen_backbone(tmp_path):
+@pytest.mark.parametrize("lora_rank", [0, 4])
+def test_fit_checkpoint_and_reload_the_qwen_backbone(tmp_path, lora_rank):
     checkpoint = write_tiny_checkpoint(tmp_path / "tiny-qwen")
     tokenizer = BinningTokenizer(time_horizon=5, action_dim=7, normalizer=None, n_bins=32)
     tokenizer.save(tmp_path / "tok")
@@ -59,7 +60,7 @@ def test_fit_checkpoint_and_reload_the_qwen_backbone(tmp_path):
         obs_mode="rgb",
         image_size=56,
         n_context=2,
-        qwen=QwenConfig(path=str(checkpoint)),
+        qwen=QwenConfig(path=str(checkpoint), lora_rank=lora_rank),
     )
     cfg = TrainConfig(
         model=model_cfg,
@@ -76,7 +77,9 @@ def test_fit_checkpoint_and_reload_the_qwen_backbone(tmp_path):
     torch.manual_seed(0)
     model = build_model(model_cfg, tokenizer)
     run = fit(cfg, model, TinyRgbSamples(), collate, tokenizer)
-    reloaded, _, _ = load_model(run)
+    reloaded, _, saved = load_model(run)
+    assert saved.model.qwen.lora_rank == lora_rank  # saved in config.json, rebuilt from it
+    assert reloaded.cfg.qwen.lora_rank == lora_rank
     batch = collate([TinyRgbSamples()[0]])
     assert reloaded.generate(batch, max_new_tokens=4) == model.eval().generate(
         batch, max_new_tokens=4

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -75,6 +77,8 @@ def test_features_are_added_under_their_own_keys_and_the_images_stay(tagged_stor
         torch.testing.assert_close(
             out["context_end_features"], raw["context_end"][:, :, 0, 0].float() + 0.5
         )
+    again = pickle.loads(pickle.dumps(wrapped))  # what a DataLoader worker receives
+    assert torch.equal(again[5]["context_start_features"], wrapped[5]["context_start_features"])
     unknown = {**ds[0], "query_obs": torch.zeros(3, 8, 8, dtype=torch.uint8)}
     with pytest.raises(KeyError, match="query_obs: an image without precomputed features"):
         features(unknown)
@@ -117,3 +121,14 @@ def test_a_shared_context_pool_carries_the_clip_features_along(tagged_store):
     assert feats.shape[:2] == pool.shape[:2] == (1, 3)
     torch.testing.assert_close(feats[0], pool[0, :, :, 0, 0].float() + 0.5)
     assert index.shape == (4, 2)
+
+
+def test_a_repeated_frame_is_one_row_and_a_key_collision_is_refused(tagged_store, monkeypatch):
+    import icwm.train.features as features_module
+
+    ds = _dataset(tagged_store)
+    plain = FrozenFeatures.compute(ds, CountingEncoder(), ("r",), FeatureCache("t", 1))
+    assert len(plain.index) == len(plain.features) == 2 * (10 + 12)  # all frames differ
+    monkeypatch.setattr(features_module, "frame_key", lambda chw: 0)  # every frame one key
+    with pytest.raises(ValueError, match="two different frames share a key"):
+        FrozenFeatures.compute(ds, CountingEncoder(), ("c",), FeatureCache("t", 1))

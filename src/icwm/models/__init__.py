@@ -1,7 +1,11 @@
 """icwm.models: the ICWM sequence model, its MV/EXP baselines and the context cache.
 
 ``build_model(cfg, tokenizer)`` is the one constructor the trainer, evaluator and server
-use; the backbone (the small CPU transformer or Qwen2.5-VL) is picked by ``cfg.backbone``.
+use; the backbone (the small CPU transformer or Qwen2.5-VL) is picked by ``cfg.backbone``
+and configured by its own sub-config (``cfg.small``: ``SmallBackboneConfig``; ``cfg.qwen``:
+``QwenConfig``). Models import nothing of icwm but ``icwm.types``: no envs, no data (what
+reads the store or the simulator's cameras lives in ``icwm.train``); ``icwm.models.pretrain``
+is a deprecated alias of ``icwm.train.pretrain``, kept for one release.
 """
 
 from __future__ import annotations
@@ -10,8 +14,17 @@ from typing import Any
 
 from icwm.models.base import ActionModel
 from icwm.models.config import ModelConfig, with_instruction_vocab
+from icwm.models.qwen.config import QwenConfig
+from icwm.models.small_config import SmallBackboneConfig
 
-__all__ = ["ActionModel", "ModelConfig", "build_model", "with_instruction_vocab"]
+__all__ = [
+    "ActionModel",
+    "ModelConfig",
+    "QwenConfig",
+    "SmallBackboneConfig",
+    "build_model",
+    "with_instruction_vocab",
+]
 
 
 def build_model(cfg: ModelConfig, tokenizer: Any) -> ActionModel:

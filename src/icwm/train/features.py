@@ -16,6 +16,7 @@ mv, exp and icwm on one dataset with one encoder and encodes its frames once.
 from __future__ import annotations
 
 import hashlib
+import zlib
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -80,16 +81,19 @@ def module_fingerprint(module: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def frame_key(chw: np.ndarray) -> bytes:
-    """The lookup key of one image [3, H, W] uint8 (as a sample carries it)."""
-    return hashlib.blake2b(np.ascontiguousarray(chw).data, digest_size=16).digest()
+def frame_key(chw: np.ndarray) -> int:
+    """The lookup key of one image [3, H, W] uint8 (as a sample carries it): CRC-32 and
+    Adler-32 of its bytes as one 64-bit int (half the cost of blake2b here; ``compute``
+    checks that no two different frames of the dataset share one)."""
+    data = np.ascontiguousarray(chw).data
+    return zlib.crc32(data) << 32 | zlib.adler32(data)
 
 
 class FrozenFeatures:
     """sample -> the sample plus ``FEATURE_KEYS`` (images stay): the features of each of its
     images, looked up by the image's bytes. Build it with ``compute``."""
 
-    def __init__(self, index: dict[bytes, int], features: np.ndarray):
+    def __init__(self, index: dict[int, int], features: np.ndarray):
         self.index, self.features = index, features  # features [M, F] float32
 
     @property
@@ -125,15 +129,19 @@ class FrozenFeatures:
                 (pool.start_obs, encode(pool.start_obs)),
                 (pool.end_obs, encode(pool.end_obs)),
             ]
-        index: dict[bytes, int] = {}
+        index: dict[int, int] = {}
+        first: dict[int, tuple[np.ndarray, int]] = {}  # key -> (images, t) of its first frame
         rows: list[np.ndarray] = []
         for images, feats in parts:
             chw = np.ascontiguousarray(np.moveaxis(images, -1, -3))
             for t in range(len(chw)):
                 key = frame_key(chw[t])
-                if key not in index:  # the same image twice: one row (the first)
-                    index[key] = len(rows)
+                if key not in index:
+                    index[key], first[key] = len(rows), (images, t)
                     rows.append(feats[t])
+                elif not np.array_equal(first[key][0][first[key][1]], images[t]):
+                    raise ValueError("frozen features: two different frames share a key")
+                # else: the same image twice (a probe's end is the next one's start): one row
         if not rows:
             raise ValueError("frozen features: the dataset holds no frames in RAM")
         return cls(index, np.stack(rows).astype(np.float32, copy=False))
