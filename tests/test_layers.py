@@ -29,19 +29,7 @@ def allowed(layer: str) -> set[str]:
 
 # Imports that break the rule today, each fixed by another branch of issue 16 (remove the
 # line when it merges). Keys: (file relative to src/icwm, imported module).
-ALLOWED_FOR_NOW = {
-    # issue 16 point 6, the envs helper (env Protocol / backend configs): the LIBERO
-    # converter writes the dataset store and uses data's private job runner.
-    ("envs/libero/data.py", "icwm.data.cleaning"): "envs must not import data",
-    ("envs/libero/data.py", "icwm.data.store"): "envs must not import data",
-    ("envs/libero/data.py", "icwm.data.hdf5"): "envs must not import data",
-    ("envs/libero/data.py", "icwm.data.rendering"): "envs must not import data",
-    # issue 16 point 6, the models helper (per-backbone configs): pretraining reads the
-    # store (it belongs to training), the synthetic scene takes the env's CameraConfig.
-    ("models/pretrain.py", "icwm.data.dataset"): "models must not import data",
-    ("models/pretrain.py", "icwm.data.store"): "models must not import data",
-    ("models/synthetic.py", "icwm.envs.psi"): "models must not import envs",
-}
+ALLOWED_FOR_NOW: dict[tuple[str, str], str] = {}
 
 
 def layer_of(path: Path) -> str:

@@ -9,8 +9,9 @@ import torch
 from icwm.data.store import Episode, EpisodeStore
 from icwm.envs.psi import camera_rig
 from icwm.models import ModelConfig, build_model
-from icwm.models.pretrain import EncoderPretrainConfig, load_encoder_init, pretrain_encoder
-from icwm.models.synthetic import UniformTokenizer
+from icwm.models.config import SmallBackboneConfig
+from icwm.train.pretrain import EncoderPretrainConfig, load_encoder_init, pretrain_encoder
+from icwm.train.synthetic import UniformTokenizer
 
 
 def make_store(root, azimuths=(30.0, 60.0), lengths=(4, 3), keypoints=True):
@@ -42,9 +43,14 @@ def test_pretrained_encoder_is_saved_and_loads_into_a_matching_model(tmp_path):
     out = pretrain_encoder(cfg)
     assert (out / "encoder.safetensors").is_file() and (out / "encoder.json").is_file()
     model_cfg = ModelConfig(
-        variant="exp", obs_mode="rgb", image_size=8, conv_channels=(4, 4), spatial_keypoints=4,
-        d_model=16, n_layer=1, n_head=2, chunk=2,
-    )  # fmt: skip
+        variant="exp",
+        obs_mode="rgb",
+        image_size=8,
+        chunk=2,
+        small=SmallBackboneConfig(
+            conv_channels=(4, 4), spatial_keypoints=4, d_model=16, n_layer=1, n_head=2
+        ),
+    )
     model = build_model(model_cfg, UniformTokenizer(chunk=2))
     before = {k: v.clone() for k, v in model.obs_encoder.backbone.state_dict().items()}
     load_encoder_init(model, out)
@@ -76,9 +82,20 @@ def test_frozen_encoder_takes_its_features_in_place_of_images_and_gets_no_gradie
     output gives exactly the loss that feeding the images does (what training relies on)."""
     tok = UniformTokenizer(chunk=2)
     cfg = ModelConfig(
-        variant="icwm", obs_mode="rgb", image_size=8, conv_channels=(4, 4), spatial_keypoints=4,
-        d_model=16, n_layer=1, n_head=2, chunk=2, n_context=2, freeze_image_encoder=True,
-    )  # fmt: skip
+        variant="icwm",
+        obs_mode="rgb",
+        image_size=8,
+        chunk=2,
+        n_context=2,
+        small=SmallBackboneConfig(
+            conv_channels=(4, 4),
+            spatial_keypoints=4,
+            d_model=16,
+            n_layer=1,
+            n_head=2,
+            freeze_image_encoder=True,
+        ),
+    )
     torch.manual_seed(0)
     model = build_model(cfg, tok)
     rng = np.random.default_rng(0)
@@ -93,15 +110,21 @@ def test_frozen_encoder_takes_its_features_in_place_of_images_and_gets_no_gradie
     images = {**common, "query_obs": chw(query), "context_start": chw(start),
               "context_end": chw(end)}  # fmt: skip
     feats = model.obs_encoder.frame_features
+    clip_feats = lambda x: torch.from_numpy(feats(x.reshape(6, 8, 8, 3)).reshape(3, 2, -1))  # noqa: E731
     features = {
-        **common, "query_obs": torch.from_numpy(feats(query)),
-        "context_start": torch.from_numpy(feats(start.reshape(6, 8, 8, 3)).reshape(3, 2, -1)),
-        "context_end": torch.from_numpy(feats(end.reshape(6, 8, 8, 3)).reshape(3, 2, -1)),
+        **images, "query_features": torch.from_numpy(feats(query)),
+        "context_start_features": clip_feats(start), "context_end_features": clip_feats(end),
     }  # fmt: skip
     loss_images, loss_features = model.loss(images), model.loss(features)
     torch.testing.assert_close(loss_images, loss_features)
+    # the features keys are what is read: other features give another loss
+    other = {**features, "query_features": features["query_features"] + 0.5}
+    assert not torch.allclose(model.loss(other), loss_features)
+    # no guessing from the tensor: features where images belong are refused
+    with pytest.raises(ValueError, match="query_obs has shape"):
+        model.loss({**images, "query_obs": features["query_features"]})
     loss_images.backward()
     assert all(p.grad is None for p in model.obs_encoder.backbone.parameters())
     assert model.obs_encoder.to_tokens[0].weight.grad is not None  # the rest trains
     with pytest.raises(ValueError, match="obs_mode='rgb' only"):
-        ModelConfig(obs_mode="keypoints", freeze_image_encoder=True)
+        ModelConfig(obs_mode="keypoints", small=SmallBackboneConfig(freeze_image_encoder=True))

@@ -4,7 +4,7 @@ by default (padded, counted in decode_failures) and raise with strict=True."""
 import numpy as np
 import pytest
 
-from icwm.models.synthetic import UniformTokenizer
+from icwm.models.uniform import UniformTokenizer
 from icwm.tokenizers import ActionTokenizer, BinningTokenizer, TokenizerDecodeError
 
 

@@ -126,7 +126,7 @@ class TrainStage:
     # differ); the encoder is pretrained once, with the first seed. Tables pool the seeds.
     seeds: tuple[int, ...] = (0,)
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
-    # (icwm.models.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
+    # (icwm.train.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
     encoder_pretrain_steps: int = 800
     mixed_precision: Literal["no", "bf16", "fp16"] = "no"
     num_workers: int = 0  # DataLoader processes (not hashed)

@@ -153,7 +153,7 @@ def render_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
 
 
 def encoder_config(cfg: PipelineConfig, lay: Layout):
-    from icwm.models.pretrain import EncoderPretrainConfig
+    from icwm.train.pretrain import EncoderPretrainConfig
 
     m, r = cfg.train.model, cfg.data.render
     return EncoderPretrainConfig(
@@ -329,7 +329,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     h_tok = config_hash("tokenizer", h_collect, hashed_fields(f_cfg))
     stages.append(Stage("tokenizer", h_tok, lambda: fit(f_cfg), _rm(lay.tokenizer)))
     if cfg.train.encoder_pretrain_steps:
-        from icwm.models.pretrain import pretrain_encoder
+        from icwm.train.pretrain import pretrain_encoder
 
         enc_cfg = encoder_config(cfg, lay)
         h_data = config_hash("encoder", h_data, hashed_fields(enc_cfg))

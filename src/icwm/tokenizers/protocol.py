@@ -1,7 +1,7 @@
 """``ActionTokenizer``: the one contract every action tokenizer implements.
 
 FAST and uniform binning (``icwm.tokenizers.base.BaseTokenizer``'s subclasses) and the
-models' stand-ins (``icwm.models.synthetic.UniformTokenizer``) all satisfy it; a model
+models' stand-ins (``icwm.models.uniform.UniformTokenizer``) all satisfy it; a model
 reads ``vocab_size`` and calls ``encode`` while training, a policy calls ``decode``.
 
 ``strict`` is settled one way for all of them: ``decode(ids)`` is relaxed by default (a

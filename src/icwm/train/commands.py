@@ -13,20 +13,9 @@ from pathlib import Path
 
 from icwm.data.dataset import DatasetConfig
 from icwm.errors import UserError
-from icwm.models.config import ModelConfig
+from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.registry import register
 from icwm.train.config import TrainConfig
-
-# (dataset, encoder, its file's mtime) -> {(episode, view): features [L, F]}
-_FEATURES: dict[tuple, dict] = {}
-
-
-def _features_key(cfg: TrainConfig) -> tuple:
-    from icwm.models.pretrain import WEIGHTS
-
-    weights = Path(cfg.encoder_init) / WEIGHTS
-    stamp = weights.stat().st_mtime_ns if weights.exists() else None
-    return (str(Path(cfg.data.path).resolve()), str(Path(cfg.encoder_init).resolve()), stamp)
 
 
 def run_training(cfg: TrainConfig) -> Path:
@@ -65,19 +54,25 @@ def run_training(cfg: TrainConfig) -> Path:
     set_seed(cfg.seed)  # python, numpy, torch (and cuda): model init is seeded
     model = build_model(cfg.model, tokenizer)
     if cfg.encoder_init:  # a resumed run then restores its own weights over these
-        from icwm.models.pretrain import load_encoder_init
+        from icwm.train.pretrain import load_encoder_init
 
         load_encoder_init(model, cfg.encoder_init)
-    if cfg.model.freeze_image_encoder and not cfg.random_crop:
+    psis = dataset.psis
+    if cfg.model.small.freeze_image_encoder and not cfg.random_crop:
         # A frozen encoder's features of a frame never change: compute each one once, and
-        # once per process (the pipeline trains mv, exp and icwm in one). Random crops
-        # change the frames every step, so they are then encoded on the fly.
-        memo = _FEATURES.setdefault(_features_key(cfg), {})
-        dataset.encode_frames(model.obs_encoder.frame_features, memo)
+        # once per process (the pipeline trains mv, exp and icwm in one: FROZEN_FEATURES).
+        # Random crops change the frames every step, so they are then encoded on the fly.
+        from icwm.data.dataset import TransformedDataset
+        from icwm.train.features import FrozenFeatures, features_cache_key
+
+        encoder = model.obs_encoder
+        key = features_cache_key(cfg.data.path, encoder.backbone)
+        features = FrozenFeatures.compute(dataset, encoder.frame_features, key)
+        dataset = TransformedDataset(dataset, features)
     if cfg.model.variant == "exp_ray":  # each sample's camera as a ray map (psi_key -> psi)
         from icwm.train.batches import RayMapCollate
 
-        collate = RayMapCollate(collate, dataset.psis, cfg.model.image_size)
+        collate = RayMapCollate(collate, psis, cfg.model.image_size)
     return fit(cfg, model, dataset, collate, tokenizer)
 
 
@@ -97,9 +92,9 @@ PRESETS: dict[str, TrainConfig] = {
             backbone="qwen",
             obs_mode="rgb",
             image_size=224,
-            clip_layout="separate",
             n_context=5,
             chunk=5,
+            small=SmallBackboneConfig(clip_layout="separate"),
         ),
         data=DatasetConfig(path="data/libero", obs_mode="rgb", n_context=5, chunk=5),
         tokenizer="data/tokenizer",
@@ -120,7 +115,9 @@ PRESETS: dict[str, TrainConfig] = {
     # that left the no-information plateau after ~200 steps on this CPU (MISSION.md).
     "cpu-small": TrainConfig(
         model=ModelConfig(
-            variant="icwm", obs_mode="keypoints", clip_layout="fused", d_model=128, n_layer=4
+            variant="icwm",
+            obs_mode="keypoints",
+            small=SmallBackboneConfig(clip_layout="fused", d_model=128, n_layer=4),
         ),
         # in_memory: keypoints are small, and reading 2N+1 frames per sample from zarr
         # otherwise costs more than the model step (measured: ~30 ms/sample, shared cores).
@@ -141,9 +138,7 @@ PRESETS: dict[str, TrainConfig] = {
             variant="icwm",
             obs_mode="rgb",
             image_size=64,
-            clip_layout="fused",
-            d_model=128,
-            n_layer=2,
+            small=SmallBackboneConfig(clip_layout="fused", d_model=128, n_layer=2),
         ),
         data=DatasetConfig(path="data/reach", obs_mode="rgb", in_memory=True),
         tokenizer="data/tokenizer",

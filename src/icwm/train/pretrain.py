@@ -9,6 +9,8 @@ the keypoints directly localised the TCP and the red block to ~0.4 px (64 px ima
 pretrained tower has: regress every rendered keypoint (TCP + objects) of the dataset's
 views, then the policy is trained with the paper's loss only (``TrainConfig.encoder_init``).
 
+Training, not a model: it reads the episode store (``icwm.data``), which models may not.
+
     icwm train encoder --dataset runs/quickstart/dataset --out runs/quickstart/encoder
 """
 
@@ -25,6 +27,7 @@ from torch import nn
 from icwm.hashing import not_hashed
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import RGBEncoder
+from icwm.models.small_config import SmallBackboneConfig
 
 WEIGHTS, META = "encoder.safetensors", "encoder.json"
 
@@ -34,8 +37,8 @@ class EncoderPretrainConfig:
     dataset: str = not_hashed()  # an icwm dataset whose views were rendered with modes "both"
     out: str = not_hashed()  # directory for encoder.safetensors + encoder.json
     views: str = "train"  # which stored views (DatasetConfig.views)
-    conv_channels: tuple[int, ...] = ModelConfig.conv_channels
-    spatial_keypoints: int = ModelConfig.spatial_keypoints
+    conv_channels: tuple[int, ...] = SmallBackboneConfig.conv_channels
+    spatial_keypoints: int = SmallBackboneConfig.spatial_keypoints
     image_size: int = 64
     steps: int = 800
     batch_size: int = 64
@@ -87,11 +90,13 @@ def pretrain_encoder(cfg: EncoderPretrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     x, y, ep = _frames(cfg)
     held = ep % 10 == 0
+    if bool(held.all()):  # under 2 episodes in every 10 (a tiny dataset): hold out the last
+        held = ep == ep.max() if ep.max() > ep.min() else torch.zeros_like(held)
     train, test = torch.nonzero(~held).flatten(), torch.nonzero(held).flatten()
-    model_cfg = ModelConfig(
-        obs_mode="rgb", image_size=cfg.image_size, conv_channels=cfg.conv_channels,
-        spatial_keypoints=cfg.spatial_keypoints,
-    )  # fmt: skip
+    small = SmallBackboneConfig(
+        conv_channels=cfg.conv_channels, spatial_keypoints=cfg.spatial_keypoints
+    )
+    model_cfg = ModelConfig(obs_mode="rgb", image_size=cfg.image_size, small=small)
     encoder = RGBEncoder(model_cfg)
     head = nn.Sequential(nn.Linear(encoder.out_dim, 128), nn.GELU(), nn.Linear(128, y.shape[1]))
     opt = torch.optim.AdamW([*encoder.parameters(), *head.parameters()], cfg.lr)
@@ -129,7 +134,7 @@ def load_encoder_init(model: nn.Module, path: str | Path) -> None:
     meta = json.loads((path / META).read_text())["config"]
     cfg = model.cfg
     theirs = (tuple(meta["conv_channels"]), meta["spatial_keypoints"])
-    mine = (tuple(cfg.conv_channels), cfg.spatial_keypoints)
+    mine = (tuple(cfg.small.conv_channels), cfg.small.spatial_keypoints)
     if cfg.obs_mode != "rgb" or mine != theirs:
         raise ValueError(
             f"encoder {path} was pretrained with (conv_channels, spatial_keypoints) "
