@@ -22,7 +22,7 @@ from icwm.data.rendering import ProbeConfig, RenderConfig
 from icwm.envs.psi import check_view_fields
 from icwm.errors import check_min
 from icwm.eval.config import EvalConfig
-from icwm.models.config import VARIANTS, ModelConfig, Variant
+from icwm.models.config import VARIANTS, ModelConfig, SmallBackboneConfig, Variant
 from icwm.registry import deprecated
 from icwm.tokenizers.commands import FitConfig
 from icwm.types import CONTEXT_ABLATIONS as ABLATIONS
@@ -104,8 +104,9 @@ class TrainStage:
     # 64, batch 128, 1500 steps reached 74/80 on the seen views (26% with the encoder
     # trained along at d_model 128, batch 64, 800 steps). clip_bilinear: see ModelConfig.
     model: ModelConfig = ModelConfig(
-        obs_mode="rgb", clip_layout="fused", d_model=64, n_layer=2, n_head=4,
-        freeze_image_encoder=True, clip_bilinear=True,
+        obs_mode="rgb",
+        small=SmallBackboneConfig(clip_layout="fused", d_model=64, n_layer=2, n_head=4,
+                                  freeze_image_encoder=True, clip_bilinear=True),
     )  # fmt: skip
     variants: tuple[Variant, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
     # probes: the paper trains on demo segments, but the reach demos are short (median
@@ -154,7 +155,7 @@ class EvalStage:
     seen views vs 25/40 with the whole chunk), probes per episode, seed, processes."""
 
     harness: Annotated[EvalConfig, tyro.conf.arg(name="")] = EvalConfig(
-        checkpoint=PIPELINE, azimuths="all", episodes=10, execute_steps=2, workers=2
+        checkpoint=PIPELINE, azimuths="all", episodes=10, execute_steps=2, n_probes=20, workers=2
     )
     ablations: tuple[ContextAblation, ...] = ABLATIONS
     ablation_azimuths: str = "heldout"  # "all" to run them on the seen views too
@@ -210,9 +211,9 @@ class PipelineConfig:
             raise ValueError("the context ablations evaluate icwm: add it to train.variants")
         if self.train.encoder_pretrain_steps and self.train.model.obs_mode != "rgb":
             raise ValueError("train.encoder_pretrain_steps pretrains the RGB encoder: rgb only")
-        if self.train.model.freeze_image_encoder and not self.train.encoder_pretrain_steps:
+        if self.train.model.small.freeze_image_encoder and not self.train.encoder_pretrain_steps:
             raise ValueError(
-                "train.model.freeze_image_encoder needs train.encoder_pretrain_steps > 0"
+                "train.model.small.freeze_image_encoder needs train.encoder_pretrain_steps > 0"
             )
         if self.train.qwen_tiny and self.train.model.backbone != "qwen":
             raise ValueError("train.qwen_tiny writes a Qwen checkpoint: model.backbone='qwen'")

@@ -79,7 +79,7 @@ def _train_sample_s(cfg: PipelineConfig) -> tuple[float, float]:
     m = cfg.train.model
     if m.backbone == "qwen":
         return QWEN_SAMPLE_S
-    scale = (m.d_model / 64) ** 2 * m.n_layer / 2
+    scale = (m.small.d_model / 64) ** 2 * m.small.n_layer / 2
     return SMALL_SAMPLE_S[0] * scale, SMALL_SAMPLE_S[1] * scale
 
 

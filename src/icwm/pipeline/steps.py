@@ -155,7 +155,7 @@ def render_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
 def encoder_config(cfg: PipelineConfig, lay: Layout):
     from icwm.train.pretrain import EncoderPretrainConfig
 
-    m, r = cfg.train.model, cfg.data.render
+    m, r = cfg.train.model.small, cfg.data.render
     return EncoderPretrainConfig(
         dataset=str(lay.dataset), out=str(lay.encoder), views=r.azimuths,
         conv_channels=m.conv_channels, spatial_keypoints=m.spatial_keypoints,
@@ -194,7 +194,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
     )  # fmt: skip
     model = cfg.model_for(variant)
     if t.qwen_tiny:
-        model = dataclasses.replace(model, qwen_path=str(lay.qwen_tiny))
+        model = model.with_qwen(path=str(lay.qwen_tiny))
     return TrainConfig(
         model=model, data=data, tokenizer=str(lay.tokenizer),
         out=str(lay.run_dir(run_name(cfg, variant, seed))), steps=t.steps,

@@ -33,29 +33,30 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
     size = f"{params / 1e6:.2f}M parameters" if params else "parameters unknown"
     if m.obs_mode == "rgb":
         seen = f"as {d.render.image_size} px RGB (third-person camera, no proprio)"
-        encoder = f"conv {m.conv_channels} + {m.spatial_keypoints} spatial-softmax keypoints"
+        sm = m.small
+        encoder = f"conv {sm.conv_channels} + {sm.spatial_keypoints} spatial-softmax keypoints"
         if t.encoder_pretrain_steps:
             encoder += f" pretrained {t.encoder_pretrain_steps} steps on the rendered keypoints"
-            encoder += " (then frozen)" if m.freeze_image_encoder else ""
+            encoder += " (then frozen)" if m.small.freeze_image_encoder else ""
     else:
         seen = "as perfect keypoints (TCP + objects projected into the camera, no proprio)"
-        encoder = f"keypoint MLP ({m.keypoint_frequencies} Fourier frequencies)"
+        encoder = f"keypoint MLP ({m.small.keypoint_frequencies} Fourier frequencies)"
     return [
         f"- preset `{cfg.preset}`; output `{cfg.out}`",
         f"- tasks `{d.tasks}`: {d.collect.episodes} expert demos per task, replayed and rendered "
         f"from the `{d.render.azimuths}` azimuths {seen}",
         (
-            f"- model: small backbone, {encoder}, {m.clip_layout} clip tokens, d_model "
-            f"{m.d_model}, {m.n_layer} layers ({size})"
+            f"- model: small backbone, {encoder}, {m.small.clip_layout} clip tokens, d_model "
+            f"{m.small.d_model}, {m.small.n_layer} layers ({size})"
             if m.backbone == "small"
-            else f"- model: Qwen2.5-VL ({'tiny, random' if t.qwen_tiny else m.qwen_path}), "
+            else f"- model: Qwen2.5-VL ({'tiny, random' if t.qwen_tiny else m.qwen.path}), "
             f"images resized to {m.qwen.image_size or d.render.image_size} px, FAST action tokens "
             f"({size})"
         )
         + f"; icwm reads N={m.n_context} clips of {m.clip_steps} "
         f"steps from `{t.context_source}`"
         + (f" ({d.probe.n_probes} per training view)" if t.context_source == "probes" else "")
-        + ("; clip encoder with action x motion products" if m.clip_bilinear else ""),
+        + ("; clip encoder with action x motion products" if m.small.clip_bilinear else ""),
         "- training cameras (elevation deg, distance m, fov deg): "
         + ", ".join(f"({e:g}, {dd:g}, {f:g})" for e, dd, f in cfg.camera_settings)
         + (" (demo i rendered at setting i mod their number)" if d.camera_settings else ""),
