@@ -40,7 +40,7 @@ def test_run_help_lists_variants_ablations_layouts_and_model_choices(capsys, mon
     assert "--train.variants [{mv,exp,exp_ray,icwm}" in out
     assert "--data.collect.layout {box,disc}" in out
     assert "--train.model.backbone {small,qwen}" in out
-    assert "--train.model.clip-layout {fused,separate}" in out
+    assert "--train.model.small.clip-layout {fused,separate}" in out
     assert "--train.model.obs-mode {rgb,keypoints}" in out
 
 
