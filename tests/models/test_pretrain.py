@@ -128,3 +128,15 @@ def test_frozen_encoder_takes_its_features_in_place_of_images_and_gets_no_gradie
     assert model.obs_encoder.to_tokens[0].weight.grad is not None  # the rest trains
     with pytest.raises(ValueError, match="obs_mode='rgb' only"):
         ModelConfig(obs_mode="keypoints", small=SmallBackboneConfig(freeze_image_encoder=True))
+
+
+@pytest.mark.parametrize("lengths", [(4,), (4, 3, 5)])
+def test_pretraining_runs_on_datasets_of_under_ten_episodes(tmp_path, lengths):
+    """Every 10th episode is held out; with one episode (a libero-tiny demo) that left no
+    training frame and torch.randint crashed on the empty range."""
+    store, _ = make_store(tmp_path / "ds", lengths=lengths)
+    cfg = EncoderPretrainConfig(
+        dataset=str(store.root), out=str(tmp_path / "enc"), views="stored", image_size=8,
+        conv_channels=(4, 4), spatial_keypoints=4, steps=2, batch_size=4,
+    )  # fmt: skip
+    assert (pretrain_encoder(cfg) / "encoder.safetensors").is_file()
