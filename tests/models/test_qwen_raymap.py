@@ -61,10 +61,11 @@ def exp_ray_model(tmp_path_factory):
 
     path = write_tiny_checkpoint(tmp_path_factory.mktemp("qwen") / "tiny")
     tok = BinningTokenizer(time_horizon=CHUNK, action_dim=7, normalizer=None, n_bins=32)
-    cfg = ModelConfig(variant="exp_ray", backbone="qwen", obs_mode="rgb", qwen_path=str(path),
-                      chunk=CHUNK, max_action_tokens=8)  # fmt: skip
+    cfg = ModelConfig(variant="exp_ray", backbone="qwen", obs_mode="rgb", chunk=CHUNK,
+                      max_action_tokens=8)  # fmt: skip
     torch.manual_seed(0)
-    return build_qwen_model(cfg, tok, QwenConfig(dtype="float32", image_size=IMAGE))
+    qcfg = QwenConfig(path=str(path), dtype="float32", image_size=IMAGE)
+    return build_qwen_model(cfg, tok, qcfg)
 
 
 def _batch(b=2, seed=0):

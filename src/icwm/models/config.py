@@ -30,7 +30,7 @@ from icwm.models.small_config import (
     DEFAULT_INSTRUCTION_VOCAB,
     SmallBackboneConfig,
 )
-from icwm.types import ObsMode
+from icwm.types import OBS_MODES, ObsMode
 
 __all__ = [
     "BACKBONES",
@@ -50,13 +50,13 @@ __all__ = [
 Variant = Literal["mv", "exp", "exp_ray", "icwm"]
 Backbone = Literal["small", "qwen"]
 VARIANTS, BACKBONES = get_args(Variant), get_args(Backbone)
-OBS_MODES = ("rgb", "keypoints")
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     # exp_ray: MV plus the true camera's Plücker ray map (icwm.envs.raymap) read by the
-    # observation encoder (see ObsEncoder); no context and no camera words.
+    # observation encoder (small: see ObsEncoder; qwen: one ray token, icwm.models.qwen.raymap);
+    # no context and no camera words.
     variant: Variant = "icwm"
     backbone: Backbone = "small"
     obs_mode: ObsMode = "keypoints"
@@ -112,10 +112,6 @@ class ModelConfig:
         small = self.small
         if small.freeze_image_encoder and self.obs_mode != "rgb":
             raise ValueError("freeze_image_encoder freezes the RGB conv stem: obs_mode='rgb' only")
-        if self.variant == "exp_ray" and self.backbone != "small":
-            raise ValueError(
-                "variant='exp_ray' is built on the small backbone (Qwen: icwm.models.qwen.raymap)"
-            )
         if (
             self.backbone == "small"
             and self.obs_mode == "rgb"
