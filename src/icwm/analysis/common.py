@@ -21,7 +21,8 @@ from typing import Any
 
 from icwm.envs.psi import resolve_azimuths
 from icwm.errors import UserError
-from icwm.eval.conditions import BACKENDS, DEFAULTS, Resolved, resolve_conditions
+from icwm.eval.backend import TabletopBackend
+from icwm.eval.conditions import DEFAULTS, Resolved, resolve_conditions
 from icwm.eval.config import EvalConfig
 from icwm.eval.results import EpisodeRecord, ResultStore
 from icwm.eval.stats import Rate, rate
@@ -92,9 +93,8 @@ def resolved_settings(ev: EvalSettings, checkpoint: str) -> EvalConfig:
 def tabletop_layout(ev: EvalSettings, checkpoint: str) -> str:
     """The tabletop layout (box | disc) of the scenes ``checkpoint`` is evaluated in."""
     backend = resolved_settings(ev, checkpoint).backend
-    for (env, layout), spec in BACKENDS.items():
-        if spec == backend and env == "tabletop":
-            return layout
+    if isinstance(backend, TabletopBackend):
+        return backend.layout
     raise UserError(
         f"checkpoint {checkpoint} is evaluated with backend {backend!r}: this analysis "
         "perturbs the tabletop (box or disc layout) only"

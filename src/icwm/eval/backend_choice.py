@@ -103,6 +103,16 @@ def normalize_backend(backend: Any, spec: str = "") -> Any:
     return backend
 
 
+def backend_for(env: str | None, layout: str | None = "box") -> Any | None:
+    """The backend config that builds the scenes of ``env`` ("tabletop" in ``layout``, or
+    "libero"), the pipeline's and a checkpoint's recorded conditions alike; None: unknown."""
+    if env == "libero":
+        return LiberoBackend()
+    if env == "tabletop" and layout in ("box", "disc"):
+        return TabletopBackend(layout)
+    return None
+
+
 def backend_key(backend: Any) -> Any:
     """What a stage hash records for a backend config: the string of earlier releases for
     the configs that had one (so the hashes, and the results, of earlier pipeline runs stay

@@ -28,18 +28,11 @@ from typing import Any
 
 from icwm.errors import UserError
 from icwm.eval.backend import TabletopBackend
-from icwm.eval.backend_choice import backend_key
-from icwm.eval.libero_backend import LiberoBackend
+from icwm.eval.backend_choice import backend_for, backend_key
 
-# env/layout recorded at training -> the EvalConfig backend that builds those scenes
-BACKENDS = {
-    ("tabletop", "box"): TabletopBackend("box"),
-    ("tabletop", "disc"): TabletopBackend("disc"),
-    ("libero", None): LiberoBackend(),
-}
 # EvalConfig field -> (recorded key, the library default used where nothing is known)
 DEFAULTS: dict[str, Any] = {
-    "suite": "reach", "backend": BACKENDS[("tabletop", "box")], "obs_mode": "keypoints",
+    "suite": "reach", "backend": TabletopBackend(), "obs_mode": "keypoints",
     "image_size": 64, "elevation_deg": 35.0, "distance": 1.3, "fovy_deg": 45.0,
     "execute_steps": 0, "n_probes": 20,
 }  # fmt: skip
@@ -79,8 +72,7 @@ class Resolved:
 
 
 def _backend_for(rec: dict[str, Any]) -> str | None:
-    env = rec.get("env")
-    return BACKENDS.get((env, None if env == "libero" else rec.get("layout")))
+    return backend_for(rec.get("env"), rec.get("layout"))
 
 
 def recorded_conditions(checkpoint: str | Path) -> tuple[dict[str, Any], str]:

@@ -210,10 +210,9 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
 
 def eval_backend(cfg: PipelineConfig):
     """The backend config of the evaluation stages: LIBERO, or the data's tabletop layout."""
-    from icwm.eval.backend import TabletopBackend
-    from icwm.eval.libero_backend import LiberoBackend
+    from icwm.eval.backend_choice import backend_for
 
-    return LiberoBackend() if cfg.data.env == "libero" else TabletopBackend(cfg.data.collect.layout)
+    return backend_for(cfg.data.env, cfg.data.collect.layout)
 
 
 def _eval_hashed(e_cfg) -> dict[str, Any]:
