@@ -10,8 +10,9 @@ kind (``icwm.pipeline.stages``); a field says which kind it is with its metadata
     distance: float = hashed_as("camera_distance", 1.3)  # renamed: hashed by its old name
 
 ``hashed_fields(cfg)`` is the dict those markers leave: every stage hashed before the
-markers existed keeps its hash. Only a config's own fields are read; a nested config
-(``TrainConfig.model``) is hashed whole.
+markers existed keeps its hash. A nested config (``TrainConfig.model``,
+``ModelConfig.small``) is read the same way, so a field added to it later can be marked
+too; one without markers gives exactly ``dataclasses.asdict``'s dict.
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ def hashed_fields(cfg: Any) -> dict[str, Any]:
         marker, value = hash_marker(f), getattr(cfg, f.name)
         if marker == "no" or (marker == "if_set" and value == f.default):
             continue
-        out[marker[1] if isinstance(marker, tuple) else f.name] = whole[f.name]
+        nested = dataclasses.is_dataclass(value) and not isinstance(value, type)
+        out[marker[1] if isinstance(marker, tuple) else f.name] = (
+            hashed_fields(value) if nested else whole[f.name]
+        )
     return out
 
 

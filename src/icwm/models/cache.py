@@ -26,8 +26,8 @@ class ContextCache:
     clip_valid: torch.Tensor  # [B, N] bool, False for padding clips
     kv: list[KV] | None  # per layer ([B, H, N * tokens_per_clip, hd],) * 2; None: not run yet
     per_clip: bool  # whether kv of a clip is independent of the other clips
-    # SmallBackboneConfig.context_calibration: each clip's feature motion [B, N, F] and summed
-    # commanded motion [B, N, 6] (icwm.models.calibration); None without it.
+    # SmallBackboneConfig.context_calibration / context_jacobian: each clip's feature motion
+    # [B, N, F] and summed commanded motion [B, N, 6] (icwm.models.calibration); else None.
     clip_motion: torch.Tensor | None = None
     clip_moves: torch.Tensor | None = None
 
@@ -78,11 +78,18 @@ class ContextCache:
         kv = parts[0].kv
         for part in parts[1:]:
             kv = concat_kv(kv, part.kv)
+        motion, moves = (
+            None if any(getattr(p, f) is None for p in parts)
+            else torch.cat([getattr(p, f) for p in parts], 1)
+            for f in ("clip_motion", "clip_moves")
+        )  # fmt: skip
         return cls(
             torch.cat([p.clip_tokens for p in parts], 1),
             torch.cat([p.clip_valid for p in parts], 1),
             kv,
             True,
+            motion,
+            moves,
         )
 
     def expand(self, batch_size: int) -> ContextCache:

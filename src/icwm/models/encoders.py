@@ -102,6 +102,7 @@ class KeypointEncoder(nn.Module):
 
 
 RAY_CHANNELS = 6  # Plücker (d, m): icwm.envs.raymap
+JACOBIAN_CHANNELS = 6  # [3, 2] in-context Jacobian per keypoint: icwm.models.calibration
 
 
 def read_rays(rays: torch.Tensor, points: torch.Tensor, align_corners: bool) -> torch.Tensor:
@@ -137,12 +138,15 @@ class ObsEncoder(nn.Module):
             self.backbone.requires_grad_(False)
         self.per_keypoint = cfg.obs_mode == "keypoints" and cfg.small.keypoint_tokens
         self.reads_rays = cfg.variant == "exp_ray"
+        self.reads_jacobian = cfg.small.context_jacobian  # every variant: equal parameters
         self.n_points = cfg.small.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
-        n_in, n_out = self.feature_dim, cfg.image_tokens * cfg.small.d_model
-        if self.reads_rays:
-            n_in += RAY_CHANNELS * self.n_points
+        per_point_in = RAY_CHANNELS * self.reads_rays + JACOBIAN_CHANNELS * self.reads_jacobian
+        n_in, n_out = (
+            self.feature_dim + per_point_in * self.n_points,
+            (cfg.image_tokens * cfg.small.d_model),
+        )
         if self.per_keypoint:  # one token per keypoint from its own features
-            n_in = self.feature_dim // cfg.n_keypoints + RAY_CHANNELS * self.reads_rays
+            n_in = self.feature_dim // cfg.n_keypoints + per_point_in
             n_out = cfg.small.d_model
             self.keypoint_index = nn.Parameter(
                 0.02 * torch.randn(cfg.n_keypoints, cfg.small.d_model)
@@ -205,16 +209,30 @@ class ObsEncoder(nn.Module):
         # keypoints (icwm.envs.camera): -1 and 1 are the image's edges.
         return read_rays(rays.float(), points, align_corners=self.cfg.obs_mode == "rgb")
 
+    def checked_jacobian(self, jacobian: torch.Tensor | None, features: torch.Tensor):
+        """[M, K, 6] in the features' dtype; zeros for None."""
+        shape = (len(features), self.n_points, JACOBIAN_CHANNELS)
+        if jacobian is None:
+            return features.new_zeros(shape)
+        if tuple(jacobian.shape) != shape:
+            raise ValueError(
+                f"jacobian has shape {tuple(jacobian.shape)}, expected {list(shape)} "
+                "(icwm.models.calibration.context_jacobian)"
+            )
+        return jacobian.to(features.dtype)
+
     def forward(
         self,
         obs: torch.Tensor | None = None,
         rays: torch.Tensor | None = None,
         features: torch.Tensor | None = None,
+        jacobian: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """obs: images [M, 3, H, W] (uint8) or keypoints [M, K, 2]; or, for a frozen
         encoder, ``features`` [M, F] precomputed by ``frame_features`` instead (exactly one
         of the two). rays: [M, 6, H', W'] ray maps of the images' cameras (exp_ray only;
-        any H', W')."""
+        any H', W'). jacobian: [M, K, 6] in-context Jacobians (``context_jacobian`` only;
+        None reads zeros: a clip's own frames, mv, exp)."""
         if (obs is None) == (features is None):
             raise ValueError("ObsEncoder takes obs or precomputed features (one of the two)")
         if features is not None:
@@ -224,13 +242,13 @@ class ObsEncoder(nn.Module):
                 features = self.backbone(obs)
         if self.reads_rays and rays is None:
             raise ValueError("exp_ray reads the camera's ray map: pass batch['ray_map']")
-        ray_feats = self.rays_at_points(features, rays) if self.reads_rays else None
+        point_feats = [self.rays_at_points(features, rays)] if self.reads_rays else []
+        if self.reads_jacobian:
+            point_feats.append(self.checked_jacobian(jacobian, features))
         if self.per_keypoint:
-            own = self.backbone.per_point(features)
-            if ray_feats is not None:
-                own = torch.cat([own, ray_feats], dim=-1)
+            own = torch.cat([self.backbone.per_point(features), *point_feats], dim=-1)
             return features, self.to_tokens(own) + self.keypoint_index
-        x = features if ray_feats is None else torch.cat([features, ray_feats.flatten(1)], 1)
+        x = torch.cat([features, *(p.flatten(1) for p in point_feats)], 1)
         tokens = self.to_tokens(x).view(len(x), self.cfg.image_tokens, self.cfg.small.d_model)
         return features, tokens
 

@@ -25,7 +25,7 @@ from torch import nn
 
 from icwm.models.base import ActionModel, action_token_batch, as_tensor
 from icwm.models.cache import ContextCache
-from icwm.models.calibration import InContextCalibration, clip_motion
+from icwm.models.calibration import InContextCalibration, clip_motion, context_jacobian
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import ActionEmbedding, FusedClipEncoder, ObsEncoder
 from icwm.models.text import InstructionEmbedding, WordTokenizer, camera_text
@@ -153,7 +153,7 @@ class SmallICWM(ActionModel):
             )
         clip = clip + self.type_embedding(types) + self.clip_slot.weight
         motion, moves = None, None
-        if self.calibration is not None:
+        if self.calibration is not None or cfg.small.context_jacobian:
             motion, moves = clip_motion(
                 f_start.view(b, n, f_start.shape[-1]), f_end.view(b, n, f_end.shape[-1]), actions
             )
@@ -215,10 +215,11 @@ class SmallICWM(ActionModel):
                     "map of each query's camera (icwm.envs.raymap.ray_map)"
                 )
             rays = as_tensor(batch["ray_map"], device)
+        jacobian = self.context_jacobian(context)
         if precomputed:
-            features, obs = self.obs_encoder(rays=rays, features=query)
+            features, obs = self.obs_encoder(rays=rays, features=query, jacobian=jacobian)
         else:
-            features, obs = self.obs_encoder(query, rays)
+            features, obs = self.obs_encoder(query, rays, jacobian=jacobian)
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(
             self.instruction_texts(batch), cfg.small.max_instruction_words
@@ -249,6 +250,21 @@ class SmallICWM(ActionModel):
         valid.append(torch.ones(b, 1, dtype=torch.bool, device=device))
         x = torch.cat(parts, dim=1)
         return x + self.tail_position.weight[: x.shape[1]], torch.cat(valid, dim=1)
+
+    def context_jacobian(self, context: ContextCache | None) -> torch.Tensor | None:
+        """[B, K, 6] per-keypoint Jacobians fit on the context's clips (``context_jacobian``
+        models given clips), else None (the encoder reads zeros)."""
+        if not self.cfg.small.context_jacobian or context is None:
+            return None
+        if context.clip_motion is None:
+            return None
+        return context_jacobian(
+            context.clip_motion.float(),
+            context.clip_moves.float(),
+            context.clip_valid,
+            self.obs_encoder.n_points,
+            self.cfg.small.jacobian_ridge,
+        )
 
     def embed_actions(self, ids: torch.Tensor, offset: int) -> torch.Tensor:
         """Action ids [B, L] at tail positions offset.. -> [B, L, d]."""

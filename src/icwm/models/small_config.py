@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal, get_args
 
+from icwm.hashing import hashed_if_set
+
 ClipLayout = Literal["fused", "separate"]
 ContextAttention = Literal["per_clip", "causal"]
 CLIP_LAYOUTS, CONTEXT_ATTENTIONS = get_args(ClipLayout), get_args(ContextAttention)
@@ -94,6 +96,13 @@ class SmallBackboneConfig:
     context_calibration: bool = False
     calibration_heads: int = 4
     calibration_ridge: float = 0.1  # relative to the clips' mean squared feature motion
+    # The in-context Jacobian: per image keypoint, a ridge fit over the clips of how far it
+    # moved per commanded translation ([K, 2, 3]), read by the observation MLP beside each
+    # keypoint's position, where exp_ray reads the camera's rays (icwm.models.calibration).
+    # It is the camera's projection at the gripper measured by the robot's own motion. Every
+    # variant builds the wider layer (equal parameters); without clips it reads zeros.
+    context_jacobian: bool = hashed_if_set(False)
+    jacobian_ridge: float = hashed_if_set(0.1)  # relative to the clips' mean squared command
 
     # Transformer decoder.
     d_model: int = 128
@@ -152,6 +161,8 @@ class SmallBackboneConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.conv_channels or min(self.conv_channels) < 1:
             raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
+        if self.jacobian_ridge <= 0:
+            raise ValueError(f"jacobian_ridge must be > 0, got {self.jacobian_ridge}")
         if self.calibration_heads < 1 or self.calibration_ridge <= 0:
             raise ValueError(
                 f"need calibration_heads >= 1 and calibration_ridge > 0, got "
