@@ -42,6 +42,9 @@ def test_run_help_lists_variants_ablations_layouts_and_model_choices(capsys, mon
     assert "--train.model.backbone {small,qwen}" in out
     assert "--train.model.small.clip-layout {fused,separate}" in out
     assert "--train.model.obs-mode {rgb,keypoints}" in out
+    # TrainStage nests TrainConfig: its flags at the train level, its choices listed
+    assert "--train.mixed-precision {no,bf16,fp16}" in out and "--train.steps INT" in out
+    assert "--train.data.context-source {segments,probes}" in out
 
 
 def test_a_bad_ablation_on_the_command_line_names_the_choices(capsys):

@@ -127,7 +127,7 @@ def test_random_crop_reaches_training_and_its_hash(tmp_path):
     from icwm.pipeline.steps import train_config
 
     cfg = PRESETS["tiny"]
-    crop = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, random_crop=3))
+    crop = dataclasses.replace(cfg, train=cfg.train.replace(random_crop=3))
     assert train_config(crop, Layout(tmp_path), "exp_ray").random_crop == 3
     digests = [{s.name: s.digest for s in plan(c, Layout(tmp_path))} for c in (cfg, crop)]
     assert digests[0]["train_mv"] != digests[1]["train_mv"]
@@ -174,9 +174,7 @@ def test_encoder_pretraining_is_a_stage_the_trainings_depend_on(tmp_path):
 
     on = PRESETS["tiny"]  # pretrains its encoder (5 steps)
     trained = dataclasses.replace(on.train.model, freeze_image_encoder=False)
-    base = dataclasses.replace(
-        on, train=dataclasses.replace(on.train, model=trained, encoder_pretrain_steps=0)
-    )
+    base = dataclasses.replace(on, train=on.train.replace(model=trained, encoder_pretrain_steps=0))
     with pytest.raises(ValueError, match="freeze_image_encoder needs"):
         dataclasses.replace(on, train=dataclasses.replace(on.train, encoder_pretrain_steps=0))
     names = [s.name for s in plan(on, Layout(tmp_path))]

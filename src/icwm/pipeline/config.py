@@ -3,9 +3,9 @@
 ``PipelineConfig()`` *is* the ``cpu`` preset (what ``icwm quickstart`` runs with no flags);
 the named presets are in ``icwm.pipeline.presets``. The stages hold the jobs' own configs
 (``data.collect`` is ``icwm data collect``'s ``CollectConfig``, ``tokenizer`` is ``icwm
-tokenizer fit``'s, ``eval.harness`` is ``icwm eval``'s), so a setting has one name from
-the data to the evaluation; the pipeline fills in only the paths and the values another
-stage owns (``SET_BY_PIPELINE``). Every field that changes a result is part of its
+tokenizer fit``'s, ``train.run`` is ``icwm train``'s ``TrainConfig``, ``eval.harness``
+is ``icwm eval``'s), so a setting has one name from the data to the evaluation; the
+pipeline fills in only the paths and the values another stage owns (``SET_BY_PIPELINE``). Every field that changes a result is part of its
 stage's hash; fields marked ``icwm.hashing.not_hashed`` (workers, out) are not.
 """
 
@@ -18,6 +18,7 @@ from typing import Annotated, Literal
 import tyro
 
 from icwm.data.commands import CollectConfig
+from icwm.data.dataset import DatasetConfig
 from icwm.data.rendering import ProbeConfig, RenderConfig
 from icwm.envs.psi import check_view_fields
 from icwm.errors import check_min
@@ -25,6 +26,7 @@ from icwm.eval.config import EvalConfig
 from icwm.models.config import VARIANTS, ModelConfig, SmallBackboneConfig, Variant
 from icwm.registry import deprecated
 from icwm.tokenizers.commands import FitConfig
+from icwm.train.config import TrainConfig
 from icwm.types import CONTEXT_ABLATIONS as ABLATIONS
 from icwm.types import ContextAblation
 
@@ -93,54 +95,88 @@ class DataStage:
 TOKENIZER = FitConfig(out=Path(PIPELINE), vocab_size=64, scale=3.0, normalize="unit")
 
 
-@dataclasses.dataclass(frozen=True)
-class TrainStage:
-    """mv, exp and icwm: the same backbone, data, steps and batch (only the variant and so
-    the context differ)."""
-
-    # variant and image_size are set per run by the pipeline (from the run and DataStage).
-    # The encoder is pretrained (encoder_pretrain_steps) and then frozen, so every frame's
-    # features are computed once and a step costs the transformer only: RGB exp at d_model
-    # 64, batch 128, 1500 steps reached 74/80 on the seen views (26% with the encoder
-    # trained along at d_model 128, batch 64, 800 steps). clip_bilinear: see ModelConfig.
-    model: ModelConfig = ModelConfig(
+# The runs' own config (``icwm train``'s ``TrainConfig``), its flags at the train level
+# (``--train.steps``, ``--train.model.*``, ``--train.data.context-source``). The per-run
+# fields (paths, seed, variant, image size, the dataset's views and clip shape) are the
+# pipeline's: ``SET_BY_PIPELINE`` refuses a value given to one of them.
+#
+# The encoder is pretrained (TrainStage.encoder_pretrain_steps) and then frozen, so every
+# frame's features are computed once and a step costs the transformer only: RGB exp at
+# d_model 64, batch 128, 1500 steps reached 74/80 on the seen views (26% with the encoder
+# trained along at d_model 128, batch 64, 800 steps). clip_bilinear: see ModelConfig.
+# data.context_source probes: the paper trains on demo segments, but the reach demos are
+# short (median 3 steps; 5% longer than a 5-step clip) and move unlike the random probes
+# read at evaluation, so icwm trains on probe pools recorded like the evaluation's.
+# context_pool_per_view (icwm only; the pipeline sets 0 for the other variants): measured
+# at batch 64, N=5, 64 px on this CPU with the encoder training, an icwm step cost 6.5x an
+# exp step with 0 (icwm.train.batches.SharedContextPool). ckpt_every is capped at steps.
+# random_crop: with the frozen encoder the frames are then encoded every step.
+TRAIN = TrainConfig(
+    model=ModelConfig(
         obs_mode="rgb",
         small=SmallBackboneConfig(clip_layout="fused", d_model=64, n_layer=2, n_head=4,
                                   freeze_image_encoder=True, clip_bilinear=True),
-    )  # fmt: skip
-    variants: tuple[Variant, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
-    # probes: the paper trains on demo segments, but the reach demos are short (median
-    # 3 steps; 5% longer than a 5-step clip) and move unlike the random probes read at
-    # evaluation, so icwm trains on probe pools recorded like the evaluation's.
-    context_source: Literal["segments", "probes"] = "probes"
-    # icwm: a batch's rows of one view share this many clips, each encoded once (0: every
-    # row its own N, as the paper). Measured at batch 64, N=5, 64 px on this CPU with the
-    # encoder training: an icwm step cost 6.5x an exp step with 0; see
-    # icwm.train.batches.SharedContextPool. A frozen encoder's features are precomputed.
-    context_pool_per_view: int = 0
+    ),
+    data=DatasetConfig(path=PIPELINE, context_source="probes", in_memory=True),
+    tokenizer=PIPELINE, out=PIPELINE, encoder_init=PIPELINE, resume=True,
+    steps=1000, batch_size=128, lr=2e-3, warmup_steps=100, ckpt_every=200,
+)  # fmt: skip
 
-    steps: int = 1000  # optimizer steps per variant
-    batch_size: int = 128  # samples per step
-    lr: float = 2e-3  # peak learning rate (warmup, then cosine decay)
-    warmup_steps: int = 100
+# TrainStage's names from before it nested TrainConfig: read (and ``TrainStage.replace``d)
+# as ``run.<name>``; context_source is ``run.data.context_source``.
+_RUN_NAMES = ("steps", "batch_size", "lr", "warmup_steps", "mixed_precision", "num_workers",
+              "ckpt_every", "random_crop", "context_pool_per_view", "model")  # fmt: skip
+
+
+def _from_run(name: str) -> property:
+    return property(lambda self: getattr(self.run, name), doc=f"``run.{name}``")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainStage:
+    """mv, exp and icwm: the same backbone, data, steps and batch (only the variant and so
+    the context differ). ``run`` is ``icwm train``'s own config, its flags at this level
+    (``--train.steps``, ``--train.batch-size``, ``--train.model.*``, ...); each run gets it
+    with the per-run fields filled in (``icwm.pipeline.steps.train_config``)."""
+
+    run: Annotated[TrainConfig, tyro.conf.arg(name="")] = TRAIN
+    variants: tuple[Variant, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
     # One run per seed and variant (the same data; init, batch order and context draws
     # differ); the encoder is pretrained once, with the first seed. Tables pool the seeds.
     seeds: tuple[int, ...] = (0,)
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
     # (icwm.train.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
     encoder_pretrain_steps: int = 800
-    mixed_precision: Literal["no", "bf16", "fp16"] = "no"
-    num_workers: int = 0  # DataLoader processes (not hashed)
     # torch threads while training; 0: torch's default. 1 is ~3x faster on a 2-core
     # machine shared with other jobs (measured), the default is faster alone. (not hashed)
     threads: int = 0
-    ckpt_every: int = 200  # (not hashed) a killed run resumes from the last one
-    # Pad + random crop of every training image by up to this many pixels (0: off); with
-    # the frozen encoder the frames are then encoded every step (TrainConfig.random_crop).
-    random_crop: int = 0
     # Write the tiny randomly initialised Qwen2.5-VL (icwm.models.qwen.tiny, no download)
     # under <out>/qwen-tiny and train model.backbone="qwen" on it (the qwen-tiny preset).
     qwen_tiny: bool = False
+
+    steps = _from_run("steps")
+    batch_size = _from_run("batch_size")
+    lr = _from_run("lr")
+    warmup_steps = _from_run("warmup_steps")
+    mixed_precision = _from_run("mixed_precision")
+    num_workers = _from_run("num_workers")
+    ckpt_every = _from_run("ckpt_every")
+    random_crop = _from_run("random_crop")
+    context_pool_per_view = _from_run("context_pool_per_view")
+    model = _from_run("model")
+
+    @property
+    def context_source(self) -> str:
+        return self.run.data.context_source
+
+    def replace(self, **changes: object) -> TrainStage:
+        """``dataclasses.replace`` that also takes the names of ``_RUN_NAMES`` and
+        ``context_source`` (they change ``run``)."""
+        run = {k: changes.pop(k) for k in _RUN_NAMES if k in changes}
+        if "context_source" in changes:
+            source = changes.pop("context_source")
+            run["data"] = dataclasses.replace(self.run.data, context_source=source)
+        return dataclasses.replace(self, run=dataclasses.replace(self.run, **run), **changes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,6 +295,8 @@ _AXES = ("elevation_deg", "distance", "fovy_deg")  # the order of a CameraSettin
 # its value comes from}}. Setting one is an error that names the place to set it instead.
 _FORCE = "--force (the pipeline clears a stage's outputs when its settings change)"
 _CAMERA = "data.render (or data.camera_settings)"
+_RESUME = "the pipeline: a killed run resumes"
+_FIXED = "a fixed value; only icwm train sets it"
 SET_BY_PIPELINE: dict[str, dict[str, str]] = {
     "data.collect": {"out": "--out", "tasks": "data.tasks", "overwrite": _FORCE},
     "data.render": {
@@ -274,6 +312,18 @@ SET_BY_PIPELINE: dict[str, dict[str, str]] = {
     },
     "tokenizer": {
         "out": "--out", "dataset": "--out", "actions": "--out", "chunk": "train.model.chunk",
+    },
+    "train.run": {
+        "tokenizer": "--out", "out": "--out", "seed": "train.seeds", "log_every": "train.steps",
+        "encoder_init": "train.encoder_pretrain_steps", "resume": _RESUME,
+    },
+    "train.run.model": {"variant": "train.variants", "image_size": "data.render.image_size"},
+    "train.run.data": {
+        "path": "--out", "views": "data.render.azimuths", "seed": "train.seeds",
+        "n_context": "train.model.n_context", "clip_steps": "train.model.clip_steps",
+        "chunk": "train.model.chunk", "obs_mode": "train.model.obs_mode",
+        "tasks": "data.tasks", "probe_strategy": "data.probe's pools", "in_memory": _FIXED,
+        "single_view": _FIXED, "false_context": "eval.ablations (at evaluation)",
     },
     "eval.harness": {
         "checkpoint": "--out", "policy": "train.variants", "suite": "data.tasks",
@@ -300,8 +350,9 @@ def check_set_by_pipeline(cfg: PipelineConfig) -> None:
         base = _nested(defaults[head], rest) if rest else defaults[head]
         for name, source in owned.items():
             if getattr(mine, name) != getattr(base, name):
+                flag = path.replace("train.run", "train")  # TrainStage.run's flags
                 raise ValueError(
-                    f"{path}.{name} is set by the pipeline (from {source}); "
+                    f"{flag}.{name} is set by the pipeline (from {source}); "
                     f"leave it at {getattr(base, name)!r}"
                 )
 
@@ -319,4 +370,6 @@ RENAMED_FLAGS = {
     "--data.workers": "--data.render.workers",
     "--data.train-probes": "--data.probe.n-probes",
     "--data.train-probes-per-scene": "--data.probe.probes-per-scene",
+    # 2026-12-16: TrainStage nests icwm train's TrainConfig (its dataset config as data)
+    "--train.context-source": "--train.data.context-source",
 }

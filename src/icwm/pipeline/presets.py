@@ -12,7 +12,14 @@ import dataclasses
 
 from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.models.qwen.config import QwenConfig
-from icwm.pipeline.config import TOKENIZER, DataStage, EvalStage, PipelineConfig, TrainStage
+from icwm.pipeline.config import (
+    TOKENIZER,
+    TRAIN,
+    DataStage,
+    EvalStage,
+    PipelineConfig,
+    TrainStage,
+)
 from icwm.registry import register
 
 # The stages' own defaults, which the presets change a few fields of.
@@ -59,18 +66,21 @@ PRESETS: dict[str, PipelineConfig] = {
             probe=_rep(_PROBE, n_probes=10, probes_per_scene=5),
         ),
         train=TrainStage(
-            model=ModelConfig(
-                backbone="qwen",
-                obs_mode="rgb",
-                n_context=5,
-                max_action_tokens=12,
-                qwen=QwenConfig(dtype="float32", image_size=56),
+            run=_rep(
+                TRAIN,
+                model=ModelConfig(
+                    backbone="qwen",
+                    obs_mode="rgb",
+                    n_context=5,
+                    max_action_tokens=12,
+                    qwen=QwenConfig(dtype="float32", image_size=56),
+                ),
+                steps=4,
+                batch_size=4,
+                lr=1e-3,
+                warmup_steps=1,
+                ckpt_every=4,
             ),
-            steps=4,
-            batch_size=4,
-            lr=1e-3,
-            warmup_steps=1,
-            ckpt_every=4,
             encoder_pretrain_steps=0,
             threads=1,
             qwen_tiny=True,
@@ -99,11 +109,7 @@ PRESETS: dict[str, PipelineConfig] = {
             probe=_rep(_PROBE, n_probes=6, probes_per_scene=3),
         ),  # fmt: skip
         train=TrainStage(
-            model=_TINY_MODEL,
-            steps=6,
-            batch_size=8,
-            warmup_steps=2,
-            ckpt_every=3,
+            run=_rep(TRAIN, model=_TINY_MODEL, steps=6, batch_size=8, warmup_steps=2, ckpt_every=3),
             encoder_pretrain_steps=5,
             variants=("mv", "exp", "exp_ray", "icwm"),
         ),  # fmt: skip
@@ -119,9 +125,12 @@ PRESETS: dict[str, PipelineConfig] = {
         out="runs/quickstart-large",
         data=DataStage(tasks="reach", collect=_rep(_COLLECT, episodes=1000)),
         train=TrainStage(
-            model=PipelineConfig().train.model.with_small(n_layer=4),
-            steps=4000,
-            batch_size=64,
+            run=_rep(
+                TRAIN,
+                model=PipelineConfig().train.model.with_small(n_layer=4),
+                steps=4000,
+                batch_size=64,
+            )
         ),
         eval=EvalStage(harness=_rep(_HARNESS, episodes=20), ablation_azimuths="all"),
         preset="cpu-large",
@@ -138,25 +147,30 @@ PRESETS: dict[str, PipelineConfig] = {
         # all tasks move the gripper and rotate: FAST's own scale, a larger vocabulary
         tokenizer=_rep(TOKENIZER, vocab_size=1024, scale=10.0),
         train=TrainStage(
-            model=ModelConfig(
-                obs_mode="rgb",
-                small=SmallBackboneConfig(
-                    clip_layout="fused",
-                    d_model=256,
-                    n_layer=6,
-                    n_head=8,
-                    conv_channels=(32, 64, 64),
-                    spatial_keypoints=32,
+            run=_rep(
+                TRAIN,
+                model=ModelConfig(
+                    obs_mode="rgb",
+                    small=SmallBackboneConfig(
+                        clip_layout="fused",
+                        d_model=256,
+                        n_layer=6,
+                        n_head=8,
+                        conv_channels=(32, 64, 64),
+                        spatial_keypoints=32,
+                    ),
                 ),
-            ),
-            steps=30_000,
-            batch_size=256,
-            lr=5e-4,
-            warmup_steps=1000,
-            mixed_precision="bf16",
-            context_source="segments",  # the paper's; these tasks' demos are long enough
-            num_workers=8,
-            ckpt_every=2000,
+                steps=30_000,
+                batch_size=256,
+                lr=5e-4,
+                warmup_steps=1000,
+                mixed_precision="bf16",
+                data=_rep(
+                    TRAIN.data, context_source="segments"
+                ),  # the paper's; these tasks' demos are long enough
+                num_workers=8,
+                ckpt_every=2000,
+            )
         ),
         eval=EvalStage(harness=_rep(_HARNESS, episodes=50, workers=16), ablation_azimuths="all"),
         preset="gpu",
@@ -210,25 +224,28 @@ PRESETS: dict[str, PipelineConfig] = {
             collect=_rep(_COLLECT, episodes=1000, start_spread_m=0.08, layout="disc"),
         ),
         train=TrainStage(
-            model=ModelConfig(
-                obs_mode="keypoints",
-                small=SmallBackboneConfig(
-                    clip_layout="fused",
-                    d_model=64,
-                    n_layer=2,
-                    n_head=4,
-                    keypoint_hidden=64,
-                    keypoint_tokens=True,
-                    keypoint_frequencies=4,
-                    # without the products icwm's loss tracked mv's for all 700 steps (1.25 vs
-                    # 1.24 at step 570, probe context); with them it fell below exp's (0.88 vs
-                    # 0.94): offline runs of this preset's data, 2026-12-13.
-                    clip_bilinear=True,
+            run=_rep(
+                TRAIN,
+                model=ModelConfig(
+                    obs_mode="keypoints",
+                    small=SmallBackboneConfig(
+                        clip_layout="fused",
+                        d_model=64,
+                        n_layer=2,
+                        n_head=4,
+                        keypoint_hidden=64,
+                        keypoint_tokens=True,
+                        keypoint_frequencies=4,
+                        # without the products icwm's loss tracked mv's for all 700 steps (1.25
+                        # vs 1.24 at step 570, probe context); with them it fell below exp's
+                        # (0.88 vs 0.94): offline runs of this preset's data, 2026-12-13.
+                        clip_bilinear=True,
+                    ),
                 ),
+                steps=700,
+                batch_size=256,
+                lr=2e-3,
             ),
-            steps=700,
-            batch_size=256,
-            lr=2e-3,
             encoder_pretrain_steps=0,  # no images
             threads=1,
         ),
@@ -252,11 +269,9 @@ PRESETS: dict[str, PipelineConfig] = {
             probe=_rep(_PROBE, n_probes=6, probes_per_scene=3),
         ),
         train=TrainStage(
-            model=_LIBERO_TINY_MODEL,
-            steps=6,
-            batch_size=8,
-            warmup_steps=2,
-            ckpt_every=3,
+            run=_rep(
+                TRAIN, model=_LIBERO_TINY_MODEL, steps=6, batch_size=8, warmup_steps=2, ckpt_every=3
+            ),
             encoder_pretrain_steps=5,
             threads=1,
         ),  # fmt: skip
@@ -282,7 +297,9 @@ PRESETS: dict[str, PipelineConfig] = {
             render=_rep(_RENDER, workers=2),
             probe=_rep(_PROBE, n_probes=400, probes_per_scene=5),
         ),  # fmt: skip
-        train=TrainStage(model=_LIBERO_SMALL, steps=1500, batch_size=64, threads=1),
+        train=TrainStage(
+            run=_rep(TRAIN, model=_LIBERO_SMALL, steps=1500, batch_size=64), threads=1
+        ),
         eval=EvalStage(
             harness=_rep(_HARNESS, episodes=3, workers=2),
             ablations=("no_context", "false_context"),
@@ -306,25 +323,27 @@ PRESETS: dict[str, PipelineConfig] = {
         ),  # fmt: skip
         tokenizer=_rep(TOKENIZER, vocab_size=2048, scale=10.0, normalize="quantile"),
         train=TrainStage(
-            model=ModelConfig(
-                backbone="qwen",
-                obs_mode="rgb",
-                image_size=224,
-                n_context=5,
-                chunk=5,
-                max_action_tokens=64,
-                small=SmallBackboneConfig(clip_layout="separate"),
-                qwen=QwenConfig(path="Qwen/Qwen2.5-VL-3B-Instruct"),
+            run=_rep(
+                TRAIN,
+                model=ModelConfig(
+                    backbone="qwen",
+                    obs_mode="rgb",  # image_size: data.render's 224 (set by the pipeline)
+                    n_context=5,
+                    chunk=5,
+                    max_action_tokens=64,
+                    small=SmallBackboneConfig(clip_layout="separate"),
+                    qwen=QwenConfig(path="Qwen/Qwen2.5-VL-3B-Instruct"),
+                ),
+                steps=30_000,
+                batch_size=32,
+                lr=5e-5,
+                warmup_steps=1000,
+                mixed_precision="bf16",
+                data=_rep(TRAIN.data, context_source="segments"),
+                num_workers=8,
+                ckpt_every=2000,
             ),
-            steps=30_000,
-            batch_size=32,
-            lr=5e-5,
-            warmup_steps=1000,
-            mixed_precision="bf16",
-            context_source="segments",
             encoder_pretrain_steps=0,
-            num_workers=8,
-            ckpt_every=2000,
         ),  # fmt: skip
         eval=EvalStage(harness=_rep(_HARNESS, episodes=50, execute_steps=0, workers=16)),
         preset="libero-paper",

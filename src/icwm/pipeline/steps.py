@@ -183,28 +183,24 @@ def tokenizer_config(cfg: PipelineConfig, lay: Layout):
 
 
 def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | None = None):
-    from icwm.data.dataset import DatasetConfig
-    from icwm.train.config import TrainConfig
-
-    t = cfg.train
+    """``train.run`` for one run: its paths, seed, variant and the dataset's views filled in
+    (the fields ``SET_BY_PIPELINE`` keeps for the pipeline), the context pool for icwm only."""
+    t, run = cfg.train, cfg.train.run
     seed = t.seeds[0] if seed is None else seed
-    data = DatasetConfig(
-        path=str(lay.dataset), views=cfg.data.render.azimuths, obs_mode=t.model.obs_mode,
-        context_source=t.context_source, in_memory=True, seed=seed,
-    )  # fmt: skip
     model = cfg.model_for(variant)
     if t.qwen_tiny:
         model = model.with_qwen(path=str(lay.qwen_tiny))
-    return TrainConfig(
-        model=model, data=data, tokenizer=str(lay.tokenizer),
-        out=str(lay.run_dir(run_name(cfg, variant, seed))), steps=t.steps,
-        batch_size=t.batch_size, lr=t.lr,
-        warmup_steps=t.warmup_steps, seed=seed, mixed_precision=t.mixed_precision,
-        context_pool_per_view=t.context_pool_per_view if variant == "icwm" else 0,
+    data = dataclasses.replace(
+        run.data, path=str(lay.dataset), views=cfg.data.render.azimuths, obs_mode=model.obs_mode,
+        seed=seed,
+    )  # fmt: skip
+    return dataclasses.replace(
+        run, model=model, data=data, tokenizer=str(lay.tokenizer),
+        out=str(lay.run_dir(run_name(cfg, variant, seed))), seed=seed,
+        context_pool_per_view=run.context_pool_per_view if variant == "icwm" else 0,
         encoder_init=str(lay.encoder) if t.encoder_pretrain_steps else "",
-        num_workers=t.num_workers, ckpt_every=min(t.ckpt_every, t.steps),
-        random_crop=t.random_crop,
-        log_every=max(1, min(10, t.steps)), resume=True,
+        ckpt_every=min(run.ckpt_every, run.steps), log_every=max(1, min(10, run.steps)),
+        resume=True,
     ).aligned()  # fmt: skip
 
 
