@@ -5,8 +5,9 @@ the named presets are in ``icwm.pipeline.presets``. The stages hold the jobs' ow
 (``data.collect`` is ``icwm data collect``'s ``CollectConfig``, ``tokenizer`` is ``icwm
 tokenizer fit``'s, ``train.run`` is ``icwm train``'s ``TrainConfig``, ``eval.harness``
 is ``icwm eval``'s), so a setting has one name from the data to the evaluation; the
-pipeline fills in only the paths and the values another stage owns (``SET_BY_PIPELINE``). Every field that changes a result is part of its
-stage's hash; fields marked ``icwm.hashing.not_hashed`` (workers, out) are not.
+pipeline fills in only the paths and the values another stage owns (``SET_BY_PIPELINE``).
+Every field that changes a result is part of its stage's hash; fields marked
+``icwm.hashing.not_hashed`` (workers, out) are not.
 """
 
 from __future__ import annotations
