@@ -16,10 +16,12 @@ from icwm.train.batches import SharedContextPool
 from icwm.train.features import (
     FEATURE_KEYS,
     FeatureCache,
+    FeaturedDataset,
     FrozenFeatures,
     features_cache_key,
     module_fingerprint,
 )
+from icwm.types import ClipPool
 
 
 @pytest.fixture
@@ -56,8 +58,8 @@ class CountingEncoder:
 
 
 def _dataset(store, **kw) -> DemoDataset:
-    kw = {"n_context": 2, **kw}
-    cfg = DatasetConfig(path=str(store.root), views="stored", in_memory=True, **kw)
+    kw = {"n_context": 2, "views": "stored", **kw}
+    cfg = DatasetConfig(path=str(store.root), in_memory=True, **kw)
     return DemoDataset(cfg)
 
 
@@ -132,3 +134,91 @@ def test_a_repeated_frame_is_one_row_and_a_key_collision_is_refused(tagged_store
     monkeypatch.setattr(features_module, "frame_key", lambda chw: 0)  # every frame one key
     with pytest.raises(ValueError, match="two different frames share a key"):
         FrozenFeatures.compute(ds, CountingEncoder(), ("c",), FeatureCache("t", 1))
+
+
+@pytest.fixture
+def probe_store(tagged_store):
+    """tagged_store plus a probe pool per view whose clip j ends on clip j+1's start
+    frame (as recorded probes do); probe pixel (0, 0) is (100 + view, j, 0)."""
+    for v, psi in enumerate(camera_rig((30.0, 60.0))):
+        chain = np.full((7, 8, 8, 3), 9, np.uint8)
+        chain[:, 0, 0] = np.stack([np.full(7, 100 + v), np.arange(7), np.zeros(7)], 1)
+        actions = np.random.default_rng(v).uniform(-1, 1, (6, 5, 7)).astype(np.float32)
+        pool = ClipPool(chain[:-1], actions, chain[1:], psi.to_dict())
+        tagged_store.write_probes("random", psi.key, {"rgb": pool})
+    return tagged_store
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"context_source": "probes"}, {"context_source": "probes", "false_context": True},
+     {"n_context": 0}, {"views": "30", "false_context": True}],
+)  # fmt: skip
+def test_frame_index_lookup_gives_the_checksum_lookups_features(probe_store, kw):
+    """FeaturedDataset (by frame index) and the checksum transform: bit-identical samples."""
+    ds = _dataset(probe_store, **{"n_context": 3, **kw})
+    features = FrozenFeatures.compute(ds, CountingEncoder(), ("i", str(kw)), FeatureCache("t", 1))
+    if kw.get("context_source") == "probes":  # a probe's end is the next one's start: one row
+        assert len(features.features) == 2 * (10 + 12) + 2 * 7
+    indexed, hashed = FeaturedDataset(ds, features), TransformedDataset(ds, features)
+    for epoch in (0, 1):
+        indexed.set_epoch(epoch), hashed.set_epoch(epoch)
+        for i in range(len(ds)):
+            a, b = indexed[i], hashed[i]
+            assert a.keys() == b.keys() and a["psi_key"] == b["psi_key"]
+            for k in (*FEATURE_KEYS, "query_obs", "context_start", "context_actions"):
+                assert a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]), (k, i)
+
+
+def test_the_training_path_never_hashes_a_frame(probe_store, monkeypatch):
+    import icwm.train.features as features_module
+
+    ds = _dataset(probe_store, context_source="probes")
+    featured = FeaturedDataset(ds, FrozenFeatures.compute(ds, CountingEncoder(), ("h",)))
+    expected = [featured[i] for i in range(5)]
+
+    def no_hashing(chw):
+        raise AssertionError("a frame was hashed")
+
+    monkeypatch.setattr(features_module, "frame_key", no_hashing)
+    again = pickle.loads(pickle.dumps(featured))  # what a DataLoader worker receives
+    for i, want in enumerate(expected):
+        assert torch.equal(again[i]["context_end_features"], want["context_end_features"])
+    with pytest.raises(AssertionError, match="hashed"):
+        featured.transform(ds[0])  # the checksum path (a sample without frame indices)
+    missing = FrozenFeatures(featured.transform.index, featured.transform.features, {})
+    with pytest.raises(KeyError, match="query_obs: a frame without precomputed features"):
+        missing.indexed(*ds.sample_frames(0))
+
+
+def test_training_steps_on_indexed_features_match_the_checksum_path(probe_store):
+    """A few optimiser steps of a frozen-encoder RGB model: the same loss, bit for bit."""
+    from icwm.models import build_model
+    from icwm.models.config import ModelConfig, SmallBackboneConfig
+    from icwm.tokenizers import load_tokenizer
+    from support.tiny_real import make_tokenizer
+
+    torch.set_num_threads(1)
+    tokenizer = load_tokenizer(make_tokenizer(probe_store.root.parent / "tok"))
+    cfg = ModelConfig(
+        obs_mode="rgb", image_size=8, n_context=3,
+        small=SmallBackboneConfig(conv_channels=(4, 4), spatial_keypoints=2, d_model=16,
+                                  n_layer=1, n_head=2, freeze_image_encoder=True),
+    )  # fmt: skip
+    ds = _dataset(probe_store, n_context=3, context_source="probes")
+    torch.manual_seed(0)
+    encoder = build_model(cfg, tokenizer).obs_encoder
+    features = FrozenFeatures.compute(ds, encoder.frame_features, ("l",), FeatureCache("t", 1))
+    losses = {}
+    for name, data in (("checksum", TransformedDataset(ds, features)),
+                       ("index", FeaturedDataset(ds, features))):  # fmt: skip
+        torch.manual_seed(0)
+        model = build_model(cfg, tokenizer)
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+        losses[name] = []
+        for step in range(3):
+            loss = model.loss(collate([data[(7 * step + j) % len(data)] for j in range(6)]))
+            opt.zero_grad(), loss.backward(), opt.step()
+            losses[name].append(loss.item())
+    assert losses["index"] == losses["checksum"]
+    assert losses["index"][0] != losses["index"][-1]  # it trained

@@ -30,6 +30,15 @@ from icwm.types import ClipPool
 
 log = logging.getLogger(__name__)
 
+# Where a frame lives in a dataset: (group, t) with group (episode id, view key) for frame
+# t of a rendered view, probe_group(view key, "start" | "end") for clip t of a probe pool.
+FrameRef = tuple[tuple[str, ...], int]
+
+
+def probe_group(key: str, end: str) -> tuple[str, str, str]:
+    """The FrameRef group of a probe pool's start or end frames (``end``: start | end)."""
+    return ("probes", key, end)
+
 
 class ClipSource(Protocol):
     """Clips of one configuration, read on demand."""
@@ -40,6 +49,9 @@ class ClipSource(Protocol):
 
     def take(self, idx: np.ndarray) -> ClipPool:
         """The clips at ``idx`` (int [n]) as a ClipPool."""
+
+    def frames(self, idx: np.ndarray) -> tuple[list[FrameRef], list[FrameRef]]:
+        """Where the start and end frames of the clips at ``idx`` live (``take``'s order)."""
 
 
 @dataclasses.dataclass
@@ -71,6 +83,11 @@ class SegmentClips:
     def __len__(self) -> int:
         return len(self.clip_start)
 
+    def frames(self, idx: np.ndarray) -> tuple[list[FrameRef], list[FrameRef]]:
+        ids, starts = self.episode_ids, self.clip_start
+        refs = [((ids[self.clip_episode[i]], self.key), int(starts[i])) for i in np.asarray(idx)]
+        return refs, [(group, t + self.clip_steps) for group, t in refs]
+
     def take(self, idx: np.ndarray) -> ClipPool:
         k, starts, ends, acts = self.clip_steps, [], [], []
         for i in np.asarray(idx):
@@ -93,12 +110,20 @@ class ProbeClips:
 
     pool: ClipPool
 
+    def __post_init__(self) -> None:
+        self.key = SystemConfig.from_dict(self.pool.psi).key
+
     @property
     def psi(self) -> dict[str, Any]:
         return self.pool.psi
 
     def __len__(self) -> int:
         return len(self.pool)
+
+    def frames(self, idx: np.ndarray) -> tuple[list[FrameRef], list[FrameRef]]:
+        rows = [int(i) for i in np.asarray(idx)]
+        start, end = probe_group(self.key, "start"), probe_group(self.key, "end")
+        return [(start, t) for t in rows], [(end, t) for t in rows]
 
     def take(self, idx: np.ndarray) -> ClipPool:
         idx = np.asarray(idx, dtype=np.int64)
@@ -155,11 +180,19 @@ class ClipSampler:
             log.warning("false context: %s", how)
         return self._false[key]
 
+    def draw(
+        self, key: str, n: int, rng: np.random.Generator, false_context: bool = False
+    ) -> tuple[ClipSource, np.ndarray]:
+        """The pool and the indices (int [n]) of n clips (without replacement unless the
+        pool is smaller than n): ``source.take(idx)`` reads them, ``source.frames(idx)``
+        says where their frames live."""
+        source = self.sources[self.pool_key(key, false_context)]
+        m = len(source)
+        return source, rng.choice(m, size=n, replace=m < n) if n else np.zeros(0, np.int64)
+
     def sample(
         self, key: str, n: int, rng: np.random.Generator, false_context: bool = False
     ) -> ClipPool:
         """n clips (without replacement unless the pool is smaller than n)."""
-        source = self.sources[self.pool_key(key, false_context)]
-        m = len(source)
-        idx = rng.choice(m, size=n, replace=m < n) if n else np.zeros(0, np.int64)
+        source, idx = self.draw(key, n, rng, false_context)
         return source.take(idx)

@@ -18,7 +18,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from icwm.data.clips import ClipSampler, ProbeClips, SegmentClips
+from icwm.data.clips import ClipSampler, FrameRef, ProbeClips, SegmentClips
 from icwm.data.frames import FrameReader
 from icwm.data.store import DatasetError, EpisodeStore
 from icwm.envs.psi import AZIMUTH_SPLITS, SystemConfig
@@ -174,10 +174,10 @@ class DemoDataset(torch.utils.data.Dataset):
                 sources[k] = SegmentClips(k, psi, self.reader, eps, cfg.clip_steps)
         return ClipSampler(sources)
 
-    def probe_pools(self) -> list[ClipPool]:
-        """The recorded probe pools the sampler draws context from (in RAM)."""
+    def probe_pools(self) -> dict[str, ClipPool]:
+        """The recorded probe pools the sampler draws context from (in RAM), by view key."""
         sources = self.sampler.sources.values() if self.sampler else ()
-        return [s.pool for s in sources if isinstance(s, ProbeClips)]
+        return {s.key: s.pool for s in sources if isinstance(s, ProbeClips)}
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -192,6 +192,12 @@ class DemoDataset(torch.utils.data.Dataset):
         return torch.from_numpy(np.asarray(x, dtype=np.float32))
 
     def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.sample_frames(i)[0]
+
+    def sample_frames(self, i: int) -> tuple[dict[str, Any], dict[str, list[FrameRef]]]:
+        """Sample ``i`` and where its images live: {"query_obs": [its FrameRef],
+        "context_start": [N FrameRefs], "context_end": [N]} (``icwm.data.clips.FrameRef``),
+        so a transform can look frames up by index instead of by their pixels."""
         if not 0 <= i < len(self):
             raise IndexError(f"sample {i} out of range [0, {len(self)})")
         cfg = self.cfg
@@ -200,12 +206,14 @@ class DemoDataset(torch.utils.data.Dataset):
         psi = self.psis[key]
         rng = np.random.default_rng([cfg.seed, self.epoch, i])
         if self.sampler is not None:
-            clips = self.sampler.sample(key, cfg.n_context, rng, cfg.false_context)
+            source, idx = self.sampler.draw(key, cfg.n_context, rng, cfg.false_context)
+            clips, (start_refs, end_refs) = source.take(idx), source.frames(idx)
             start, actions, end = clips.start_obs, clips.actions, clips.end_obs
         else:
             frame = self.reader.frame(eid, key, t)
             start = end = np.zeros((0, *frame.shape), frame.dtype)
             actions = np.zeros((0, cfg.clip_steps, 7), np.float32)
+            start_refs, end_refs = [], []
         sample = {
             "query_obs": self._obs(self.reader.frame(eid, key, t)),
             "context_start": self._obs(start),
@@ -219,7 +227,9 @@ class DemoDataset(torch.utils.data.Dataset):
             "psi_key": key,
         }
         assert sample.keys() == SAMPLE_KEYS.keys()
-        return sample
+        refs = {"query_obs": [((eid, key), t)], "context_start": start_refs,
+                "context_end": end_refs}  # fmt: skip
+        return sample, refs
 
 
 class TransformedDataset(torch.utils.data.Dataset):

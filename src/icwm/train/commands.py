@@ -62,13 +62,12 @@ def run_training(cfg: TrainConfig) -> Path:
         # A frozen encoder's features of a frame never change: compute each one once, and
         # once per process (the pipeline trains mv, exp and icwm in one: FROZEN_FEATURES).
         # Random crops change the frames every step, so they are then encoded on the fly.
-        from icwm.data.dataset import TransformedDataset
-        from icwm.train.features import FrozenFeatures, features_cache_key
+        from icwm.train.features import FeaturedDataset, FrozenFeatures, features_cache_key
 
         encoder = model.obs_encoder
         key = features_cache_key(cfg.data.path, encoder.backbone)
         features = FrozenFeatures.compute(dataset, encoder.frame_features, key)
-        dataset = TransformedDataset(dataset, features)
+        dataset = FeaturedDataset(dataset, features)  # by frame index, no pixel hashing
     if cfg.model.variant == "exp_ray":  # each sample's camera as a ray map (psi_key -> psi)
         from icwm.train.batches import RayMapCollate
 

@@ -7,10 +7,15 @@ then, applied to a sample, adds the keys of ``FEATURE_KEYS`` next to the images;
 reads those keys where present (``SmallICWM``: an explicit key, not a guess from the
 tensor's dtype or shape). The dataset's frames are left as they are.
 
-Features are keyed by the frame itself (a hash of its bytes), so the transform needs no
-frame index from the clip sampler. What was computed for a (dataset, encoder weights) pair
-is kept in ``FROZEN_FEATURES``, a named cache bounded to a few pairs: the pipeline trains
-mv, exp and icwm on one dataset with one encoder and encodes its frames once.
+Training looks features up by where each frame lives (``DemoDataset.sample_frames``:
+(episode, view, t) or (probe pool, t)), never by hashing its pixels: ``FeaturedDataset``.
+Applied to a bare sample (no frame index), the transform falls back to a checksum of each
+image's bytes (``frame_key``; ~4x the index lookup's cost at 64 px, N=5:
+benchmarks/bench_frozen_features.py); both give the same features (identical frames,
+e.g. a probe's end and the next one's start, share one row). What was computed for a
+(dataset, encoder weights) pair is kept in ``FROZEN_FEATURES``, a named cache bounded to
+a few pairs: the pipeline trains mv, exp and icwm on one dataset with one encoder and
+encodes its frames once.
 """
 
 from __future__ import annotations
@@ -24,6 +29,9 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from icwm.data.clips import FrameRef, probe_group
+from icwm.data.dataset import TransformedDataset
 
 # Keys FrozenFeatures adds to a sample (F: the frozen encoder's feature size).
 FEATURE_KEYS: dict[str, str] = {
@@ -91,10 +99,12 @@ def frame_key(chw: np.ndarray) -> int:
 
 class FrozenFeatures:
     """sample -> the sample plus ``FEATURE_KEYS`` (images stay): the features of each of its
-    images, looked up by the image's bytes. Build it with ``compute``."""
+    images, looked up by frame index (``indexed``) or by the image's bytes (``__call__``).
+    Build it with ``compute``."""
 
-    def __init__(self, index: dict[int, int], features: np.ndarray):
+    def __init__(self, index: dict[int, int], features: np.ndarray, rows: dict[tuple, np.ndarray]):
         self.index, self.features = index, features  # features [M, F] float32
+        self.rows = rows  # FrameRef group -> the feature row of each of its frames [L] int64
 
     @property
     def feature_dim(self) -> int:
@@ -123,17 +133,20 @@ class FrozenFeatures:
             lengths = [len(frames[p]) for p in pairs]
             out = encode(np.concatenate([frames[p] for p in pairs]))
             memo.update(zip(pairs, np.split(out, np.cumsum(lengths)[:-1]), strict=True))
-        parts: list[tuple[np.ndarray, np.ndarray]] = [(frames[p], memo[p]) for p in frames]
-        for pool in dataset.probe_pools():
+        # (FrameRef group, its images [L, H, W, 3], their features [L, F])
+        parts = [(p, frames[p], memo[p]) for p in frames]
+        for key, pool in dataset.probe_pools().items():
             parts += [
-                (pool.start_obs, encode(pool.start_obs)),
-                (pool.end_obs, encode(pool.end_obs)),
+                (probe_group(key, "start"), pool.start_obs, encode(pool.start_obs)),
+                (probe_group(key, "end"), pool.end_obs, encode(pool.end_obs)),
             ]
         index: dict[int, int] = {}
         first: dict[int, tuple[np.ndarray, int]] = {}  # key -> (images, t) of its first frame
         rows: list[np.ndarray] = []
-        for images, feats in parts:
+        group_rows: dict[tuple, np.ndarray] = {}
+        for group, images, feats in parts:
             chw = np.ascontiguousarray(np.moveaxis(images, -1, -3))
+            at = np.empty(len(chw), np.int64)
             for t in range(len(chw)):
                 key = frame_key(chw[t])
                 if key not in index:
@@ -142,9 +155,15 @@ class FrozenFeatures:
                 elif not np.array_equal(first[key][0][first[key][1]], images[t]):
                     raise ValueError("frozen features: two different frames share a key")
                 # else: the same image twice (a probe's end is the next one's start): one row
+                at[t] = index[key]
+            group_rows[group] = at
         if not rows:
             raise ValueError("frozen features: the dataset holds no frames in RAM")
-        return cls(index, np.stack(rows).astype(np.float32, copy=False))
+        return cls(index, np.stack(rows).astype(np.float32, copy=False), group_rows)
+
+    def _features(self, rows: list[int], shape: tuple[int, ...]) -> torch.Tensor:
+        out = self.features[np.asarray(rows, dtype=np.int64)]
+        return torch.from_numpy(out.reshape(*shape, self.feature_dim))
 
     def lookup(self, images: torch.Tensor, what: str) -> torch.Tensor:
         """images [..., 3, H, W] uint8 -> their features [..., F]."""
@@ -158,14 +177,47 @@ class FrozenFeatures:
                     "frames in RAM or its probe pools when FrozenFeatures.compute ran)"
                 )
             rows.append(row)
-        out = self.features[np.asarray(rows, dtype=np.int64)]
-        return torch.from_numpy(out.reshape(*images.shape[:-3], self.feature_dim))
+        return self._features(rows, tuple(images.shape[:-3]))
+
+    def lookup_frames(
+        self, refs: list[FrameRef], shape: tuple[int, ...], what: str
+    ) -> torch.Tensor:
+        """The features [*shape, F] of the frames at ``refs`` (``icwm.data.clips.FrameRef``)."""
+        try:
+            rows = [int(self.rows[group][t]) for group, t in refs]
+        except (KeyError, IndexError):
+            raise KeyError(
+                f"{what}: a frame without precomputed features (not among the dataset's "
+                "frames in RAM or its probe pools when FrozenFeatures.compute ran)"
+            ) from None
+        return self._features(rows, shape)
+
+    def indexed(self, sample: dict[str, Any], frames: dict[str, list[FrameRef]]) -> dict[str, Any]:
+        """``sample`` plus ``FEATURE_KEYS``, looked up by ``frames`` (where each of its images
+        lives: ``DemoDataset.sample_frames``); no image is read or hashed."""
+        out = dict(sample)
+        for key, of in _OF.items():
+            out[key] = self.lookup_frames(frames[of], tuple(sample[of].shape[:-3]), of)
+        return out
 
     def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
+        """``sample`` plus ``FEATURE_KEYS``, looked up by each image's bytes (for a sample
+        that carries no frame index; ``FeaturedDataset`` does not hash)."""
         out = dict(sample)
         for key, of in _OF.items():
             out[key] = self.lookup(sample[of], of)
         return out
+
+
+class FeaturedDataset(TransformedDataset):
+    """A DemoDataset's samples plus ``FrozenFeatures``' keys, looked up by frame index
+    (``DemoDataset.sample_frames``): the training path, which never hashes pixels."""
+
+    def __init__(self, dataset: Any, features: FrozenFeatures):
+        super().__init__(dataset, features)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.transform.indexed(*self.dataset.sample_frames(i))
 
 
 def features_cache_key(data_path: str, encoder: torch.nn.Module) -> tuple[str, str]:
