@@ -9,7 +9,7 @@ code that catches ``ValueError`` (and tyro, for a config's ``__post_init__``) st
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 
@@ -33,6 +33,19 @@ def check_choice(owner: str, name: str, value: Any, choices: Iterable[Any]) -> N
     if value not in choices:
         valid = ", ".join(str(c) if c != "" else "''" for c in choices)
         raise UserError(f"{owner}.{name}={value!r} is not valid; valid: {valid}")
+
+
+def check_fields(
+    cfg: Any, choices: Mapping[str, Iterable[Any]], positive: Iterable[str] = ()
+) -> None:
+    """``check_choice`` on each field of ``cfg`` named in ``choices`` (name: its valid
+    values), then ``check_min(..., 1)`` on each one in ``positive``; the messages name the
+    config's class (``ModelConfig.variant='bc' is not valid; valid: mv, ...``)."""
+    owner = type(cfg).__name__
+    for name, valid in choices.items():
+        check_choice(owner, name, getattr(cfg, name), valid)
+    for name in positive:
+        check_min(owner, name, getattr(cfg, name), 1)
 
 
 class MissingPathError(UserError, FileNotFoundError):

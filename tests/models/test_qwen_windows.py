@@ -193,7 +193,7 @@ def test_training_loss_is_the_nll_of_the_windowed_inference_path(model, action_t
 
 
 def test_bad_layouts_are_refused_by_name():
-    with pytest.raises(ValueError, match="clip_windows='sideways' is not one of"):
+    with pytest.raises(ValueError, match="clip_windows='sideways' is not valid; valid: causal"):
         QwenConfig(clip_windows="sideways")
     with pytest.raises(ValueError, match="needs a custom attention mask"):
         QwenConfig(clip_windows="parallel", attn_implementation="flash_attention_2")

@@ -23,6 +23,7 @@ import sys
 import warnings
 from typing import Any, Literal, get_args
 
+from icwm.errors import check_fields
 from icwm.models.qwen.config import QwenConfig
 from icwm.models.small_config import (
     CLIP_LAYOUTS,
@@ -81,26 +82,12 @@ class ModelConfig:
     qwen: QwenConfig = QwenConfig()
 
     def __post_init__(self) -> None:
-        for name, valid in (
-            ("variant", VARIANTS),
-            ("backbone", BACKBONES),
-            ("obs_mode", OBS_MODES),
-        ):
-            value = getattr(self, name)
-            if value not in valid:
-                raise ValueError(f"ModelConfig.{name}={value!r} is not one of {valid}")
-        positive = [
-            "image_size",
-            "n_keypoints",
-            "max_context",
-            "clip_steps",
-            "chunk",
-            "max_action_tokens",
-            "proprio_dim",
-        ]
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        check_fields(
+            self,
+            {"variant": VARIANTS, "backbone": BACKBONES, "obs_mode": OBS_MODES},
+            positive=("image_size", "n_keypoints", "max_context", "clip_steps", "chunk",
+                      "max_action_tokens", "proprio_dim"),
+        )  # fmt: skip
         if not 0 <= self.n_context <= self.max_context:
             raise ValueError(
                 f"ModelConfig.n_context={self.n_context} must be in [0, max_context="

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal, get_args
 
+from icwm.errors import check_fields
+
 ClipLayout = Literal["fused", "separate"]
 ContextAttention = Literal["per_clip", "causal"]
 CLIP_LAYOUTS, CONTEXT_ATTENTIONS = get_args(ClipLayout), get_args(ContextAttention)
@@ -123,29 +125,13 @@ class SmallBackboneConfig:
     number_frequencies: int = 8  # Fourier features of a <num> value
 
     def __post_init__(self) -> None:
-        for name, valid in (
-            ("clip_layout", CLIP_LAYOUTS),
-            ("context_attention", CONTEXT_ATTENTIONS),
-        ):
-            value = getattr(self, name)
-            if value not in valid:
-                raise ValueError(f"SmallBackboneConfig.{name}={value!r} is not one of {valid}")
-        positive = [
-            "clip_tokens",
-            "d_model",
-            "n_layer",
-            "n_head",
-            "spatial_keypoints",
-            "tokens_per_image",
-            "keypoint_hidden",
-            "max_instruction_words",
-            "number_frequencies",
-        ]
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(
-                    f"SmallBackboneConfig.{name} must be >= 1, got {getattr(self, name)}"
-                )
+        check_fields(
+            self,
+            {"clip_layout": CLIP_LAYOUTS, "context_attention": CONTEXT_ATTENTIONS},
+            positive=("clip_tokens", "d_model", "n_layer", "n_head", "spatial_keypoints",
+                      "tokens_per_image", "keypoint_hidden", "max_instruction_words",
+                      "number_frequencies"),
+        )  # fmt: skip
         if self.d_model % self.n_head:
             raise ValueError(f"d_model={self.d_model} must be divisible by n_head={self.n_head}")
         if not 0.0 <= self.dropout < 1.0:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal
 
+from icwm.errors import check_fields
+
 DTYPES = ("bfloat16", "float16", "float32")
 ATTENTIONS = ("sdpa", "eager", "flash_attention_2")
 CLIP_ACTION_FORMATS = ("tokens", "text")
@@ -57,15 +59,12 @@ class QwenConfig:
     clip_windows: Literal["causal", "parallel"] = "causal"
 
     def __post_init__(self) -> None:
-        for name, valid in (
-            ("dtype", DTYPES),
-            ("attn_implementation", ATTENTIONS),
-            ("clip_actions", CLIP_ACTION_FORMATS),
-            ("no_images", NO_IMAGE_MODES),
-            ("clip_windows", CLIP_WINDOWS),
-        ):
-            if getattr(self, name) not in valid:
-                raise ValueError(f"QwenConfig.{name}={getattr(self, name)!r} is not one of {valid}")
+        check_fields(
+            self,
+            {"dtype": DTYPES, "attn_implementation": ATTENTIONS,
+             "clip_actions": CLIP_ACTION_FORMATS, "no_images": NO_IMAGE_MODES,
+             "clip_windows": CLIP_WINDOWS},
+        )  # fmt: skip
         if self.image_size != 0 and (self.image_size < 28 or self.image_size % 28):
             raise ValueError(
                 f"QwenConfig.image_size={self.image_size} must be a positive multiple of 28 "
