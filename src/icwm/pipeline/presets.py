@@ -26,6 +26,8 @@ from icwm.registry import register
 _rep = dataclasses.replace
 _COLLECT, _RENDER, _PROBE = DataStage().collect, DataStage().render, DataStage().probe
 _HARNESS = EvalStage().harness
+# The paper's three models and the stronger oracle exp_ray (camera as per-pixel ray maps).
+WITH_RAY_ORACLE = ("mv", "exp", "exp_ray", "icwm")
 
 _TINY_MODEL = ModelConfig(
     obs_mode="rgb",
@@ -117,8 +119,9 @@ PRESETS: dict[str, PipelineConfig] = {
         preset="tiny",
     ),
     # icwm quickstart: the defaults above (reach_red_block, 1000 spread demos, 64 px, an
-    # encoder pretrained on the rendered keypoints, 2-layer fused model).
-    "cpu": PipelineConfig(),
+    # encoder pretrained on the rendered keypoints, 2-layer fused model), and beside the
+    # paper's three models the ray-map oracle exp_ray (docs/exp_ray.md).
+    "cpu": PipelineConfig(train=TrainStage(variants=WITH_RAY_ORACLE)),
     # An hour or two: more demos, longer training, 20 episodes per task x viewpoint, and
     # the ablations on the seen views too.
     "cpu-large": PipelineConfig(
@@ -194,7 +197,7 @@ PRESETS: dict[str, PipelineConfig] = {
             ),
             probe=_rep(_PROBE, n_probes=1000),
         ),  # fmt: skip
-        train=TrainStage(seeds=(0, 1, 2)),
+        train=TrainStage(seeds=(0, 1, 2), variants=WITH_RAY_ORACLE),
         eval=EvalStage(
             ablations=("no_context", "false_context"),
             shifts=(
