@@ -187,6 +187,8 @@ def _run(name: str, rest: list[str]) -> None:
     fn, config_type, presets = load_command(name)
     preset, rest = _pop_preset(rewrite_legacy_flags(rest))
     module = importlib.import_module(COMMANDS[name][0].split(":")[0])
+    if preset is None:  # a module may name the preset its commands start from
+        preset = getattr(module, "DEFAULT_PRESET", None)
     rest = rename_flags(rest, getattr(module, "RENAMED_FLAGS", {}), f"icwm {name}")
     default = None
     if preset is not None:

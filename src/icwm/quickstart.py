@@ -12,12 +12,16 @@ from icwm.pipeline.config import RENAMED_FLAGS, PipelineConfig
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.run import run_pipeline
 
-__all__ = ["PRESETS", "RENAMED_FLAGS", "PipelineConfig", "quickstart", "run"]
+__all__ = ["DEFAULT_PRESET", "PRESETS", "RENAMED_FLAGS", "PipelineConfig", "quickstart", "run"]
+
+# Without --preset, both commands start from this one (icwm.cli reads it).
+DEFAULT_PRESET = "cpu"
 
 
 def quickstart(cfg: PipelineConfig) -> None:
-    """Demos -> multi-view render -> FAST -> train mv/exp/icwm -> evaluate on the 8 seen and
-    6 unseen azimuths -> context ablations -> report.md. Finished stages are reused."""
+    """Demos -> multi-view render -> FAST -> train mv/exp/exp_ray/icwm -> evaluate on the 8
+    seen and 6 unseen azimuths -> context ablations -> report.md. Finished stages are
+    reused. Starts from the cpu preset."""
     run_pipeline(cfg)
 
 

@@ -95,7 +95,8 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     settings = cfg.camera_settings
     renders = ["render"] if len(settings) == 1 else [f"render_{k}" for k in range(len(settings))]
     assert names[: 1 + len(renders)] == ["collect", *renders]
-    variants = ("mv", "exp", "exp_ray", "icwm") if name == "tiny" else ("mv", "exp", "icwm")
+    with_ray = name in ("tiny", "cpu", "science")  # the presets that train the ray oracle
+    variants = ("mv", "exp", "exp_ray", "icwm") if with_ray else ("mv", "exp", "icwm")
     from icwm.pipeline.steps import runs
 
     assert [v for v, _, _ in runs(cfg)] == [v for v in variants for _ in cfg.train.seeds]
@@ -116,7 +117,11 @@ def test_presets_are_registered_and_quickstart_defaults_to_cpu():
         _, config_type, presets = cli.load_command(command)
         assert {"tiny", "cpu", "cpu-large", "gpu", "keypoints", "qwen-tiny"} <= set(presets)
         assert {"libero-tiny", "libero-cpu", "libero-paper"} <= set(presets)
-    assert config_type() == PRESETS["cpu"]
+    from icwm import quickstart
+
+    assert quickstart.DEFAULT_PRESET == "cpu"  # what `icwm quickstart` runs without --preset
+    assert PRESETS["cpu"].train.variants == ("mv", "exp", "exp_ray", "icwm")
+    assert config_type().train.variants == ("mv", "exp", "icwm")  # the bare config's default
     cfg = tyro.cli(config_type, args=["--eval.episodes", "3"], default=PRESETS["tiny"])
     assert cfg.eval.harness.episodes == 3 and cfg.data == PRESETS["tiny"].data
     gpu = PRESETS["gpu"]
@@ -187,3 +192,10 @@ def test_encoder_pretraining_is_a_stage_the_trainings_depend_on(tmp_path):
     d1, d2 = _digests(on, tmp_path), _digests(longer, tmp_path)
     assert d1["collect"] == d2["collect"] and d1["encoder"] != d2["encoder"]
     assert d1["train_mv"] != d2["train_mv"]
+
+
+def test_quickstart_without_a_preset_runs_the_cpu_preset(tmp_path, capsys):
+    cli.main(["quickstart", "--dry-run", "--out", str(tmp_path / "qs")])
+    out = capsys.readouterr().out
+    assert "(cpu)" in out.splitlines()[0]
+    assert all(f"train_{v}" in out for v in ("mv", "exp", "exp_ray", "icwm"))
