@@ -199,3 +199,14 @@ def test_quickstart_without_a_preset_runs_the_cpu_preset(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "(cpu)" in out.splitlines()[0]
     assert all(f"train_{v}" in out for v in ("mv", "exp", "exp_ray", "icwm"))
+
+
+def test_the_report_states_the_training_threads():
+    """The weights depend on the torch thread count (float sums in another order), so the
+    report says which one trained (issue 17: seeds, threads, what differs across machines)."""
+    from icwm.pipeline.summary import preset_lines
+
+    one = dataclasses.replace(PRESETS["tiny"], train=PRESETS["tiny"].train.replace(threads=1))
+    assert any("1 torch thread(s) while training" in line for line in preset_lines(one, None))
+    default = "\n".join(preset_lines(PRESETS["tiny"], None))
+    assert "torch's default threads while training" in default

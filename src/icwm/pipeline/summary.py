@@ -62,12 +62,22 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         + (" (demo i rendered at setting i mod their number)" if d.camera_settings else ""),
         f"- training: {', '.join(t.variants)} each {t.steps} steps x batch {t.batch_size}, "
         f"lr {t.lr:g}, FAST vocab {cfg.tokenizer.vocab_size}; seeds "
-        + ", ".join(str(s) for s in t.seeds),
+        + ", ".join(str(s) for s in t.seeds)
+        + f"; {_threads(t.threads)} (the same command with the same thread count gives the "
+        "same numbers; another count sums floats in another order, and the weights drift)",
         f"- evaluation: {e.harness.episodes} episodes per task x viewpoint on "
         f"`{e.harness.azimuths}`; "
         f"{e.harness.n_probes} random probes per episode; ablations "
         f"{', '.join(e.ablations) or 'none'} on `{e.ablation_azimuths}`",
     ]
+
+
+def _threads(threads: int) -> str:
+    if threads:
+        return f"{threads} torch thread(s) while training (train.threads)"
+    import torch
+
+    return f"torch's default threads while training ({torch.get_num_threads()} here)"
 
 
 def _rate(summary: Summary, suite: str, model: str, split: str, ablation: str = "none") -> Rate:
