@@ -34,7 +34,9 @@ def preset_config(out: str):
     kp = PRESETS["keypoints"]
     return dataclasses.replace(
         kp, out=out, train=dataclasses.replace(kp.train, variants=("icwm",)),
-        eval=dataclasses.replace(kp.eval, ablations=(), episodes=10),
+        eval=dataclasses.replace(
+            kp.eval, ablations=(), harness=dataclasses.replace(kp.eval.harness, episodes=10)
+        ),
     )  # fmt: skip
 
 
@@ -66,4 +68,4 @@ def test_probing_analysis_reproduces_the_keypoints_presets_evaluation(tmp_path):
     assert preset.low <= analysis.rate <= preset.high, (analysis.pct_ci(), preset.pct_ci())
     assert analysis.low <= preset.rate <= analysis.high, (analysis.pct_ci(), preset.pct_ci())
     md = (an / "analysis_probing.md").read_text()
-    assert "TabletopDiscBackend" in md and "overridden" not in md
+    assert "TabletopBackend(layout='disc')" in md and "overridden" not in md
