@@ -14,6 +14,7 @@ from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration
 from icwm.models.config import SmallBackboneConfig
 from icwm.train.synthetic import SyntheticReach, UniformTokenizer
+from support.context_checks import assert_pool_selection_equals_direct, only_clips
 
 
 def _identity_directions(cal: InContextCalibration) -> None:
@@ -105,17 +106,8 @@ def test_model_uses_the_token_only_with_clips():
 
 
 def test_pool_selection_equals_encoding_the_selected_clips():
-    icwm = _model("icwm")
     batch = ENV.batch(1, (60.0,), np.random.default_rng(3))
-    pool = icwm.encode_context(batch)
-    index = torch.tensor([[2, 0]])
-    picked = pool.select(index)
-    direct = {
-        k: (torch.as_tensor(v)[:, index[0]] if k.startswith("context_") else v)
-        for k, v in batch.items()
-    }
-    torch.testing.assert_close(icwm(batch, picked)[0], icwm(direct)[0], rtol=1e-5, atol=1e-5)
-    assert icwm.generate(batch, picked) == icwm.generate(direct)
+    assert_pool_selection_equals_direct(_model("icwm"), batch, [2, 0])
 
 
 def test_zero_clips_mask_the_token():
@@ -123,9 +115,7 @@ def test_zero_clips_mask_the_token():
     crash (a reshape of the empty feature motion once failed there)."""
     icwm = _model("icwm")
     batch = ENV.batch(2, (30.0, 120.0), np.random.default_rng(5))
-    empty = {
-        k: (torch.as_tensor(v)[:, :0] if k.startswith("context_") else v) for k, v in batch.items()
-    }
+    empty = only_clips(batch, slice(0, 0))
     cache = icwm.encode_context(empty)
     assert cache.clip_motion.shape[:2] == (2, 0)
     logits, _ = icwm(empty)

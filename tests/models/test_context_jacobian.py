@@ -14,6 +14,7 @@ from icwm.models.cache import ContextCache
 from icwm.models.calibration import JACOBIAN_SCALE, context_jacobian
 from icwm.models.config import SmallBackboneConfig
 from icwm.train.synthetic import SyntheticReach, UniformTokenizer
+from support.context_checks import assert_pool_selection_equals_direct, only_clips
 
 
 def test_fit_recovers_each_keypoints_linear_map():
@@ -110,14 +111,6 @@ def test_model_reads_the_jacobian_only_through_the_clips():
 def test_pool_selection_and_zero_clips():
     icwm = _model("icwm")
     batch = ENV.batch(1, (60.0,), np.random.default_rng(3))
-    picked = icwm.encode_context(batch).select(torch.tensor([[2, 0]]))
-    direct = {
-        k: (torch.as_tensor(v)[:, [2, 0]] if k.startswith("context_") else v)
-        for k, v in batch.items()
-    }
-    torch.testing.assert_close(icwm(batch, picked)[0], icwm(direct)[0], rtol=1e-5, atol=1e-5)
-    assert icwm.generate(batch, picked) == icwm.generate(direct)
-    empty = {
-        k: (torch.as_tensor(v)[:, :0] if k.startswith("context_") else v) for k, v in batch.items()
-    }
+    assert_pool_selection_equals_direct(icwm, batch, [2, 0])
+    empty = only_clips(batch, slice(0, 0))
     assert torch.isfinite(icwm(empty)[0]).all() and len(icwm.generate(empty)) == 1

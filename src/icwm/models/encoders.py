@@ -141,10 +141,8 @@ class ObsEncoder(nn.Module):
         self.reads_jacobian = cfg.small.context_jacobian  # every variant: equal parameters
         self.n_points = cfg.small.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
         per_point_in = RAY_CHANNELS * self.reads_rays + JACOBIAN_CHANNELS * self.reads_jacobian
-        n_in, n_out = (
-            self.feature_dim + per_point_in * self.n_points,
-            (cfg.image_tokens * cfg.small.d_model),
-        )
+        n_in = self.feature_dim + per_point_in * self.n_points
+        n_out = cfg.image_tokens * cfg.small.d_model
         if self.per_keypoint:  # one token per keypoint from its own features
             n_in = self.feature_dim // cfg.n_keypoints + per_point_in
             n_out = cfg.small.d_model

@@ -254,9 +254,7 @@ class SmallICWM(ActionModel):
     def context_jacobian(self, context: ContextCache | None) -> torch.Tensor | None:
         """[B, K, 6] per-keypoint Jacobians fit on the context's clips (``context_jacobian``
         models given clips), else None (the encoder reads zeros)."""
-        if not self.cfg.small.context_jacobian or context is None:
-            return None
-        if context.clip_motion is None:
+        if not self.cfg.small.context_jacobian or context is None or context.clip_motion is None:
             return None
         return context_jacobian(
             context.clip_motion.float(),

@@ -213,9 +213,6 @@ class FeaturedDataset(TransformedDataset):
     """A DemoDataset's samples plus ``FrozenFeatures``' keys, looked up by frame index
     (``DemoDataset.sample_frames``): the training path, which never hashes pixels."""
 
-    def __init__(self, dataset: Any, features: FrozenFeatures):
-        super().__init__(dataset, features)
-
     def __getitem__(self, i: int) -> dict[str, Any]:
         return self.transform.indexed(*self.dataset.sample_frames(i))
 
