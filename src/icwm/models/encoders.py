@@ -137,7 +137,8 @@ class ObsEncoder(nn.Module):
         if self.frozen:
             self.backbone.requires_grad_(False)
         self.per_keypoint = cfg.obs_mode == "keypoints" and cfg.small.keypoint_tokens
-        self.reads_rays = cfg.variant == "exp_ray"
+        # exp_ray reads its camera's true rays; ray_estimate models read predicted ones
+        self.reads_rays = cfg.variant == "exp_ray" or cfg.small.ray_estimate
         self.reads_jacobian = cfg.small.context_jacobian  # every variant: equal parameters
         self.n_points = cfg.small.spatial_keypoints if cfg.obs_mode == "rgb" else cfg.n_keypoints
         per_point_in = RAY_CHANNELS * self.reads_rays + JACOBIAN_CHANNELS * self.reads_jacobian
@@ -219,6 +220,45 @@ class ObsEncoder(nn.Module):
             )
         return jacobian.to(features.dtype)
 
+    def encode(
+        self, obs: torch.Tensor | None = None, features: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Images or keypoints ``obs`` [M, ...], or a frozen encoder's precomputed
+        ``features`` [M, F] (exactly one of the two) -> features [M, F]."""
+        if (obs is None) == (features is None):
+            raise ValueError("ObsEncoder takes obs or precomputed features (one of the two)")
+        if features is not None:
+            self.check_features(features, "features")
+            return features
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            return self.backbone(obs)
+
+    def tokens(
+        self,
+        features: torch.Tensor,
+        point_rays: torch.Tensor | None = None,
+        jacobian: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """features [M, F] -> tokens [M, tokens_per_image, d]. point_rays [M, K, 6]: the
+        ray of each keypoint (true or estimated; None reads zeros: a clip's own frames);
+        jacobian [M, K, 6] (None reads zeros)."""
+        point_feats = []
+        if self.reads_rays:
+            shape = (len(features), self.n_points, RAY_CHANNELS)
+            if point_rays is not None and tuple(point_rays.shape) != shape:
+                raise ValueError(
+                    f"point_rays has shape {tuple(point_rays.shape)}, expected {list(shape)}"
+                )
+            zeros = point_rays is None
+            point_feats.append(features.new_zeros(shape) if zeros else point_rays.to(features))
+        if self.reads_jacobian:
+            point_feats.append(self.checked_jacobian(jacobian, features))
+        if self.per_keypoint:
+            own = torch.cat([self.backbone.per_point(features), *point_feats], dim=-1)
+            return self.to_tokens(own) + self.keypoint_index
+        x = torch.cat([features, *(p.flatten(1) for p in point_feats)], 1)
+        return self.to_tokens(x).view(len(x), self.cfg.image_tokens, self.cfg.small.d_model)
+
     def forward(
         self,
         obs: torch.Tensor | None = None,
@@ -230,25 +270,12 @@ class ObsEncoder(nn.Module):
         encoder, ``features`` [M, F] precomputed by ``frame_features`` instead (exactly one
         of the two). rays: [M, 6, H', W'] ray maps of the images' cameras (exp_ray only;
         any H', W'). jacobian: [M, K, 6] in-context Jacobians (``context_jacobian`` only;
-        None reads zeros: a clip's own frames, mv, exp)."""
-        if (obs is None) == (features is None):
-            raise ValueError("ObsEncoder takes obs or precomputed features (one of the two)")
-        if features is not None:
-            self.check_features(features, "features")
-        else:
-            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-                features = self.backbone(obs)
-        if self.reads_rays and rays is None:
+        None reads zeros: a clip's own frames, mv, exp). -> (features, tokens)."""
+        features = self.encode(obs, features)
+        if self.cfg.variant == "exp_ray" and rays is None:
             raise ValueError("exp_ray reads the camera's ray map: pass batch['ray_map']")
-        point_feats = [self.rays_at_points(features, rays)] if self.reads_rays else []
-        if self.reads_jacobian:
-            point_feats.append(self.checked_jacobian(jacobian, features))
-        if self.per_keypoint:
-            own = torch.cat([self.backbone.per_point(features), *point_feats], dim=-1)
-            return features, self.to_tokens(own) + self.keypoint_index
-        x = torch.cat([features, *(p.flatten(1) for p in point_feats)], 1)
-        tokens = self.to_tokens(x).view(len(x), self.cfg.image_tokens, self.cfg.small.d_model)
-        return features, tokens
+        point_rays = None if rays is None else self.rays_at_points(features, rays)
+        return features, self.tokens(features, point_rays, jacobian)
 
 
 class FusedClipEncoder(nn.Module):

@@ -11,7 +11,8 @@ evaluation time). The head covers the action vocabulary plus an end token only, 
 decoding is constrained to action ids by construction. mv, exp and icwm build exactly the
 same modules (equal parameter counts); mv and exp just never receive clips. exp_ray is mv
 plus the query camera's ray map read at the image keypoints (``ObsEncoder``), which widens
-the observation MLP's first layer by 6K inputs.
+the observation MLP's first layer by 6K inputs. With ``ray_estimate`` the other variants
+predict those rays (``icwm.models.ray_estimate``) and read the prediction there instead.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration, clip_motion, context_jacobian
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import ActionEmbedding, FusedClipEncoder, ObsEncoder
+from icwm.models.ray_estimate import RayEstimator
 from icwm.models.text import InstructionEmbedding, WordTokenizer, camera_text
 from icwm.models.transformer import KV, Decoder, concat_kv
 
@@ -67,6 +69,13 @@ class SmallICWM(ActionModel):
                 cfg.small.calibration_ridge,
             )
             if cfg.small.context_calibration
+            else None
+        )
+        self.ray_estimator = (
+            RayEstimator(
+                self.obs_encoder.feature_dim, self.obs_encoder.n_points, cfg.small.keypoint_hidden
+            )
+            if cfg.small.ray_estimate and self.variant != "exp_ray"
             else None
         )
         self.query_len = (
@@ -153,7 +162,7 @@ class SmallICWM(ActionModel):
             )
         clip = clip + self.type_embedding(types) + self.clip_slot.weight
         motion, moves = None, None
-        if self.calibration is not None or cfg.small.context_jacobian:
+        if self.calibration is not None or cfg.small.context_jacobian or cfg.small.ray_estimate:
             motion, moves = clip_motion(
                 f_start.view(b, n, f_start.shape[-1]), f_end.view(b, n, f_end.shape[-1]), actions
             )
@@ -195,31 +204,46 @@ class SmallICWM(ActionModel):
         return texts
 
     def query_tokens(
-        self, batch: dict[str, Any], context: ContextCache | None = None
+        self,
+        batch: dict[str, Any],
+        context: ContextCache | None = None,
+        extras: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> tokens [B, query_len, d] and key validity [B, query_len]. ``context`` (the
-        run cache, batch B) feeds the calibration token; without it that token is masked."""
+        run cache, batch B) feeds the calibration token (without it that token is masked)
+        and the ray estimate. ``extras``, when given, receives ``ray_loss`` (the estimate's
+        mean squared error against ``batch['ray_map']``, where the batch has one)."""
         cfg, device = self.cfg, self.device
         precomputed = batch.get("query_features") is not None
         query = as_tensor(batch["query_features" if precomputed else "query_obs"], device)
         if precomputed:
             self.obs_encoder.check_features(query, "query_features")
+            features = self.obs_encoder.encode(features=query)
         else:
             self.obs_encoder.check(query, "query_obs")
+            features = self.obs_encoder.encode(query)
         b = len(query)
-        rays = None
+        true_rays = None
+        if batch.get("ray_map") is not None and (
+            self.variant == "exp_ray" or self.ray_estimator is not None
+        ):
+            true_rays = self.obs_encoder.rays_at_points(
+                features, as_tensor(batch["ray_map"], device)
+            )
         if self.variant == "exp_ray":  # the camera, as a ray map only (no camera words)
-            if batch.get("ray_map") is None:
+            if true_rays is None:
                 raise ValueError(
                     "an exp_ray model needs batch['ray_map'] [B, 6, H, W]: the Plücker ray "
                     "map of each query's camera (icwm.envs.raymap.ray_map)"
                 )
-            rays = as_tensor(batch["ray_map"], device)
-        jacobian = self.context_jacobian(context)
-        if precomputed:
-            features, obs = self.obs_encoder(rays=rays, features=query, jacobian=jacobian)
+            point_rays = true_rays
+        elif self.ray_estimator is not None:
+            point_rays = self.estimate_rays(features.float(), context)
+            if extras is not None and true_rays is not None:
+                extras["ray_loss"] = F.mse_loss(point_rays, true_rays.to(point_rays.dtype))
         else:
-            features, obs = self.obs_encoder(query, rays, jacobian=jacobian)
+            point_rays = None
+        obs = self.obs_encoder.tokens(features, point_rays, self.context_jacobian(context))
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(
             self.instruction_texts(batch), cfg.small.max_instruction_words
@@ -250,6 +274,15 @@ class SmallICWM(ActionModel):
         valid.append(torch.ones(b, 1, dtype=torch.bool, device=device))
         x = torch.cat(parts, dim=1)
         return x + self.tail_position.weight[: x.shape[1]], torch.cat(valid, dim=1)
+
+    def estimate_rays(self, features: torch.Tensor, context: ContextCache | None):
+        """Query features [B, F] -> estimated rays [B, K, 6], from the clips where the
+        model has them (``ray_estimate``)."""
+        if context is None or context.clip_motion is None:
+            return self.ray_estimator(features)
+        return self.ray_estimator(
+            features, context.clip_motion, context.clip_moves, context.clip_valid
+        )
 
     def context_jacobian(self, context: ContextCache | None) -> torch.Tensor | None:
         """[B, K, 6] per-keypoint Jacobians fit on the context's clips (``context_jacobian``
@@ -287,9 +320,13 @@ class SmallICWM(ActionModel):
 
     # ---- training -------------------------------------------------------------------------
     def forward(
-        self, batch: dict[str, Any], context_cache: ContextCache | None = None
+        self,
+        batch: dict[str, Any],
+        context_cache: ContextCache | None = None,
+        extras: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> logits [B, L+1, V+1] predicting (a_1 .. a_L, end), targets [B, L+1] (-100 pad)."""
+        """-> logits [B, L+1, V+1] predicting (a_1 .. a_L, end), targets [B, L+1] (-100 pad).
+        ``extras`` receives auxiliary losses (``query_tokens``)."""
         tokens = batch.get("action_tokens")
         if tokens is None:
             tokens = action_token_batch(self.tokenizer, batch["actions"])
@@ -306,7 +343,7 @@ class SmallICWM(ActionModel):
                 f"action_tokens must be ids in [0, {self.action_vocab}) or -100 padding"
             )
         context, past, past_valid = self._context_for(batch, context_cache, b)
-        x_q, valid_q = self.query_tokens(batch, context)
+        x_q, valid_q = self.query_tokens(batch, context, extras)
         real = tokens != -100
         x = torch.cat([x_q, self.embed_actions(tokens.clamp(min=0), x_q.shape[1])], dim=1)
         out, _ = self._run_tail(x, torch.cat([valid_q, real], 1), past, past_valid)
@@ -316,8 +353,17 @@ class SmallICWM(ActionModel):
         return logits, targets
 
     def loss(self, batch: dict[str, Any]) -> torch.Tensor:
-        logits, targets = self(batch)
-        return F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
+        extras: dict[str, torch.Tensor] = {}
+        logits, targets = self(batch, extras=extras)
+        loss = F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
+        if self.ray_estimator is None:
+            return loss
+        if "ray_loss" not in extras:
+            raise ValueError(
+                "ray_estimate trains the ray estimate against batch['ray_map'] [B, 6, H, W] "
+                "(icwm.train.batches.RayMapCollate); this batch has none"
+            )
+        return loss + self.cfg.small.ray_estimate_weight * extras["ray_loss"]
 
     # ---- inference ------------------------------------------------------------------------
     @torch.no_grad()

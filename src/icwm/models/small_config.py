@@ -104,6 +104,13 @@ class SmallBackboneConfig:
     # variant builds the wider layer (equal parameters); without clips it reads zeros.
     context_jacobian: bool = hashed_if_set(False)
     jacobian_ridge: float = hashed_if_set(0.1)  # relative to the clips' mean squared command
+    # Estimated rays: mv, exp and icwm predict the query camera's per-keypoint rays (from
+    # the query's features, and icwm also from its clips) and read the prediction where
+    # exp_ray reads the true rays; training fits it to the true ray map as an auxiliary
+    # loss (weight ray_estimate_weight), evaluation never gives one (icwm.models.
+    # ray_estimate). exp_ray keeps reading the true map and builds no estimator.
+    ray_estimate: bool = hashed_if_set(False)
+    ray_estimate_weight: float = hashed_if_set(1.0)
 
     # Transformer decoder.
     d_model: int = 128
@@ -146,6 +153,8 @@ class SmallBackboneConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.conv_channels or min(self.conv_channels) < 1:
             raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
+        if self.ray_estimate_weight < 0:
+            raise ValueError(f"ray_estimate_weight must be >= 0, got {self.ray_estimate_weight}")
         if self.jacobian_ridge <= 0:
             raise ValueError(f"jacobian_ridge must be > 0, got {self.jacobian_ridge}")
         if self.calibration_heads < 1 or self.calibration_ridge <= 0:

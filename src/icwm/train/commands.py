@@ -68,7 +68,10 @@ def run_training(cfg: TrainConfig) -> Path:
         key = features_cache_key(cfg.data.path, encoder.backbone)
         features = FrozenFeatures.compute(dataset, encoder.frame_features, key)
         dataset = FeaturedDataset(dataset, features)  # by frame index, no pixel hashing
-    if cfg.model.variant == "exp_ray":  # each sample's camera as a ray map (psi_key -> psi)
+    # each sample's camera as a ray map (psi_key -> psi): exp_ray's input, the ray
+    # estimate's training target
+    reads_rays = cfg.model.backbone == "small" and cfg.model.small.ray_estimate
+    if cfg.model.variant == "exp_ray" or reads_rays:
         from icwm.train.batches import RayMapCollate
 
         collate = RayMapCollate(collate, psis, cfg.model.image_size)

@@ -1,0 +1,156 @@
+"""Estimated rays (SmallBackboneConfig.ray_estimate): mv, exp and icwm predict the query
+camera's per-keypoint rays and read the prediction where exp_ray reads the true ones. The
+true ray map is a training target only: it never changes a prediction, it is required by
+the loss, icwm's estimate reads its clips and mv's cannot, and the estimator learns it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from icwm.envs.raymap import ray_map
+from icwm.models import ModelConfig, build_model
+from icwm.models.config import SmallBackboneConfig
+from icwm.train.batches import RayMapCollate
+from icwm.train.checkpoint import load_model
+from icwm.train.commands import run_training
+from icwm.train.synthetic import SyntheticReach, UniformTokenizer
+from support.context_checks import assert_pool_selection_equals_direct, only_clips
+from support.tiny_real import tiny_config
+
+ENV = SyntheticReach(n_context=3, chunk=2)
+TOKENIZER = UniformTokenizer(chunk=2)
+CFG = ModelConfig(
+    variant="icwm",
+    n_keypoints=ENV.n_keypoints,
+    n_context=3,
+    chunk=2,
+    max_action_tokens=16,
+    small=SmallBackboneConfig(
+        d_model=32, n_layer=1, n_head=2, keypoint_hidden=32, max_instruction_words=10,
+        ray_estimate=True,
+    ),
+)  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _model(variant: str, **small):
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(CFG, variant=variant, small=dataclasses.replace(CFG.small, **small))
+    return build_model(cfg, TOKENIZER).eval()
+
+
+def _batch(n: int = 4, seed: int = 0, azimuths=(30.0, 120.0)) -> dict:
+    b = ENV.batch(n, azimuths, np.random.default_rng(seed))
+    b["ray_map"] = torch.from_numpy(
+        np.stack([ray_map(ENV.camera(az), 32) for az, _ in b["camera"]])
+    )
+    return b
+
+
+def test_every_variant_but_exp_ray_builds_the_same_estimator():
+    counts = {v: sum(p.numel() for p in _model(v).parameters()) for v in ("mv", "exp", "icwm")}
+    assert len(set(counts.values())) == 1, counts
+    ray = _model("exp_ray")
+    assert ray.ray_estimator is None  # it reads the true map
+    assert (
+        ray.obs_encoder.to_tokens[0].in_features
+        == _model("mv").obs_encoder.to_tokens[0].in_features
+    )  # the same observation MLP either way
+    plain = sum(p.numel() for p in _model("icwm", ray_estimate=False).parameters())
+    assert counts["icwm"] > plain
+
+
+@pytest.mark.parametrize("variant", ["mv", "icwm"])
+def test_the_true_map_never_changes_a_prediction(variant):
+    model, b = _model(variant), _batch()
+    ref = model(b)[0]
+    rolled = {**b, "ray_map": torch.roll(b["ray_map"], 1, dims=0)}
+    torch.testing.assert_close(model(rolled)[0], ref)
+    torch.testing.assert_close(model({k: v for k, v in b.items() if k != "ray_map"})[0], ref)
+    without = {k: v for k, v in b.items() if k != "ray_map"}
+    assert model.generate(without) == model.generate(b)
+
+
+def test_loss_adds_the_weighted_ray_error_and_needs_the_map():
+    b = _batch()
+    with_aux, no_aux = _model("icwm"), _model("icwm", ray_estimate_weight=0.0)
+    extras: dict = {}
+    with_aux(b, extras=extras)
+    torch.testing.assert_close(with_aux.loss(b) - no_aux.loss(b), extras["ray_loss"])
+    assert extras["ray_loss"] > 0
+    with pytest.raises(ValueError, match="ray_map"):
+        with_aux.loss({k: v for k, v in b.items() if k != "ray_map"})
+    plain = _model("icwm", ray_estimate=False)
+    assert torch.isfinite(plain.loss({k: v for k, v in b.items() if k != "ray_map"}))
+
+
+def test_icwm_estimates_from_its_clips_mv_cannot():
+    icwm, mv = _model("icwm"), _model("mv")
+    b = _batch()
+    features = icwm.obs_encoder.encode(torch.as_tensor(b["query_obs"])).float()
+    cache = icwm.encode_context(b)
+    est = icwm.estimate_rays(features, cache)
+    moved = dataclasses.replace(cache, clip_moves=-cache.clip_moves)
+    assert not torch.allclose(est, icwm.estimate_rays(features, moved))
+    # no valid clip pools to zeros: the estimate from the query alone
+    none = dataclasses.replace(cache, clip_valid=torch.zeros_like(cache.clip_valid))
+    torch.testing.assert_close(
+        icwm.estimate_rays(features, none), icwm.estimate_rays(features, None)
+    )
+    flipped = dict(b, context_actions=-torch.as_tensor(b["context_actions"]))
+    torch.testing.assert_close(mv(b)[0], mv(flipped)[0])
+
+
+def test_pool_selection_and_zero_clips():
+    icwm = _model("icwm")
+    b = _batch(1, seed=3, azimuths=(60.0,))
+    assert_pool_selection_equals_direct(icwm, b, [2, 0])
+    empty = only_clips(b, slice(0, 0))
+    assert torch.isfinite(icwm(empty)[0]).all() and len(icwm.generate(empty)) == 1
+
+
+def test_the_estimator_learns_the_rays():
+    """A few Adam steps on the auxiliary loss alone bring the estimate to the true rays of
+    the training cameras (the clips differ by camera, so icwm can tell them apart)."""
+    model = _model("icwm").train()
+    b = _batch(16, seed=5, azimuths=(30.0, 120.0, 240.0, 330.0))
+    opt = torch.optim.Adam(model.ray_estimator.parameters(), lr=3e-3)
+
+    def ray_error() -> float:
+        extras: dict = {}
+        model(b, extras=extras)
+        return extras["ray_loss"]
+
+    before = float(ray_error().detach())
+    for _ in range(150):
+        opt.zero_grad()
+        ray_error().backward()
+        opt.step()
+    assert float(ray_error().detach()) < 0.2 * before
+
+
+def test_ray_estimate_trains_through_run_training(tmp_path):
+    base = tiny_config(tmp_path, "icwm")
+    small = dataclasses.replace(base.model.small, ray_estimate=True)
+    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model, small=small))
+    run_dir = run_training(cfg)
+    model, tokenizer, saved = load_model(run_dir)
+    assert saved.model.small.ray_estimate and model.ray_estimator is not None
+    from icwm.data.dataset import DemoDataset, collate
+
+    ds = DemoDataset(saved.data)
+    batch = RayMapCollate(collate, ds.psis, saved.model.image_size)([ds[0], ds[1]])
+    assert torch.isfinite(model.loss(batch))
+    ids = model.generate({k: v for k, v in batch.items() if k != "ray_map"}, max_new_tokens=8)
+    assert len(ids) == 2 and all(0 <= i < tokenizer.vocab_size for row in ids for i in row)
