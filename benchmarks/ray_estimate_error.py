@@ -1,0 +1,105 @@
+"""How well do ``ray_estimate`` checkpoints estimate their camera's rays? (issue 17)
+
+For each checkpoint (trained with ``--train.model.small.ray-estimate``), demo frames of a
+pair of views are read with their probe-pool context, and the estimate's mean squared
+error against the true per-keypoint rays is printed: with the view's own clips, with none
+(the no-context ablation) and with the other view's clips (false context), beside the
+rays' own variance over the batch (what predicting their mean would score). mv reads no
+clips, so it has only the first.
+
+The run's dataset has demo renders and probe pools at the training views only; render the
+views to test into a copy first (the stored settings must match the run's):
+
+    cp -a runs/sci-ray/dataset runs/diag/dataset
+    icwm data render --path runs/diag/dataset --azimuths 135,225 --image-size 64 \
+        --episode-stride 25
+    icwm data probe --path runs/diag/dataset --azimuths 135,225 --n-probes 1000 \
+        --probes-per-scene 5 --image-size 64 --modes rgb --task reach_red_block
+    python benchmarks/ray_estimate_error.py --data runs/diag/dataset \
+        --checkpoints runs/sci-ray/checkpoints/mv_s0 runs/sci-ray/checkpoints/icwm_s0
+
+Measured 2026-12-21 (seed 0 of `icwm run --preset science --train.model.small.ray-estimate`,
+64 frames per view): seen 90+270: mv 0.021, icwm 0.011 (none 0.017, other view 0.045),
+variance 0.124; unseen 135+225: mv 0.052, icwm 0.024 (none 0.044, other view 0.030),
+variance 0.067.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from icwm.data.dataset import DemoDataset, collate
+from icwm.train.batches import RayMapCollate
+from icwm.train.checkpoint import load_model
+
+
+def view_key(azimuth: float, setting: str) -> str:
+    return f"az{azimuth:06.2f}_{setting}"
+
+
+def frames(cfg, data: Path, keys: tuple[str, ...], per_view: int, seed: int) -> dict:
+    """A collated batch of ``per_view`` samples of each view, with ray maps."""
+    rows, psis = [], {}
+    for key in keys:
+        ds = DemoDataset(dataclasses.replace(cfg.data, path=str(data), views=(key,)))
+        psis |= ds.psis
+        pick = np.random.default_rng(seed).choice(len(ds), min(per_view, len(ds)), replace=False)
+        rows += [ds[int(i)] for i in pick]
+    return RayMapCollate(collate, psis, cfg.model.image_size)(rows)
+
+
+def ray_errors(model, batch: dict, shift: int) -> dict[str, float]:
+    """{context: ray MSE}; "other view" rolls the clips by ``shift`` rows (one view's)."""
+    cases = {"own": batch}
+    if model.variant == "icwm":
+        ctx = [k for k in batch if k.startswith("context_")]
+        cases["none"] = {**batch, **{k: torch.as_tensor(batch[k])[:, :0] for k in ctx}}
+        cases["other view"] = {
+            **batch, **{k: torch.roll(torch.as_tensor(batch[k]), shift, 0) for k in ctx}
+        }  # fmt: skip
+    out = {}
+    with torch.no_grad():
+        for name, b in cases.items():
+            extras: dict = {}
+            model(b, extras=extras)
+            if "ray_loss" not in extras:
+                raise SystemExit("not a ray_estimate checkpoint (--train.model.small.ray-estimate)")
+            out[name] = float(extras["ray_loss"])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="dataset with the views rendered")
+    ap.add_argument("--checkpoints", type=Path, nargs="+", required=True)
+    ap.add_argument("--seen", type=float, nargs=2, default=[90.0, 270.0])
+    ap.add_argument("--unseen", type=float, nargs=2, default=[135.0, 225.0])
+    ap.add_argument("--setting", default="el35.00_d1.300_fov45.0_ls1.000_sp0.000")
+    ap.add_argument("--per-view", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    for path in args.checkpoints:
+        model, _, cfg = load_model(path)
+        model.eval()
+        for label, azimuths in (("seen", args.seen), ("unseen", args.unseen)):
+            keys = tuple(view_key(a, args.setting) for a in azimuths)
+            batch = frames(cfg, args.data, keys, args.per_view, args.seed)
+            errors = ray_errors(model, batch, shift=args.per_view)
+            with torch.no_grad():
+                f = model.obs_encoder.encode(torch.as_tensor(batch["query_obs"]))
+                true = model.obs_encoder.rays_at_points(f, torch.as_tensor(batch["ray_map"]))
+            variance = float(((true - true.mean(0)) ** 2).mean())
+            shown = ", ".join(f"{k} {v:.4f}" for k, v in errors.items())
+            where = "+".join(f"{a:g}" for a in azimuths)
+            print(
+                f"{path.name:12s} {label:6s} {where:8s} ray MSE {shown} (variance {variance:.4f})"
+            )
+
+
+if __name__ == "__main__":
+    main()
