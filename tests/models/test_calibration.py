@@ -9,12 +9,10 @@ import dataclasses
 import numpy as np
 import torch
 
-from icwm.models import ModelConfig, build_model
 from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration
-from icwm.models.config import SmallBackboneConfig
-from icwm.train.synthetic import SyntheticReach, UniformTokenizer
 from support.context_checks import assert_pool_selection_equals_direct, only_clips
+from support.synthetic_models import ENV, tiny_model
 
 
 def _identity_directions(cal: InContextCalibration) -> None:
@@ -61,29 +59,8 @@ def test_cache_select_and_expand_carry_the_motions():
     torch.testing.assert_close(picked.clip_moves[1], moves[0, [2, 2]])
 
 
-ENV = SyntheticReach(n_context=3, chunk=2)
-TOKENIZER = UniformTokenizer(chunk=2)
-CFG = ModelConfig(
-    variant="icwm",
-    n_keypoints=ENV.n_keypoints,
-    n_context=3,
-    chunk=2,
-    max_action_tokens=16,
-    small=SmallBackboneConfig(
-        d_model=32,
-        n_layer=2,
-        n_head=2,
-        keypoint_hidden=32,
-        max_instruction_words=10,
-        clip_bilinear=True,
-        context_calibration=True,
-    ),
-)
-
-
 def _model(variant: str):
-    torch.manual_seed(0)
-    return build_model(dataclasses.replace(CFG, variant=variant), TOKENIZER).eval()
+    return tiny_model(variant, clip_bilinear=True, context_calibration=True)
 
 
 def test_model_uses_the_token_only_with_clips():

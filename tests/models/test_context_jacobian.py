@@ -9,12 +9,10 @@ import dataclasses
 import numpy as np
 import torch
 
-from icwm.models import ModelConfig, build_model
 from icwm.models.cache import ContextCache
 from icwm.models.calibration import JACOBIAN_SCALE, context_jacobian
-from icwm.models.config import SmallBackboneConfig
-from icwm.train.synthetic import SyntheticReach, UniformTokenizer
 from support.context_checks import assert_pool_selection_equals_direct, only_clips
+from support.synthetic_models import ENV, tiny_model
 
 
 def test_fit_recovers_each_keypoints_linear_map():
@@ -63,25 +61,8 @@ def test_cache_concat_keeps_the_motions():
     torch.testing.assert_close(joined.clip_moves, torch.cat([p.clip_moves for p in parts], 1))
 
 
-ENV = SyntheticReach(n_context=3, chunk=2)
-TOKENIZER = UniformTokenizer(chunk=2)
-CFG = ModelConfig(
-    variant="icwm",
-    n_keypoints=ENV.n_keypoints,
-    n_context=3,
-    chunk=2,
-    max_action_tokens=16,
-    small=SmallBackboneConfig(
-        d_model=32, n_layer=2, n_head=2, keypoint_hidden=32, max_instruction_words=10,
-        context_jacobian=True,
-    ),
-)  # fmt: skip
-
-
 def _model(variant: str, **small):
-    torch.manual_seed(0)
-    cfg = dataclasses.replace(CFG, variant=variant, small=dataclasses.replace(CFG.small, **small))
-    return build_model(cfg, TOKENIZER).eval()
+    return tiny_model(variant, **{"context_jacobian": True, **small})
 
 
 def test_every_variant_builds_the_same_parameters():

@@ -12,28 +12,12 @@ import pytest
 import torch
 
 from icwm.envs.raymap import ray_map
-from icwm.models import ModelConfig, build_model
-from icwm.models.config import SmallBackboneConfig
 from icwm.train.batches import RayMapCollate
 from icwm.train.checkpoint import load_model
 from icwm.train.commands import run_training
-from icwm.train.synthetic import SyntheticReach, UniformTokenizer
 from support.context_checks import assert_pool_selection_equals_direct, only_clips
+from support.synthetic_models import ENV, tiny_model
 from support.tiny_real import tiny_config
-
-ENV = SyntheticReach(n_context=3, chunk=2)
-TOKENIZER = UniformTokenizer(chunk=2)
-CFG = ModelConfig(
-    variant="icwm",
-    n_keypoints=ENV.n_keypoints,
-    n_context=3,
-    chunk=2,
-    max_action_tokens=16,
-    small=SmallBackboneConfig(
-        d_model=32, n_layer=1, n_head=2, keypoint_hidden=32, max_instruction_words=10,
-        ray_estimate=True,
-    ),
-)  # fmt: skip
 
 
 @pytest.fixture(autouse=True)
@@ -45,9 +29,7 @@ def one_thread():
 
 
 def _model(variant: str, **small):
-    torch.manual_seed(0)
-    cfg = dataclasses.replace(CFG, variant=variant, small=dataclasses.replace(CFG.small, **small))
-    return build_model(cfg, TOKENIZER).eval()
+    return tiny_model(variant, **{"ray_estimate": True, **small})
 
 
 def _batch(n: int = 4, seed: int = 0, azimuths=(30.0, 120.0)) -> dict:

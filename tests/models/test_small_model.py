@@ -12,20 +12,8 @@ import torch.nn.functional as F
 from icwm.models import ModelConfig, build_model
 from icwm.models.ablations import ABLATIONS, apply_context_ablation
 from icwm.models.config import SmallBackboneConfig
-from icwm.train.synthetic import SyntheticReach, UniformTokenizer
-
-ENV = SyntheticReach(n_context=3, chunk=2)
-TOKENIZER = UniformTokenizer(chunk=2)
-TINY = ModelConfig(
-    variant="icwm",
-    n_keypoints=ENV.n_keypoints,
-    n_context=3,
-    chunk=2,
-    max_action_tokens=16,
-    small=SmallBackboneConfig(
-        d_model=32, n_layer=2, n_head=2, keypoint_hidden=32, max_instruction_words=10
-    ),
-)
+from icwm.train.synthetic import SyntheticReach
+from support.synthetic_models import ENV, TINY, TOKENIZER
 
 
 @pytest.fixture(autouse=True)
