@@ -111,7 +111,9 @@ def test_a_costly_frame_is_refused_fast_and_never_blocks_healthz():
     with ServerThread(srv) as url:
         ws = raw_session(url)
         replied: list[float] = []
-        ws.send(empty_arrays_frame(40_000))  # seconds of decoding
+        # ~3 s of decoding at ~8 us per array (40,000 took 0.3 s: on a fast machine it
+        # finished before the 0.2 s wait below and the check raced)
+        ws.send(empty_arrays_frame(400_000))
 
         def wait_reply() -> None:
             assert unpack(ws.recv(timeout=300))["type"] == "error"  # a list is not an image
