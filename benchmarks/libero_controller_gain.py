@@ -13,10 +13,6 @@ import argparse
 import numpy as np
 
 
-def _angle_deg(r: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", default="libero_object:0")
@@ -26,7 +22,7 @@ def main() -> None:
 
     from icwm.envs import make_env
     from icwm.envs.libero.env import MAX_POS_STEP, MAX_ROT_STEP
-    from icwm.geometry import rot_from_quat
+    from icwm.geometry import rot_from_quat, rotvec_from_rot
 
     env = make_env("libero", task=args.task, obs_mode="keypoints")
     half = args.steps // 2
@@ -43,7 +39,8 @@ def main() -> None:
                 env.step(action)
                 pose = env.ee_pose()
                 if dim == 3:
-                    done.append(_angle_deg(rot_from_quat(pose[3:]) @ rot0.T))
+                    turn = rotvec_from_rot(rot_from_quat(pose[3:]) @ rot0.T)
+                    done.append(float(np.degrees(np.linalg.norm(turn))))
                 else:
                     done.append(100.0 * float(np.linalg.norm(pose[:3] - pos0)))
             per_step = (done[-1] - done[half - 1]) / (args.steps - half)

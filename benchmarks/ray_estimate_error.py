@@ -34,12 +34,9 @@ import numpy as np
 import torch
 
 from icwm.data.dataset import DemoDataset, collate
+from icwm.envs.psi import camera_rig
 from icwm.train.batches import RayMapCollate
 from icwm.train.checkpoint import load_model
-
-
-def view_key(azimuth: float, setting: str) -> str:
-    return f"az{azimuth:06.2f}_{setting}"
 
 
 def frames(cfg, data: Path, keys: tuple[str, ...], per_view: int, seed: int) -> dict:
@@ -79,7 +76,6 @@ def main() -> None:
     ap.add_argument("--checkpoints", type=Path, nargs="+", required=True)
     ap.add_argument("--seen", type=float, nargs=2, default=[90.0, 270.0])
     ap.add_argument("--unseen", type=float, nargs=2, default=[135.0, 225.0])
-    ap.add_argument("--setting", default="el35.00_d1.300_fov45.0_ls1.000_sp0.000")
     ap.add_argument("--per-view", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -87,7 +83,7 @@ def main() -> None:
         model, _, cfg = load_model(path)
         model.eval()
         for label, azimuths in (("seen", args.seen), ("unseen", args.unseen)):
-            keys = tuple(view_key(a, args.setting) for a in azimuths)
+            keys = tuple(psi.key for psi in camera_rig(azimuths))  # the nominal camera
             batch = frames(cfg, args.data, keys, args.per_view, args.seed)
             errors = ray_errors(model, batch, shift=args.per_view)
             with torch.no_grad():

@@ -4,15 +4,11 @@ end through load_policy in a few seconds. Their success numbers mean nothing; th
 check structure and internal consistency."""
 
 import pytest
-import torch
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _one_thread(one_thread):  # every analysis test (tests/conftest.py)
     yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

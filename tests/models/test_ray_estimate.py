@@ -19,13 +19,7 @@ from support.context_checks import assert_pool_selection_equals_direct, only_cli
 from support.synthetic_models import ENV, tiny_model
 from support.tiny_real import tiny_config
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _model(variant: str, **small):

@@ -15,14 +15,7 @@ from icwm.models.config import SmallBackboneConfig
 from icwm.train.synthetic import SyntheticReach
 from support.synthetic_models import ENV, TINY, TOKENIZER
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # The 2 cores are shared: with 2 intra-op threads a tiny model ran 25x slower under load.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make(cfg: ModelConfig = TINY, seed: int = 0):

@@ -19,13 +19,7 @@ from icwm.train.commands import run_training
 from icwm.train.config import TrainConfig
 from support.tiny_real import AZIMUTHS, tiny_config
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _dot_images(lead: tuple[int, ...], size: int = 16) -> torch.Tensor:

@@ -12,13 +12,7 @@ from icwm.train.checkpoint import load_model
 from icwm.train.commands import run_training
 from support.tiny_real import tiny_config
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.mark.parametrize("variant", ["mv", "exp", "icwm"])

@@ -260,22 +260,15 @@ class ObsEncoder(nn.Module):
         return self.to_tokens(x).view(len(x), self.cfg.image_tokens, self.cfg.small.d_model)
 
     def forward(
-        self,
-        obs: torch.Tensor | None = None,
-        rays: torch.Tensor | None = None,
-        features: torch.Tensor | None = None,
-        jacobian: torch.Tensor | None = None,
+        self, obs: torch.Tensor | None = None, features: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """obs: images [M, 3, H, W] (uint8) or keypoints [M, K, 2]; or, for a frozen
         encoder, ``features`` [M, F] precomputed by ``frame_features`` instead (exactly one
-        of the two). rays: [M, 6, H', W'] ray maps of the images' cameras (exp_ray only;
-        any H', W'). jacobian: [M, K, 6] in-context Jacobians (``context_jacobian`` only;
-        None reads zeros: a clip's own frames, mv, exp). -> (features, tokens)."""
+        of the two) -> (features, tokens). Per-keypoint rays and Jacobians read zeros: what
+        a clip's own frames get; the query's come through ``encode`` + ``tokens``
+        (``SmallICWM.query_tokens``)."""
         features = self.encode(obs, features)
-        if self.cfg.variant == "exp_ray" and rays is None:
-            raise ValueError("exp_ray reads the camera's ray map: pass batch['ray_map']")
-        point_rays = None if rays is None else self.rays_at_points(features, rays)
-        return features, self.tokens(features, point_rays, jacobian)
+        return features, self.tokens(features)
 
 
 class FusedClipEncoder(nn.Module):

@@ -50,7 +50,6 @@ class RayEstimator(nn.Module):
         self, motion: torch.Tensor, moves: torch.Tensor, valid: torch.Tensor
     ) -> torch.Tensor:
         """[B, N, F], [B, N, 6], [B, N] -> the clips' summary [B, hidden] (0 without clips)."""
-        b, n, _ = motion.shape
         m = motion[..., : 2 * self.n_points]
         u = moves[..., :TRANSLATION_DIM]
         product = (u[..., :, None] * m[..., None, :]).flatten(2)  # [B, N, 3 * 2K]

@@ -218,31 +218,25 @@ class SmallICWM(ActionModel):
         query = as_tensor(batch["query_features" if precomputed else "query_obs"], device)
         if precomputed:
             self.obs_encoder.check_features(query, "query_features")
-            features = self.obs_encoder.encode(features=query)
+            features = query
         else:
             self.obs_encoder.check(query, "query_obs")
             features = self.obs_encoder.encode(query)
         b = len(query)
-        true_rays = None
-        if batch.get("ray_map") is not None and (
-            self.variant == "exp_ray" or self.ray_estimator is not None
-        ):
-            true_rays = self.obs_encoder.rays_at_points(
-                features, as_tensor(batch["ray_map"], device)
-            )
+        ray_map = batch.get("ray_map")
+        point_rays = None
         if self.variant == "exp_ray":  # the camera, as a ray map only (no camera words)
-            if true_rays is None:
+            if ray_map is None:
                 raise ValueError(
                     "an exp_ray model needs batch['ray_map'] [B, 6, H, W]: the Plücker ray "
                     "map of each query's camera (icwm.envs.raymap.ray_map)"
                 )
-            point_rays = true_rays
+            point_rays = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
         elif self.ray_estimator is not None:
             point_rays = self.estimate_rays(features.float(), context)
-            if extras is not None and true_rays is not None:
-                extras["ray_loss"] = F.mse_loss(point_rays, true_rays.to(point_rays.dtype))
-        else:
-            point_rays = None
+            if extras is not None and ray_map is not None:  # training: the true map, a target
+                true = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
+                extras["ray_loss"] = F.mse_loss(point_rays, true.to(point_rays.dtype))
         obs = self.obs_encoder.tokens(features, point_rays, self.context_jacobian(context))
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(
