@@ -130,3 +130,44 @@ def test_ray_estimate_trains_through_run_training(tmp_path):
     assert torch.isfinite(model.loss(batch))
     ids = model.generate({k: v for k, v in batch.items() if k != "ray_map"}, max_new_tokens=8)
     assert len(ids) == 2 and all(0 <= i < tokenizer.vocab_size for row in ids for i in row)
+
+
+def test_noisy_truth_trains_the_policy_on_the_true_rays_and_evaluates_on_the_estimate():
+    """ray_policy_input="noisy_truth": in the loss the policy reads the true rays (plus
+    noise), so the map changes the logits there; without extras (evaluation) it reads the
+    estimate as before; and the estimator learns from the auxiliary loss alone."""
+    model, b = _model("icwm", ray_policy_input="noisy_truth", ray_truth_noise=0.0), _batch()
+    rolled = {**b, "ray_map": torch.roll(b["ray_map"], 1, dims=0)}
+    train = model(b, extras={})[0]
+    assert not torch.allclose(model(rolled, extras={})[0], train)
+    plain = _model("icwm")  # the same seed: the same weights, the "estimate" mode
+    torch.testing.assert_close(model(b)[0], plain(b)[0])
+    torch.testing.assert_close(model(rolled)[0], model(b)[0])
+
+    model.zero_grad()
+    model.loss(b).backward()
+    from_loss = [p.grad.clone() for p in model.ray_estimator.parameters()]
+    model.zero_grad()
+    extras: dict = {}
+    model(b, extras=extras)
+    (model.cfg.small.ray_estimate_weight * extras["ray_loss"]).backward()
+    wanted = [p.grad for p in model.ray_estimator.parameters()]
+    for g, want in zip(from_loss, wanted, strict=True):
+        torch.testing.assert_close(g, want)
+
+
+def test_noisy_truth_adds_noise_of_the_given_size():
+    b = _batch()
+    quiet = _model("mv", ray_policy_input="noisy_truth", ray_truth_noise=0.0)
+    loud = _model("mv", ray_policy_input="noisy_truth", ray_truth_noise=1.0)
+    torch.manual_seed(1)
+    a = quiet(b, extras={})[0]
+    torch.testing.assert_close(quiet(b, extras={})[0], a)  # no noise: the same logits
+    assert not torch.allclose(loud(b, extras={})[0], loud(b, extras={})[0])
+
+
+def test_noisy_truth_needs_the_estimator():
+    with pytest.raises(ValueError, match="needs ray_estimate=True"):
+        _model("icwm", ray_estimate=False, ray_policy_input="noisy_truth")
+    with pytest.raises(ValueError, match="valid: estimate, noisy_truth"):
+        _model("icwm", ray_policy_input="truth")

@@ -236,7 +236,11 @@ class SmallICWM(ActionModel):
             point_rays = self.estimate_rays(features.float(), context)
             if extras is not None and ray_map is not None:  # training: the true map, a target
                 true = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
-                extras["ray_loss"] = F.mse_loss(point_rays, true.to(point_rays.dtype))
+                true = true.to(point_rays.dtype)
+                extras["ray_loss"] = F.mse_loss(point_rays, true)
+                if cfg.small.ray_policy_input == "noisy_truth":
+                    noise = cfg.small.ray_truth_noise * torch.randn_like(true)
+                    point_rays = true + noise
         obs = self.obs_encoder.tokens(features, point_rays, self.context_jacobian(context))
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(

@@ -14,8 +14,10 @@ from icwm.errors import check_fields
 from icwm.hashing import hashed_if_set
 
 ClipLayout = Literal["fused", "separate"]
+RayPolicyInput = Literal["estimate", "noisy_truth"]
 ContextAttention = Literal["per_clip", "causal"]
 CLIP_LAYOUTS, CONTEXT_ATTENTIONS = get_args(ClipLayout), get_args(ContextAttention)
+RAY_POLICY_INPUTS = get_args(RayPolicyInput)
 
 
 # Words of the tabletop instructions (colors, objects, verbs) and of the EXP camera text.
@@ -111,6 +113,13 @@ class SmallBackboneConfig:
     # ray_estimate). exp_ray keeps reading the true map and builds no estimator.
     ray_estimate: bool = hashed_if_set(False)
     ray_estimate_weight: float = hashed_if_set(1.0)
+    # What the policy reads in that slot while training. "estimate": its own estimate (the
+    # policy loss reaches the estimator too). "noisy_truth": the true rays plus Gaussian
+    # noise of std ray_truth_noise, so the slot can only mean the camera; the estimator
+    # learns from the auxiliary loss alone and takes the truth's place at evaluation (the
+    # privileged-teacher recipe of rapid motor adaptation). mv and icwm train alike.
+    ray_policy_input: RayPolicyInput = hashed_if_set("estimate")
+    ray_truth_noise: float = hashed_if_set(0.15)
 
     # Transformer decoder.
     d_model: int = 128
@@ -142,7 +151,8 @@ class SmallBackboneConfig:
     def __post_init__(self) -> None:
         check_fields(
             self,
-            {"clip_layout": CLIP_LAYOUTS, "context_attention": CONTEXT_ATTENTIONS},
+            {"clip_layout": CLIP_LAYOUTS, "context_attention": CONTEXT_ATTENTIONS,
+             "ray_policy_input": RAY_POLICY_INPUTS},
             positive=("clip_tokens", "d_model", "n_layer", "n_head", "spatial_keypoints",
                       "tokens_per_image", "keypoint_hidden", "max_instruction_words",
                       "number_frequencies"),
@@ -155,6 +165,13 @@ class SmallBackboneConfig:
             raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
         if self.ray_estimate_weight < 0:
             raise ValueError(f"ray_estimate_weight must be >= 0, got {self.ray_estimate_weight}")
+        if self.ray_truth_noise < 0:
+            raise ValueError(f"ray_truth_noise must be >= 0, got {self.ray_truth_noise}")
+        if self.ray_policy_input != "estimate" and not self.ray_estimate:
+            raise ValueError(
+                f"ray_policy_input={self.ray_policy_input!r} needs ray_estimate=True (the "
+                "estimate replaces the truth at evaluation)"
+            )
         if self.jacobian_ridge <= 0:
             raise ValueError(f"jacobian_ridge must be > 0, got {self.jacobian_ridge}")
         if self.calibration_heads < 1 or self.calibration_ridge <= 0:
