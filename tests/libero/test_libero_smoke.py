@@ -106,3 +106,31 @@ def test_replay_recorded_episode_from_another_view(env, tmp_path):
                         azimuths="90", image_size=32, render_size=32, workers=1))  # fmt: skip
     store = EpisodeStore(str(tmp_path / "ds"))
     assert store.episode_ids() == [] and store.rejected_ids() == ["demo-demo_0"]
+
+
+def test_multisampling_is_off_for_small_renders_and_the_image_keeps_its_content(env):
+    """At render_size <= 128 the offscreen context is remade without multisampling (half a
+    frame's cost on Mesa); the picture is the same scene with harder edges. An explicit
+    ``multisample`` wins, and the paper's sizes keep the scene's own 4 samples."""
+    from icwm.envs.libero.env import LiberoConfig, LiberoEnv
+
+    assert env._sim.model._model.vis.quality.offsamples == 0
+    env.reset(init_state=0)
+    aliased = env.render_views([CameraConfig(azimuth_deg=30.0)])[0].astype(int)
+    smooth_env = LiberoEnv(
+        LiberoConfig(task=TASK, image_size=64, render_size=64, wrist_camera=False, multisample=4)
+    )
+    try:
+        assert smooth_env._sim.model._model.vis.quality.offsamples == 4
+        smooth_env.reset(init_state=0)
+        smooth = smooth_env.render_views([CameraConfig(azimuth_deg=30.0)])[0].astype(int)
+    finally:
+        smooth_env.close()
+    diff = np.abs(aliased - smooth)
+    assert 0 < diff.mean() < 10, diff.mean()  # edges differ, the scene does not
+    assert aliased.std() > 20  # a real picture, not a cleared buffer
+    assert LiberoConfig(task=TASK, render_size=256).offscreen_samples() is None
+    assert LiberoConfig(task=TASK, render_size=128).offscreen_samples() == 0
+    assert LiberoConfig(task=TASK, render_size=256, multisample=0).offscreen_samples() == 0
+    with pytest.raises(ValueError, match="multisample"):
+        LiberoConfig(task=TASK, multisample=-1)

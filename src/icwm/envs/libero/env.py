@@ -60,6 +60,11 @@ class LiberoConfig:
     # True: images are rendered when first read (lazy_obs.LazyObs), so steps whose
     # observation nobody reads (inside an executed chunk, inside a probe) render nothing.
     lazy_images: bool = False
+    # Multisample anti-aliasing of the offscreen renderer. None: off at render_size <= 128
+    # (on Mesa's software renderer 4x multisampling doubles a LIBERO frame's cost, and at
+    # the CPU presets' 64 px the policy trains and is evaluated on the same aliased images),
+    # else the scene's own (4, the official look at the paper's 224-256 px).
+    multisample: int | None = None
 
     def __post_init__(self) -> None:
         if self.obs_mode not in ("rgb", "keypoints", "state"):
@@ -78,6 +83,14 @@ class LiberoConfig:
             )
         if self.settle_steps < 0:
             raise ValueError(f"settle_steps must be >= 0, got {self.settle_steps}")
+        if self.multisample is not None and not 0 <= self.multisample <= 16:
+            raise ValueError(f"multisample must be None or in [0, 16], got {self.multisample}")
+
+    def offscreen_samples(self) -> int | None:
+        """The multisample count to render with; None: leave the scene's own."""
+        if self.multisample is not None:
+            return self.multisample
+        return 0 if self.render_size <= 128 else None
 
 
 class LiberoEnv:
@@ -122,7 +135,22 @@ class LiberoEnv:
         self._arm_adr = np.asarray(robot._ref_joint_pos_indexes)
         self._base = self._sim.data.body_xpos[m.body_name2id("robot0_base")].copy()
         self._bodies = dict(inner.obj_body_id)
+        self._set_multisample()
         self.set_camera(self._psi.camera)
+
+    def _set_multisample(self) -> None:
+        """Apply ``cfg.multisample``; the render context robosuite made at construction (and
+        remakes on a hard reset) reads the sample count only when created, so remake it."""
+        samples = self.cfg.offscreen_samples()
+        quality = self._sim.model._model.vis.quality
+        if samples is None or quality.offsamples == samples:
+            return
+        quality.offsamples = samples
+        ctx = self._sim._render_context_offscreen
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+            ctx.con.free()
+            ctx._set_mujoco_context_and_buffers()
 
     # -- properties ---------------------------------------------------------------------
     @property
