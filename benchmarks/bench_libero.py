@@ -51,20 +51,6 @@ def bench(task: str, repeats: int, steps: int, chunk: int) -> None:
     rig = [CameraConfig(azimuth_deg=a) for a in (30, 60, 90, 120, 240, 270, 300, 330)]
     dt = _median_time(lambda: env.render_views(rig), max(1, repeats // 3))
     print(f"render_views, 8 views at 256->224 {dt * 1000 / len(rig):6.1f} ms/view")
-    # The CPU presets' 64 px renders: the scene's 4x multisampling against none (the
-    # default at render_size <= 128, LiberoConfig.multisample), in one run.
-    small = {}
-    for samples in (4, None):
-        e = LiberoEnv(LiberoConfig(task=task, image_size=64, render_size=64, multisample=samples))
-        e.reset(init_state=0)
-        e.render_views(rig[:1])  # warm the buffers
-        small[samples] = _median_time(lambda e=e: e.render_views(rig), max(1, repeats // 3))
-        e.close()
-    print(
-        f"render_views, 8 views at 64 px: multisample 4 {small[4] * 1000 / len(rig):6.1f} "
-        f"ms/view, off {small[None] * 1000 / len(rig):6.1f} ms/view "
-        f"({small[4] / small[None]:.2f}x)"
-    )
     # One scene, two configs (the env reads its cfg on every observation).
     before = env.cfg
     after = LiberoBackend().env_config(task, DEFAULT_PSI, "rgb", 224)
@@ -92,6 +78,21 @@ def bench(task: str, repeats: int, steps: int, chunk: int) -> None:
     env.reset(init_state=0)
     print(f"step, no images (collection)     {_step_time(env, steps, 0) * 1000:7.1f} ms")
     env.close()
+    # The CPU presets' 64 px renders: the scene's 4x multisampling against none (the
+    # default at render_size <= 128, LiberoConfig.multisample), in one run. After the
+    # timings above: closing a scene releases the GL context the others render with.
+    small = {}
+    for samples in (4, None):
+        e = LiberoEnv(LiberoConfig(task=task, image_size=64, render_size=64, multisample=samples))
+        e.reset(init_state=0)
+        e.render_views(rig[:1])  # warm the buffers
+        small[samples] = _median_time(lambda e=e: e.render_views(rig), max(1, repeats // 3))
+        e.close()
+    print(
+        f"render_views, 8 views at 64 px: multisample 4 {small[4] * 1000 / len(rig):6.1f} "
+        f"ms/view, off {small[None] * 1000 / len(rig):6.1f} ms/view "
+        f"({small[4] / small[None]:.2f}x)"
+    )
 
 
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])

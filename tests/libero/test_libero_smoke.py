@@ -1,5 +1,7 @@
 """LIBERO backend smoke test (needs the extra: pip install -e '.[libero]')."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -124,6 +126,13 @@ def test_multisampling_is_off_for_small_renders_and_the_image_keeps_its_content(
         assert smooth_env._sim.model._model.vis.quality.offsamples == 4
         smooth_env.reset(init_state=0)
         smooth = smooth_env.render_views([CameraConfig(azimuth_deg=30.0)])[0].astype(int)
+        samples = smooth_env._sim.model._model.vis.quality
+        smooth_env.reconfigure(dataclasses.replace(smooth_env.cfg, multisample=None))
+        assert samples.offsamples == 0  # reconfigured to 64 px: off
+        again = smooth_env.render_views([CameraConfig(azimuth_deg=30.0)])[0].astype(int)
+        np.testing.assert_array_equal(again, aliased)  # the same picture as a 64 px scene's
+        smooth_env.reconfigure(dataclasses.replace(smooth_env.cfg, render_size=256))
+        assert samples.offsamples == 4  # the paper's size: the scene's own again
     finally:
         smooth_env.close()
     diff = np.abs(aliased - smooth)

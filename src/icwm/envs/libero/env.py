@@ -141,9 +141,12 @@ class LiberoEnv:
     def _set_multisample(self) -> None:
         """Apply ``cfg.multisample``; the render context robosuite made at construction (and
         remakes on a hard reset) reads the sample count only when created, so remake it."""
-        samples = self.cfg.offscreen_samples()
         quality = self._sim.model._model.vis.quality
-        if samples is None or quality.offsamples == samples:
+        if getattr(self, "_scene_model", None) is not self._sim.model:  # built or rebuilt
+            self._scene_samples, self._scene_model = quality.offsamples, self._sim.model
+        samples = self.cfg.offscreen_samples()
+        samples = self._scene_samples if samples is None else samples
+        if quality.offsamples == samples:
             return
         quality.offsamples = samples
         ctx = self._sim._render_context_offscreen
@@ -362,6 +365,7 @@ class LiberoEnv:
             raise ValueError(f"reconfigure keeps the scene: task {cfg.task!r} != {self.task!r}")
         self.cfg = cfg
         self.max_steps = cfg.max_steps if cfg.max_steps is not None else self.spec.max_steps
+        self._set_multisample()
         self.set_camera(cfg.psi.camera)
         self._psi = cfg.psi
         return self
