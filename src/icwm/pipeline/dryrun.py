@@ -22,6 +22,9 @@ from icwm.pipeline.steps import runs, shift_label
 UNIT_COSTS: dict[str, dict[str, tuple[float, float]]] = {
     "libero": {
         "render": (0.09, 0.002),  # llvmpipe ~90-100 ms/frame (bench_libero, idle)
+        # <= 128 px: multisampling off (LiberoConfig.multisample), 39-49 ms (bench_libero;
+        # libero-cpu's render stage: 1031 CPU s for 21216 frames)
+        "render_small": (0.05, 0.002),
         "physics": (0.010, 0.004),  # GPU machines have faster cores; physics stays on CPU
         "reset": (1.0, 0.4),
         "build": (20.0, 10.0),
@@ -87,6 +90,8 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     """The stages ``icwm.pipeline.steps.plan`` would run, in its order, with costs."""
     d, t, e = cfg.data, cfg.train, cfg.eval
     u = UNIT_COSTS["libero" if d.env == "libero" else "tabletop"]
+    if "render_small" in u and d.render.image_size <= 128:
+        u = {**u, "render": u["render_small"]}
     tasks = _tasks(cfg)
     n_tasks, views = len(tasks), len(resolve_azimuths(d.render.azimuths))
     demos = n_tasks * d.collect.episodes
