@@ -238,7 +238,8 @@ class SmallICWM(ActionModel):
                 true = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
                 true = true.to(point_rays.dtype)
                 extras["ray_loss"] = F.mse_loss(point_rays, true)
-                if cfg.small.ray_policy_input == "noisy_truth":
+                if cfg.small.ray_policy_input == "noisy_truth":  # teacher input; the
+                    # estimate (trained by ray_loss alone) takes its place at evaluation
                     noise = cfg.small.ray_truth_noise * torch.randn_like(true)
                     point_rays = true + noise
         obs = self.obs_encoder.tokens(features, point_rays, self.context_jacobian(context))
