@@ -33,6 +33,7 @@ from typing import Any, Literal
 import numpy as np
 
 from icwm.envs.libero import camera as cam_lib
+from icwm.envs.libero.multisample import set_offscreen_samples
 from icwm.envs.libero.suites import get_task, import_libero, init_states
 from icwm.envs.psi import CameraConfig, Morphology, SystemConfig
 from icwm.geometry import quat_from_rot
@@ -135,25 +136,14 @@ class LiberoEnv:
         self._arm_adr = np.asarray(robot._ref_joint_pos_indexes)
         self._base = self._sim.data.body_xpos[m.body_name2id("robot0_base")].copy()
         self._bodies = dict(inner.obj_body_id)
+        self._scene_samples = m._model.vis.quality.offsamples  # the scene's own, as built
         self._set_multisample()
         self.set_camera(self._psi.camera)
 
     def _set_multisample(self) -> None:
-        """Apply ``cfg.multisample``; the render context robosuite made at construction (and
-        remakes on a hard reset) reads the sample count only when created, so remake it."""
-        quality = self._sim.model._model.vis.quality
-        if getattr(self, "_scene_model", None) is not self._sim.model:  # built or rebuilt
-            self._scene_samples, self._scene_model = quality.offsamples, self._sim.model
+        """Apply ``cfg.multisample`` (None: the scene's own count, read in ``_bind_sim``)."""
         samples = self.cfg.offscreen_samples()
-        samples = self._scene_samples if samples is None else samples
-        if quality.offsamples == samples:
-            return
-        quality.offsamples = samples
-        ctx = self._sim._render_context_offscreen
-        if ctx is not None:
-            ctx.gl_ctx.make_current()
-            ctx.con.free()
-            ctx._set_mujoco_context_and_buffers()
+        set_offscreen_samples(self._sim, self._scene_samples if samples is None else samples)
 
     # -- properties ---------------------------------------------------------------------
     @property
