@@ -171,3 +171,42 @@ def test_noisy_truth_needs_the_estimator():
         _model("icwm", ray_estimate=False, ray_policy_input="noisy_truth")
     with pytest.raises(ValueError, match="valid: estimate, noisy_truth"):
         _model("icwm", ray_policy_input="truth")
+
+
+def test_true_ray_map_replaces_the_estimate_with_the_teachers_input():
+    """ModelPolicy(ray_source="truth") puts ``true_ray_map`` in the batch: the model then
+    reads the true rays where its estimate went, which for a noisy_truth model at zero
+    noise is exactly the input it trained on."""
+    model, b = _model("icwm", ray_policy_input="noisy_truth", ray_truth_noise=0.0), _batch()
+    teacher = model(b, extras={})[0]
+    query = {k: v for k, v in b.items() if k != "ray_map"}
+    estimate = model(query)[0]
+    truth = model({**query, "true_ray_map": b["ray_map"]})[0]
+    torch.testing.assert_close(truth, teacher)
+    assert not torch.allclose(truth, estimate)
+    rolled = model({**query, "true_ray_map": torch.roll(b["ray_map"], 1, dims=0)})[0]
+    assert not torch.allclose(rolled, truth)
+
+
+def test_policy_ray_source_truth_supplies_the_true_camera():
+    from icwm.envs.psi import SystemConfig
+    from icwm.policy.icwm_policy import ModelPolicy
+    from support.synthetic_models import TOKENIZER
+
+    model = _model("mv")
+    policy = ModelPolicy(model, TOKENIZER, ray_source="truth")
+    obs = {"keypoints": np.zeros((ENV.n_keypoints, 2), np.float32)}
+    with pytest.raises(ValueError, match="call set_system"):
+        policy.query_batch(obs, "reach")
+    psi = SystemConfig(camera=ENV.camera(120.0))
+    policy.set_system(psi)
+    batch = policy.query_batch(obs, "reach")
+    want = ray_map(psi.camera, model.cfg.image_size)
+    np.testing.assert_allclose(batch["true_ray_map"][0].numpy(), want)
+    assert "true_ray_map" not in ModelPolicy(model, TOKENIZER).query_batch(obs, "reach")
+    assert policy.predict_action(obs, "reach").shape[1] == 7
+    assert policy.metadata()["ray_source"] == "truth"
+    with pytest.raises(ValueError, match="has none"):
+        ModelPolicy(_model("mv", ray_estimate=False), TOKENIZER, ray_source="truth")
+    with pytest.raises(ValueError, match="valid: estimate, truth"):
+        ModelPolicy(model, TOKENIZER, ray_source="oracle")

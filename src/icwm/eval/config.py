@@ -12,8 +12,9 @@ from icwm.envs.psi import check_view_fields
 from icwm.errors import UserError, check_choice, check_min
 from icwm.eval.backend import TabletopBackend
 from icwm.eval.backend_choice import BackendConfig, normalize_backend
-from icwm.hashing import hashed_as, not_hashed
+from icwm.hashing import hashed_as, hashed_if_set, not_hashed
 from icwm.policy.base import AblationMode, ContextSampling
+from icwm.policy.icwm_policy import RAY_SOURCES, RaySource
 from icwm.types import ABLATIONS, OBS_MODES, Ablation, ObsMode
 
 STRATEGIES = PROBE_STRATEGIES  # (the one list: icwm.envs.probe_targets)
@@ -52,6 +53,9 @@ class EvalConfig:
     n_probes: int | None = None
     n_context: int | None = None  # clips in context; None: what the model was trained with
     context_sampling: ContextSampling = "per_step"  # paper: per step
+    # ray_estimate checkpoints: "truth" reads the true camera's rays in place of the
+    # estimate (the identification upper bound; a diagnostic that reveals psi: label it)
+    ray_source: RaySource = hashed_if_set("estimate")
     obs_mode: Literal["", ObsMode] = ""  # "": the checkpoint's (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
@@ -113,6 +117,7 @@ class EvalConfig:
         if self.n_context is not None:
             check_min("EvalConfig", "n_context", self.n_context, 0)
         check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", *OBS_MODES))
+        check_choice("EvalConfig", "ray_source", self.ray_source, RAY_SOURCES)
 
 
 @dataclasses.dataclass(frozen=True)

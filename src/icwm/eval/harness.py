@@ -49,6 +49,7 @@ def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
         ablation=cfg.ablation,
         device=device,
         ablation_mode=cfg.ablation_mode,
+        ray_source=cfg.ray_source,
     )
 
 
@@ -67,8 +68,10 @@ class RunInfo:
 def run_info(cfg: EvalConfig, policy) -> RunInfo:
     meta = policy.metadata()
     variant = str(meta.get("variant", cfg.policy))
+    # the true-rays diagnostic is not the policy: its rows get their own name
+    default_label = f"{variant}_true_rays" if cfg.ray_source == "truth" else variant
     return RunInfo(
-        model=cfg.label or variant,
+        model=cfg.label or default_label,
         variant=variant,
         n_context=int(meta.get("n_context", 0)),
         obs_mode=cfg.obs_mode or str(meta.get("obs_mode", "keypoints")),

@@ -232,6 +232,11 @@ class SmallICWM(ActionModel):
                     "map of each query's camera (icwm.envs.raymap.ray_map)"
                 )
             point_rays = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
+        elif self.ray_estimator is not None and batch.get("true_ray_map") is not None:
+            # ModelPolicy(ray_source="truth"): the true rays in the estimate's place, the
+            # success a perfect estimate would buy (a diagnostic; it reveals psi)
+            true_map = as_tensor(batch["true_ray_map"], device)
+            point_rays = self.obs_encoder.rays_at_points(features, true_map)
         elif self.ray_estimator is not None:
             point_rays = self.estimate_rays(features.float(), context)
             if extras is not None and ray_map is not None:  # training: the true map, a target

@@ -14,7 +14,7 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -34,6 +34,10 @@ from icwm.tokenizers.protocol import ActionTokenizer
 from icwm.types import ABLATIONS, ACTION_DIM, Ablation, ClipPool
 
 POLICY_ABLATIONS = ABLATIONS  # (icwm.types: the one list)
+# Where a ray_estimate model's per-keypoint rays come from at test time: its own estimate
+# (the policy), or the true camera's (a diagnostic: the success a perfect estimate buys).
+RaySource = Literal["estimate", "truth"]
+RAY_SOURCES: tuple[str, ...] = get_args(RaySource)
 
 
 def obs_key(obs_mode: str) -> str:
@@ -63,6 +67,9 @@ class ModelPolicy(Policy):
       ``set_context`` a pool recorded under psi rotated 180 degrees (the harness does).
     ablation_mode: no_actions / no_images left out of the sequence ("omit", the paper's
       for Qwen) or zeroed ("zero"); "auto": omit where the model can (AblationMode).
+    ray_source: "truth" gives a ``ray_estimate`` model the true camera's rays in place of
+      its estimate (``set_system`` supplies them): the identification upper bound, a
+      diagnostic that reveals psi, never a policy to report as ICWM or MV.
     """
 
     def __init__(
@@ -75,6 +82,7 @@ class ModelPolicy(Policy):
         use_cache: bool = True,
         seed: int = 0,
         ablation_mode: AblationMode = "auto",
+        ray_source: RaySource = "estimate",
     ) -> None:
         if ablation not in POLICY_ABLATIONS:
             raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(POLICY_ABLATIONS)}")
@@ -89,6 +97,15 @@ class ModelPolicy(Policy):
             )
         self.model, self.tokenizer, self.cfg = model, tokenizer, model.cfg
         self.variant = model.variant
+        if ray_source not in RAY_SOURCES:
+            raise ValueError(f"unknown ray_source {ray_source!r}; valid: {', '.join(RAY_SOURCES)}")
+        estimates = self.cfg.backbone == "small" and self.cfg.small.ray_estimate
+        if ray_source == "truth" and not (estimates and self.variant != "exp_ray"):
+            raise ValueError(
+                "ray_source='truth' replaces a ray estimate; this checkpoint has none (train "
+                "with --train.model.small.ray-estimate; exp_ray reads the true rays anyway)"
+            )
+        self.ray_source: RaySource = ray_source
         n = self.cfg.n_context if n_context is None else int(n_context)
         if self.variant == "icwm" and not 0 <= n <= self.cfg.max_context:
             raise ValueError(f"n_context={n} must be in [0, max_context={self.cfg.max_context}]")
@@ -101,7 +118,8 @@ class ModelPolicy(Policy):
         self.rng = np.random.default_rng(seed)
         self.decode_failures = 0  # chunks whose ids decoded to the wrong length
         self.camera: tuple[float, float] | None = None  # EXP's oracle input
-        self.ray_map: torch.Tensor | None = None  # EXP-ray's: [6, S, S] of the true camera
+        # EXP-ray's input, or ray_source="truth"'s: [6, S, S] of the true camera
+        self.ray_map: torch.Tensor | None = None
         self.pool: ClipPool | None = None
         self._pool_batch: dict[str, torch.Tensor] | None = None
         self._pool_cache = None
@@ -131,9 +149,9 @@ class ModelPolicy(Policy):
     def set_system(self, psi: SystemConfig) -> None:
         """The true configuration: only the oracles read it, EXP its camera angle and
         EXP-ray its camera's whole geometry (azimuth, elevation, distance, fov, look-at)
-        as the ray map of the model's image size."""
+        as the ray map of the model's image size (and ray_source="truth" that map)."""
         self.camera = (float(psi.camera.azimuth_deg), float(psi.camera.elevation_deg))
-        if self.variant == "exp_ray":
+        if self.variant == "exp_ray" or self.ray_source == "truth":
             from icwm.envs.raymap import ray_map
 
             self.ray_map = torch.from_numpy(ray_map(psi.camera, self.cfg.image_size).copy())
@@ -228,6 +246,10 @@ class ModelPolicy(Policy):
             if self.ray_map is None:
                 raise ValueError("the EXP-ray policy needs the true camera: call set_system(psi)")
             batch["ray_map"] = self.ray_map[None]
+        if self.ray_source == "truth":
+            if self.ray_map is None:
+                raise ValueError("ray_source='truth' needs the true camera: call set_system(psi)")
+            batch["true_ray_map"] = self.ray_map[None]
         if self.cfg.use_proprio:
             batch["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
         return batch
@@ -243,7 +265,7 @@ class ModelPolicy(Policy):
             "chunk_size": cfg.chunk, "context_size": self.n_context, "n_context": self.n_context,
             "clip_steps": cfg.clip_steps, "context_sampling": self.context_sampling,
             "ablation": self.ablation, "ablation_mode": self.ablation_mode,
-            "use_proprio": cfg.use_proprio,
+            "use_proprio": cfg.use_proprio, "ray_source": self.ray_source,
         }  # fmt: skip
 
     # ---- internals ------------------------------------------------------------------------

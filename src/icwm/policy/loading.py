@@ -6,7 +6,7 @@ import os
 from typing import Any
 
 from icwm.policy.base import AblationMode, ContextSampling
-from icwm.policy.icwm_policy import ModelPolicy
+from icwm.policy.icwm_policy import ModelPolicy, RaySource
 from icwm.types import Ablation
 
 
@@ -19,6 +19,7 @@ def load_policy(
     seed: int = 0,
     device: str = "cpu",
     ablation_mode: AblationMode = "auto",
+    ray_source: RaySource = "estimate",
     **unknown: Any,
 ) -> ModelPolicy:
     """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint
@@ -26,7 +27,7 @@ def load_policy(
     if unknown:
         raise TypeError(
             f"load_policy got unknown options {sorted(unknown)}; valid: n_context, "
-            "context_sampling, ablation, use_cache, seed, device, ablation_mode"
+            "context_sampling, ablation, use_cache, seed, device, ablation_mode, ray_source"
         )
     from icwm.train.checkpoint import load_model
 
@@ -34,4 +35,5 @@ def load_policy(
     return ModelPolicy(
         model, tokenizer, n_context=n_context, context_sampling=context_sampling,
         ablation=ablation, use_cache=use_cache, seed=seed, ablation_mode=ablation_mode,
+        ray_source=ray_source,
     )  # fmt: skip
