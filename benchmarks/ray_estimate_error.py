@@ -18,6 +18,12 @@ views to test into a copy first (the stored settings must match the run's):
     python benchmarks/ray_estimate_error.py --data runs/diag/dataset \
         --checkpoints runs/sci-ray/checkpoints/mv_s0 runs/sci-ray/checkpoints/icwm_s0
 
+With ``--n-context 1 5 16`` the same frames are read with that many clips each (icwm's
+estimate pools them by a mean, so any N works; mv reads none whatever N says).
+Seed 0 of the teacher recipe (``runs/sci-teach``, trained with N = 5), unseen 135+225:
+N = 1 / 2 / 5 / 10 / 16 clips: 0.038 / 0.030 / 0.016 / 0.010 / 0.0085 (seen 90+270: 0.016
+/ 0.012 / 0.0066 / 0.0047 / 0.0041).
+
 Measured 2026-12-21 (seed 0 of `icwm run --preset science --train.model.small.ray-estimate`,
 64 frames per view): seen 90+270: mv 0.021, icwm 0.011 (none 0.017, other view 0.045),
 variance 0.124; unseen 135+225: mv 0.052, icwm 0.024 (none 0.044, other view 0.030),
@@ -78,23 +84,30 @@ def main() -> None:
     ap.add_argument("--unseen", type=float, nargs=2, default=[135.0, 225.0])
     ap.add_argument("--per-view", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--n-context", type=int, nargs="+", default=None,
+        help="clips per sample to test (default: what the checkpoint trained with)",
+    )  # fmt: skip
     args = ap.parse_args()
     for path in args.checkpoints:
         model, _, cfg = load_model(path)
         model.eval()
-        for label, azimuths in (("seen", args.seen), ("unseen", args.unseen)):
-            keys = tuple(psi.key for psi in camera_rig(azimuths))  # the nominal camera
-            batch = frames(cfg, args.data, keys, args.per_view, args.seed)
-            errors = ray_errors(model, batch, shift=args.per_view)
-            with torch.no_grad():
-                f = model.obs_encoder.encode(torch.as_tensor(batch["query_obs"]))
-                true = model.obs_encoder.rays_at_points(f, torch.as_tensor(batch["ray_map"]))
-            variance = float(((true - true.mean(0)) ** 2).mean())
-            shown = ", ".join(f"{k} {v:.4f}" for k, v in errors.items())
-            where = "+".join(f"{a:g}" for a in azimuths)
-            print(
-                f"{path.name:12s} {label:6s} {where:8s} ray MSE {shown} (variance {variance:.4f})"
-            )
+        for n in args.n_context or [cfg.data.n_context]:
+            data_cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, n_context=n))
+            for label, azimuths in (("seen", args.seen), ("unseen", args.unseen)):
+                keys = tuple(psi.key for psi in camera_rig(azimuths))  # the nominal camera
+                batch = frames(data_cfg, args.data, keys, args.per_view, args.seed)
+                errors = ray_errors(model, batch, shift=args.per_view)
+                with torch.no_grad():
+                    f = model.obs_encoder.encode(torch.as_tensor(batch["query_obs"]))
+                    true = model.obs_encoder.rays_at_points(f, torch.as_tensor(batch["ray_map"]))
+                variance = float(((true - true.mean(0)) ** 2).mean())
+                shown = ", ".join(f"{k} {v:.4f}" for k, v in errors.items())
+                where = "+".join(f"{a:g}" for a in azimuths)
+                print(
+                    f"{path.name:12s} N={n:<2d} {label:6s} {where:8s} ray MSE {shown} "
+                    f"(variance {variance:.4f})"
+                )
 
 
 if __name__ == "__main__":

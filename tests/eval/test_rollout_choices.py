@@ -72,3 +72,17 @@ def test_the_pipeline_refuses_a_non_context_ablation_naming_the_valid_ones():
     bad = dataclasses.replace(cfg.eval, ablations=("none",))
     with pytest.raises(ValueError, match="valid: no_actions, no_images, no_context, false_context"):
         dataclasses.replace(cfg, eval=bad)
+
+
+def test_true_rays_rows_get_their_own_name():
+    from icwm.eval.harness import run_info
+
+    class Meta:
+        def metadata(self):
+            return {"variant": "icwm", "n_context": 5, "obs_mode": "rgb", "image_size": 64}
+
+    truth = EvalConfig(checkpoint="ck", ray_source="truth")
+    assert run_info(truth, Meta()).model == "icwm_true_rays"
+    assert run_info(EvalConfig(checkpoint="ck"), Meta()).model == "icwm"
+    labelled = EvalConfig(checkpoint="ck", ray_source="truth", label="oracle")
+    assert run_info(labelled, Meta()).model == "oracle"
