@@ -13,8 +13,7 @@ from icwm.errors import UserError, check_choice, check_min
 from icwm.eval.backend import TabletopBackend
 from icwm.eval.backend_choice import BackendConfig, normalize_backend
 from icwm.hashing import hashed_as, hashed_if_set, not_hashed
-from icwm.policy.base import AblationMode, ContextSampling
-from icwm.policy.icwm_policy import RAY_SOURCES, RaySource
+from icwm.policy.base import RAY_SOURCES, AblationMode, ContextSampling, RaySource
 from icwm.types import ABLATIONS, OBS_MODES, Ablation, ObsMode
 
 STRATEGIES = PROBE_STRATEGIES  # (the one list: icwm.envs.probe_targets)

@@ -120,6 +120,12 @@ class ModelConfig:
         """Clips per sample for this variant: mv, exp and exp_ray see none."""
         return self.n_context if self.variant == "icwm" else 0
 
+    @property
+    def estimates_rays(self) -> bool:
+        """Whether the model predicts its camera's per-keypoint rays (the small backbone's
+        ``ray_estimate``; exp_ray reads the true ones and builds no estimator)."""
+        return self.backbone == "small" and self.small.ray_estimate and self.variant != "exp_ray"
+
     def with_small(self, **changes: Any) -> ModelConfig:
         """This config with ``changes`` to its small backbone's settings."""
         return dataclasses.replace(self, small=dataclasses.replace(self.small, **changes))

@@ -75,7 +75,7 @@ class SmallICWM(ActionModel):
             RayEstimator(
                 self.obs_encoder.feature_dim, self.obs_encoder.n_points, cfg.small.keypoint_hidden
             )
-            if cfg.small.ray_estimate and self.variant != "exp_ray"
+            if cfg.estimates_rays
             else None
         )
         self.query_len = (

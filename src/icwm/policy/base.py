@@ -36,8 +36,12 @@ ContextSampling = Literal["per_step", "per_episode"]
 # paper's, where the model can: model.omitted_ablations) or zeroed ("zero"); "auto" omits
 # where the model can and zeroes otherwise. no_context always removes the clips (N = 0).
 AblationMode = Literal["auto", "omit", "zero"]
+# Where a ray_estimate model's per-keypoint rays come from at test time: its own estimate
+# (the policy), or the true camera's (a diagnostic: the success a perfect estimate buys).
+RaySource = Literal["estimate", "truth"]
 CONTEXT_SAMPLINGS: tuple[str, ...] = get_args(ContextSampling)
 ABLATION_MODES: tuple[str, ...] = get_args(AblationMode)
+RAY_SOURCES: tuple[str, ...] = get_args(RaySource)
 
 
 class Policy(abc.ABC):

@@ -14,30 +14,29 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
-from typing import Any, Literal, get_args
+from typing import Any
 
 import numpy as np
 import torch
 
 from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import SystemConfig
+from icwm.errors import UserError
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
 from icwm.policy.base import (
     ABLATION_MODES,
     CONTEXT_SAMPLINGS,
+    RAY_SOURCES,
     AblationMode,
     ContextSampling,
     Policy,
+    RaySource,
 )
 from icwm.tokenizers.protocol import ActionTokenizer
 from icwm.types import ABLATIONS, ACTION_DIM, Ablation, ClipPool
 
 POLICY_ABLATIONS = ABLATIONS  # (icwm.types: the one list)
-# Where a ray_estimate model's per-keypoint rays come from at test time: its own estimate
-# (the policy), or the true camera's (a diagnostic: the success a perfect estimate buys).
-RaySource = Literal["estimate", "truth"]
-RAY_SOURCES: tuple[str, ...] = get_args(RaySource)
 
 
 def obs_key(obs_mode: str) -> str:
@@ -99,9 +98,8 @@ class ModelPolicy(Policy):
         self.variant = model.variant
         if ray_source not in RAY_SOURCES:
             raise ValueError(f"unknown ray_source {ray_source!r}; valid: {', '.join(RAY_SOURCES)}")
-        estimates = self.cfg.backbone == "small" and self.cfg.small.ray_estimate
-        if ray_source == "truth" and not (estimates and self.variant != "exp_ray"):
-            raise ValueError(
+        if ray_source == "truth" and not self.cfg.estimates_rays:
+            raise UserError(
                 "ray_source='truth' replaces a ray estimate; this checkpoint has none (train "
                 "with --train.model.small.ray-estimate; exp_ray reads the true rays anyway)"
             )

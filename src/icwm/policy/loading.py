@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from icwm.policy.base import AblationMode, ContextSampling
-from icwm.policy.icwm_policy import ModelPolicy, RaySource
+from icwm.policy.base import AblationMode, ContextSampling, RaySource
+from icwm.policy.icwm_policy import ModelPolicy
 from icwm.types import Ablation
 
 
