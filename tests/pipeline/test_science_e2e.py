@@ -16,6 +16,7 @@ from icwm.pipeline.science import nominal_records, shift_records
 from icwm.pipeline.steps import Layout, runs, setting_keys
 
 SETTINGS = ((35.0, 1.3, 45.0), (30.0, 1.4, 45.0))
+OFFSETS = (0.0, 5.0)  # the second setting's rig turned 5 degrees (data.azimuth_offsets)
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +26,7 @@ def science_run(tmp_path_factory):
     cfg = dataclasses.replace(
         tiny,
         out=str(out),
-        data=dataclasses.replace(tiny.data, camera_settings=SETTINGS),
+        data=dataclasses.replace(tiny.data, camera_settings=SETTINGS, azimuth_offsets=OFFSETS),
         train=dataclasses.replace(tiny.train, variants=("mv", "icwm"), seeds=(0, 1)),
         eval=dataclasses.replace(
             tiny.eval,
@@ -45,17 +46,40 @@ def _records(path):
 
 def test_demos_split_between_camera_settings(science_run):
     cfg, lay, _ = science_run
+    from icwm.data.dataset import stored_psis
     from icwm.data.store import EpisodeStore
 
     store = EpisodeStore(lay.dataset)
     ids = store.episode_ids()
+    psis = stored_psis(store)
     for k, setting in enumerate(SETTINGS):
-        keys = setting_keys(cfg, setting)
+        keys = setting_keys(cfg, k)
         assert len(keys) == len(TRAIN_AZIMUTHS)
+        cams = [psis[key].camera for key in keys]
+        assert {(c.elevation_deg, c.distance, c.fovy_deg) for c in cams} == {setting}
+        turned = sorted((a + OFFSETS[k]) % 360 for a in TRAIN_AZIMUTHS)
+        assert sorted(c.azimuth_deg for c in cams) == pytest.approx(turned)
         for i, e in enumerate(ids):
             have = keys & set(store.view_keys(e))
             assert have == (keys if i % len(SETTINGS) == k else set()), (e, k)
         assert keys <= set(store.probe_keys("random"))  # every setting has its pools
+
+
+def test_turned_cameras_are_trained_on(science_run):
+    """The runs and the encoder read every training camera's views, the turned ones too."""
+    cfg, lay, _ = science_run
+    from icwm.data.dataset import resolve_views, stored_psis
+    from icwm.data.store import EpisodeStore
+
+    psis = stored_psis(EpisodeStore(lay.dataset))
+    trained = set(setting_keys(cfg, 0)) | set(setting_keys(cfg, 1))
+    for run in ("mv_s0", "icwm_s1"):
+        views = json.loads((lay.run_dir(run) / "config.json").read_text())["data"]["views"]
+        assert set(resolve_views(views, psis)) == trained
+    enc_views = json.loads((lay.encoder / "encoder.json").read_text())["config"]["views"]
+    assert set(resolve_views(enc_views, psis)) == trained
+    text = (lay.root / "analysis_quickstart.md").read_text()
+    assert "(30 deg, 1.4 m, 45 deg, azimuths +5 deg)" in text  # what training saw
 
 
 def test_one_run_per_variant_and_seed(science_run):
@@ -99,3 +123,56 @@ def test_shift_inside_the_trained_range_is_refused():
         dataclasses.replace(
             tiny, data=dataclasses.replace(tiny.data, camera_settings=((30.0, 1.4, 45.0),))
         )
+
+
+@pytest.mark.parametrize(
+    ("offsets", "message"),
+    [
+        ((0.0,), "has 1 values; give one per camera setting"),
+        ((3.0, 0.0), "the nominal setting .* must be 0"),
+        # 30 + 12 = 42 deg lies 3 deg from the held-out 45
+        ((0.0, 12.0), "training camera at 42 deg, 3 deg from a held-out azimuth"),
+    ],
+)
+def test_bad_azimuth_offsets_are_refused(offsets, message):
+    from icwm.errors import UserError
+
+    tiny = PRESETS["tiny"]
+    with pytest.raises(UserError, match=message):
+        dataclasses.replace(
+            tiny,
+            data=dataclasses.replace(tiny.data, camera_settings=SETTINGS, azimuth_offsets=offsets),
+        )
+
+
+def test_unturned_settings_keep_their_stage_hashes(tmp_path):
+    """Offsets of 0 render, probe and train exactly as before the option existed."""
+    from icwm.pipeline.steps import plan, probe_config, render_config, train_config
+
+    tiny = PRESETS["tiny"]
+    plain = dataclasses.replace(tiny, data=dataclasses.replace(tiny.data, camera_settings=SETTINGS))
+    zeros = dataclasses.replace(plain, data=dataclasses.replace(plain.data, azimuth_offsets=(0, 0)))
+    lay = Layout(tmp_path)
+    assert [s.digest for s in plan(plain, lay)] == [s.digest for s in plan(zeros, lay)]
+    assert render_config(zeros, lay, 1).azimuths == probe_config(zeros, lay, 1).azimuths == "train"
+    assert train_config(zeros, lay, "icwm").data.views == "train"
+    turned = dataclasses.replace(
+        plain, data=dataclasses.replace(plain.data, azimuth_offsets=(0, 5))
+    )
+    assert render_config(turned, lay, 0).azimuths == "train"
+    assert render_config(turned, lay, 1).azimuths == "35,65,95,125,245,275,305,335"
+
+
+def test_a_changed_setting_leaves_no_old_views(tmp_path):
+    """Redoing one setting's render drops every view of its demos, not only the new keys:
+    an old view left behind would still be read by an azimuth split such as ``train``."""
+    from icwm.data.store import EpisodeStore
+    from icwm.pipeline.steps import _clear_views
+
+    store = EpisodeStore(tmp_path / "ds", create=True)
+    for i in range(4):
+        (store.view_dir(f"ep{i}", f"old{i % 2}")).mkdir(parents=True)
+    _clear_views(store.root, {"new1"}, slice(1, None, 2))()
+    left = {e: sorted(p.name for p in (store.episode_dir(e) / "views").glob("*")) for e in
+            store.episode_ids()}  # fmt: skip
+    assert left == {"ep0": ["old0"], "ep1": [], "ep2": ["old0"], "ep3": []}

@@ -21,8 +21,8 @@ import tyro
 from icwm.data.commands import CollectConfig
 from icwm.data.dataset import DatasetConfig
 from icwm.data.rendering import ProbeConfig, RenderConfig
-from icwm.envs.psi import check_view_fields
-from icwm.errors import check_min
+from icwm.envs.psi import HELDOUT_AZIMUTHS, check_view_fields, resolve_azimuths
+from icwm.errors import UserError, check_min
 from icwm.eval.config import EvalConfig
 from icwm.models.config import VARIANTS, ModelConfig, SmallBackboneConfig, Variant
 from icwm.registry import deprecated
@@ -35,6 +35,9 @@ from icwm.types import ContextAblation
 PAPER_VARIANTS: tuple[Variant, ...] = ("mv", "exp", "icwm")  # (VARIANTS: icwm.models.config)
 # A camera setting of the training rig: (elevation_deg, distance, fovy_deg).
 CameraSetting = tuple[float, float, float]
+# A turned training camera keeps at least this many degrees from every held-out azimuth
+# (data.azimuth_offsets): the protocol's held-out views stay views training never had.
+MIN_HELDOUT_GAP_DEG = 5.0
 # Camera axes a "configuration no training view had" moves (EvalConfig's field names;
 # camera_distance: the old name of distance, accepted for one release).
 ShiftAxis = Literal["elevation_deg", "distance", "fovy_deg", "camera_distance"]
@@ -79,6 +82,12 @@ class DataStage:
     # Empty: only render's (elevation_deg, distance, fovy_deg). When given, that nominal
     # setting must be one of them (the seen-view evaluation uses it).
     camera_settings: tuple[CameraSetting, ...] = ()
+    # Degrees each camera setting's rig is turned from the training azimuths (one per
+    # setting, in camera_settings' order; empty: none), so training sees a spread of
+    # azimuths inside the arcs between the paper's 8 instead of 8 exact ones. The nominal
+    # setting's must be 0 (the seen-view evaluation is at the exact training azimuths), and
+    # no turned camera may come within MIN_HELDOUT_GAP_DEG of a held-out azimuth.
+    azimuth_offsets: tuple[float, ...] = ()
     # "libero": tasks are LIBERO's ("libero_object:0", "libero_spatial", ...); demos from
     # the scripted experts or libero_hdf5, evaluation by LiberoBackend (pipeline/libero.py).
     env: Literal["tabletop", "libero"] = "tabletop"
@@ -264,6 +273,7 @@ class PipelineConfig:
                 f"setting {self.nominal_camera} (data.render.elevation_deg, "
                 "data.render.distance, data.render.fovy_deg): the seen-view evaluation uses it"
             )
+        self._check_azimuth_offsets()
         for axis, value in e.shifts:
             trained = {dict(zip(_AXES, c, strict=True))[axis] for c in self.camera_settings}
             lo, hi = min(trained), max(trained)
@@ -272,6 +282,56 @@ class PipelineConfig:
                     f"eval.shifts ({axis}, {value}) lies inside the trained range [{lo}, {hi}]: "
                     "a configuration no training view had must lie outside it"
                 )
+
+    def _check_azimuth_offsets(self) -> None:
+        offsets, n = self.data.azimuth_offsets, len(self.camera_settings)
+        if not offsets:
+            return
+        if len(offsets) != n:
+            raise UserError(
+                f"data.azimuth_offsets {offsets} has {len(offsets)} values; give one per "
+                f"camera setting ({n}: {self.camera_settings})"
+            )
+        if offsets[self.camera_settings.index(self.nominal_camera)] != 0:
+            raise UserError(
+                f"data.azimuth_offsets: the nominal setting {self.nominal_camera}'s must be 0 "
+                "(the seen-view evaluation is at the exact training azimuths)"
+            )
+        for k in range(n):
+            for az in self.setting_azimuths(k):
+                gap = min(_angle_gap(az, h) for h in HELDOUT_AZIMUTHS)
+                if gap < MIN_HELDOUT_GAP_DEG:
+                    raise UserError(
+                        f"data.azimuth_offsets[{k}] = {offsets[k]:g} puts a training camera at "
+                        f"{az:g} deg, {gap:g} deg from a held-out azimuth {HELDOUT_AZIMUTHS}; "
+                        f"keep every turned camera >= {MIN_HELDOUT_GAP_DEG:g} deg away"
+                    )
+
+    def setting_azimuths(self, k: int) -> tuple[float, ...]:
+        """The azimuths camera setting ``k`` is rendered and probed at: the training
+        azimuths turned by its ``data.azimuth_offsets`` value (degrees in [0, 360))."""
+        offsets = self.data.azimuth_offsets
+        off = offsets[k] if offsets else 0.0
+        return tuple((a + off) % 360.0 for a in resolve_azimuths(self.data.render.azimuths))
+
+    def setting_azimuth_spec(self, k: int) -> str:
+        """``setting_azimuths(k)`` as a render / probe ``azimuths`` value (the render's own
+        spec, e.g. ``"train"``, when the setting is not turned, so its hash is unchanged)."""
+        offsets = self.data.azimuth_offsets
+        if not offsets or offsets[k] == 0:
+            return self.data.render.azimuths
+        return ",".join(f"{a:g}" for a in self.setting_azimuths(k))
+
+    @property
+    def trained_views(self) -> str:
+        """Every training camera's azimuth as a ``DatasetConfig.views`` spec (the render's
+        own spec when no setting is turned)."""
+        if not any(self.data.azimuth_offsets):
+            return self.data.render.azimuths
+        azimuths = sorted(
+            {a for k in range(len(self.camera_settings)) for a in self.setting_azimuths(k)}
+        )
+        return ",".join(f"{a:g}" for a in azimuths)
 
     @property
     def nominal_camera(self) -> CameraSetting:
@@ -292,6 +352,12 @@ class PipelineConfig:
 
 _AXES = ("elevation_deg", "distance", "fovy_deg")  # the order of a CameraSetting
 
+
+def _angle_gap(a: float, b: float) -> float:
+    """Degrees between two azimuths along the shorter arc."""
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
 # Fields of the nested job configs that the pipeline fills in: {stage path: {field: where
 # its value comes from}}. Setting one is an error that names the place to set it instead.
 _FORCE = "--force (the pipeline clears a stage's outputs when its settings change)"
@@ -306,7 +372,8 @@ SET_BY_PIPELINE: dict[str, dict[str, str]] = {
         "overwrite": _FORCE,
     },
     "data.probe": {
-        "path": "--out", "azimuths": "data.render.azimuths", "image_size": "data.render",
+        "path": "--out", "azimuths": "data.render.azimuths (+ data.azimuth_offsets)",
+        "image_size": "data.render",
         "elevation_deg": _CAMERA, "distance": _CAMERA, "fovy_deg": _CAMERA,
         "clip_steps": "train.model.clip_steps", "modes": "train.model.obs_mode",
         "workers": "data.render.workers", "overwrite": _FORCE,
@@ -320,7 +387,8 @@ SET_BY_PIPELINE: dict[str, dict[str, str]] = {
     },
     "train.run.model": {"variant": "train.variants", "image_size": "data.render.image_size"},
     "train.run.data": {
-        "path": "--out", "views": "data.render.azimuths", "seed": "train.seeds",
+        "path": "--out", "views": "data.render.azimuths (+ data.azimuth_offsets)",
+        "seed": "train.seeds",
         "n_context": "train.model.n_context", "clip_steps": "train.model.clip_steps",
         "chunk": "train.model.chunk", "obs_mode": "train.model.obs_mode",
         "tasks": "data.tasks", "probe_strategy": "data.probe's pools", "in_memory": _FIXED,

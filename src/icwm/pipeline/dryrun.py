@@ -119,9 +119,9 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     settings = cfg.camera_settings
     suffixes = [""] if len(settings) == 1 else [f"_{k}" for k in range(len(settings))]
     frames = demo_steps * views // len(settings)
-    for (el, dist, fov), sfx in zip(settings, suffixes, strict=True):
+    for k, ((el, dist, fov), sfx) in enumerate(zip(settings, suffixes, strict=True)):
         add(f"render{sfx}", f"{root}/dataset states", f"views/ x {views} azimuths "
-            f"({d.render.azimuths}) at ({el:g} deg, {dist:g} m, {fov:g} deg), "
+            f"({cfg.setting_azimuth_spec(k)}) at ({el:g} deg, {dist:g} m, {fov:g} deg), "
             f"{d.render.image_size} px",
             f"{frames} frames", both("render", frames), both("build", n_tasks))  # fmt: skip
     if t.context_source == "probes":

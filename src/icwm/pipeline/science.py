@@ -92,7 +92,11 @@ def shift_table(cfg: PipelineConfig, lay: Layout) -> list[str]:
     if not cfg.eval.shifts:
         return []
     variants = list(cfg.train.variants)
-    settings = ", ".join(f"({e:g} deg, {d:g} m, {f:g} deg)" for e, d, f in cfg.camera_settings)
+    offsets = cfg.data.azimuth_offsets or (0.0,) * len(cfg.camera_settings)
+    settings = ", ".join(
+        f"({e:g} deg, {d:g} m, {f:g} deg" + (f", azimuths {o:+g} deg)" if o else ")")
+        for (e, d, f), o in zip(cfg.camera_settings, offsets, strict=True)
+    )
     lines = [
         f"At the `{cfg.eval.shift_azimuths}` azimuths, {cfg.eval.shift_episodes} episodes per "
         f"view and seed. Training saw (elevation, distance, field of view): {settings}.",

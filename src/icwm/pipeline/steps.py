@@ -94,9 +94,14 @@ def _rm(*paths: Path) -> Callable[[], None]:
     return clear
 
 
-def _clear_views(dataset: Path, keys: set[str] | None = None) -> Callable[[], None]:
+def _clear_views(
+    dataset: Path, keys: set[str] | None = None, episodes: slice | None = None
+) -> Callable[[], None]:
     """Drop the rendered views and probe pools of the psi ``keys`` (None: all of them);
-    the demos stay. Per-key, so redoing one camera setting keeps the others'."""
+    the demos stay. Per-key, so redoing one camera setting keeps the others'. With
+    ``episodes`` (the store-order slice one setting renders), every view of those episodes
+    goes too: a setting whose camera changed must not leave its old views behind, which a
+    split such as ``train`` (matched by azimuth) would still read."""
 
     def clear() -> None:
         from icwm.data.settings import record_settings
@@ -117,6 +122,8 @@ def _clear_views(dataset: Path, keys: set[str] | None = None) -> Callable[[], No
         for e in store.episode_ids():
             for k in keys:
                 shutil.rmtree(store.view_dir(e, k), ignore_errors=True)
+        for e in store.episode_ids()[episodes] if episodes is not None else ():
+            shutil.rmtree(store.episode_dir(e) / "views", ignore_errors=True)
         for strategy in store.probe_strategies():
             for k in keys:
                 shutil.rmtree(store.probe_dir(strategy, k), ignore_errors=True)
@@ -124,13 +131,13 @@ def _clear_views(dataset: Path, keys: set[str] | None = None) -> Callable[[], No
     return clear
 
 
-def setting_keys(cfg: PipelineConfig, setting: tuple[float, float, float]) -> set[str]:
-    """psi keys of the training azimuths at one camera setting."""
+def setting_keys(cfg: PipelineConfig, k: int) -> set[str]:
+    """psi keys of camera setting ``k``'s views (its azimuths, turned by its offset)."""
     from icwm.envs.psi import CameraConfig, SystemConfig, camera_rig
 
-    el, dist, fov = setting
+    el, dist, fov = cfg.camera_settings[k]
     base = SystemConfig(camera=CameraConfig(elevation_deg=el, distance=dist, fovy_deg=fov))
-    return {p.key for p in camera_rig(cfg.data.render.azimuths, base)}
+    return {p.key for p in camera_rig(cfg.setting_azimuths(k), base)}
 
 
 def collect_config(cfg: PipelineConfig, lay: Layout):
@@ -147,8 +154,9 @@ def render_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
     settings = cfg.camera_settings
     el, dist, fov = settings[k]
     return dataclasses.replace(
-        cfg.data.render, path=str(lay.dataset), elevation_deg=el, distance=dist,
-        fovy_deg=fov, modes=_modes(cfg), episode_stride=len(settings), episode_offset=k,
+        cfg.data.render, path=str(lay.dataset), azimuths=cfg.setting_azimuth_spec(k),
+        elevation_deg=el, distance=dist, fovy_deg=fov, modes=_modes(cfg),
+        episode_stride=len(settings), episode_offset=k,
     )  # fmt: skip
 
 
@@ -157,7 +165,7 @@ def encoder_config(cfg: PipelineConfig, lay: Layout):
 
     m, r = cfg.train.model.small, cfg.data.render
     return EncoderPretrainConfig(
-        dataset=str(lay.dataset), out=str(lay.encoder), views=r.azimuths,
+        dataset=str(lay.dataset), out=str(lay.encoder), views=cfg.trained_views,
         conv_channels=m.conv_channels, spatial_keypoints=m.spatial_keypoints,
         image_size=r.image_size, steps=cfg.train.encoder_pretrain_steps,
         seed=cfg.train.seeds[0],
@@ -169,7 +177,7 @@ def probe_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
     el, dist, fov = cfg.camera_settings[k]
     r = cfg.data.render
     return dataclasses.replace(
-        cfg.data.probe, path=str(lay.dataset), azimuths=r.azimuths,
+        cfg.data.probe, path=str(lay.dataset), azimuths=cfg.setting_azimuth_spec(k),
         clip_steps=cfg.train.model.clip_steps, image_size=r.image_size, elevation_deg=el,
         distance=dist, fovy_deg=fov, modes=cfg.train.model.obs_mode, workers=r.workers,
     )  # fmt: skip
@@ -191,7 +199,7 @@ def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | Non
     if t.qwen_tiny:
         model = model.with_qwen(path=str(lay.qwen_tiny))
     data = dataclasses.replace(
-        run.data, path=str(lay.dataset), views=cfg.data.render.azimuths, obs_mode=model.obs_mode,
+        run.data, path=str(lay.dataset), views=cfg.trained_views, obs_mode=model.obs_mode,
         seed=seed,
     )  # fmt: skip
     return dataclasses.replace(
@@ -306,9 +314,10 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
         jobs.append(("probe", probe_config, probe))
     h_data = h_collect
     for name, make_cfg, work in jobs:
-        for k, setting in enumerate(settings):
+        for k in range(len(settings)):
             suffix = "" if len(settings) == 1 else f"_{k}"
-            keys = None if len(settings) == 1 else setting_keys(cfg, setting)
+            keys = None if len(settings) == 1 else setting_keys(cfg, k)
+            own = slice(k, None, len(settings))  # the demos setting k renders
             job_cfg = make_cfg(cfg, lay, k)
             h_data = config_hash(name, h_data, hashed_fields(job_cfg))
             stages.append(
@@ -316,7 +325,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                     f"{name}{suffix}",
                     h_data,
                     lambda w=work, c=job_cfg: w(c),
-                    _clear_views(lay.dataset, keys),
+                    _clear_views(lay.dataset, keys, own if name == "render" else None),
                 )
             )
 

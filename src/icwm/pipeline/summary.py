@@ -59,7 +59,14 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         + ("; clip encoder with action x motion products" if m.small.clip_bilinear else ""),
         "- training cameras (elevation deg, distance m, fov deg): "
         + ", ".join(f"({e:g}, {dd:g}, {f:g})" for e, dd, f in cfg.camera_settings)
-        + (" (demo i rendered at setting i mod their number)" if d.camera_settings else ""),
+        + (" (demo i rendered at setting i mod their number)" if d.camera_settings else "")
+        + (
+            "; each setting's rig turned by "
+            + ", ".join(f"{o:+g}" for o in d.azimuth_offsets)
+            + " deg from the training azimuths"
+            if any(d.azimuth_offsets)
+            else ""
+        ),
         f"- training: {', '.join(t.variants)} each {t.steps} steps x batch {t.batch_size}, "
         f"lr {t.lr:g}, FAST vocab {cfg.tokenizer.vocab_size}; seeds "
         + ", ".join(str(s) for s in t.seeds)
