@@ -163,16 +163,33 @@ def test_unturned_settings_keep_their_stage_hashes(tmp_path):
     assert render_config(turned, lay, 1).azimuths == "35,65,95,125,245,275,305,335"
 
 
-def test_a_changed_setting_leaves_no_old_views(tmp_path):
-    """Redoing one setting's render drops every view of its demos, not only the new keys:
-    an old view left behind would still be read by an azimuth split such as ``train``."""
+def _views_and_pools(store):
+    views = {e: sorted(p.name for p in (store.episode_dir(e) / "views").glob("*")) for e in
+             store.episode_ids()}  # fmt: skip
+    return views, sorted(p.name for p in (store.root / "probes" / "random").glob("*"))
+
+
+@pytest.mark.parametrize("keys", [None, {"k0", "k1"}])
+def test_redone_stages_clear_only_their_own_outputs(tmp_path, keys):
+    """Redoing a setting's render drops every view of its demos (not only the new keys: an
+    old view left behind would still be read by an azimuth split such as ``train``) and no
+    pool; redoing a probe stage, which follows its render, drops pools and no view."""
     from icwm.data.store import EpisodeStore
-    from icwm.pipeline.steps import _clear_views
+    from icwm.pipeline.steps import _clear_pools, _clear_views
 
     store = EpisodeStore(tmp_path / "ds", create=True)
     for i in range(4):
-        (store.view_dir(f"ep{i}", f"old{i % 2}")).mkdir(parents=True)
-    _clear_views(store.root, {"new1"}, slice(1, None, 2))()
-    left = {e: sorted(p.name for p in (store.episode_dir(e) / "views").glob("*")) for e in
-            store.episode_ids()}  # fmt: skip
-    assert left == {"ep0": ["old0"], "ep1": [], "ep2": ["old0"], "ep3": []}
+        store.view_dir(f"ep{i}", f"k{i % 2}").mkdir(parents=True)
+    for k in ("k0", "k1", "k2"):
+        store.probe_dir("random", k).mkdir(parents=True)
+    _clear_pools(store.root, keys)()
+    views, pools = _views_and_pools(store)
+    assert views == {"ep0": ["k0"], "ep1": ["k1"], "ep2": ["k0"], "ep3": ["k1"]}
+    assert pools == ([] if keys is None else ["k2"])
+    store.view_dir("ep1", "k0").mkdir()  # ep1 was rendered at another camera once
+    _clear_views(store.root, keys and {"k1"}, slice(1, None, 2))()
+    views, _ = _views_and_pools(store)
+    if keys is None:
+        assert views == {"ep0": [], "ep1": [], "ep2": [], "ep3": []}
+    else:
+        assert views == {"ep0": ["k0"], "ep1": [], "ep2": ["k0"], "ep3": []}

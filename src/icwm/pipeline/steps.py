@@ -97,11 +97,11 @@ def _rm(*paths: Path) -> Callable[[], None]:
 def _clear_views(
     dataset: Path, keys: set[str] | None = None, episodes: slice | None = None
 ) -> Callable[[], None]:
-    """Drop the rendered views and probe pools of the psi ``keys`` (None: all of them);
-    the demos stay. Per-key, so redoing one camera setting keeps the others'. With
-    ``episodes`` (the store-order slice one setting renders), every view of those episodes
-    goes too: a setting whose camera changed must not leave its old views behind, which a
-    split such as ``train`` (matched by azimuth) would still read."""
+    """A render stage's outputs: the rendered views of the psi ``keys`` (None: every view);
+    the demos and the probe pools stay. Per key, so redoing one camera setting keeps the
+    others'. With ``episodes`` (the store-order slice one setting renders) every view of
+    those demos goes too: a setting whose camera changed must not leave its old views
+    behind, which a split such as ``train`` (matched by azimuth) would still read."""
 
     def clear() -> None:
         from icwm.data.settings import record_settings
@@ -111,19 +111,38 @@ def _clear_views(
             return
         store = EpisodeStore(dataset)
         if keys is None:
-            for job in ("render", *(f"probe/{s}" for s in store.probe_strategies())):
-                record_settings(store, job, None)  # the next render / probe records its own
+            record_settings(store, "render", None)  # the next render records its own
             for e in store.episode_ids():
                 shutil.rmtree(store.episode_dir(e) / "views", ignore_errors=True)
-            shutil.rmtree(store.root / "probes", ignore_errors=True)
             return
-        # one camera setting of several: the others keep their views, and the recorded
-        # settings (image size, modes, pool sizes) are shared by all of them
-        for e in store.episode_ids():
+        # one camera setting of several: the recorded settings (image size, modes) are
+        # shared by all of them
+        ids = store.episode_ids()
+        for e in ids:
             for k in keys:
                 shutil.rmtree(store.view_dir(e, k), ignore_errors=True)
-        for e in store.episode_ids()[episodes] if episodes is not None else ():
+        for e in ids[episodes] if episodes is not None else ():
             shutil.rmtree(store.episode_dir(e) / "views", ignore_errors=True)
+
+    return clear
+
+
+def _clear_pools(dataset: Path, keys: set[str] | None = None) -> Callable[[], None]:
+    """A probe stage's outputs: the probe pools of the psi ``keys`` (None: every pool);
+    the rendered views stay (a probe stage redone after its render must not undo it)."""
+
+    def clear() -> None:
+        from icwm.data.settings import record_settings
+        from icwm.data.store import EpisodeStore
+
+        if not dataset.is_dir():
+            return
+        store = EpisodeStore(dataset)
+        if keys is None:
+            for strategy in store.probe_strategies():
+                record_settings(store, f"probe/{strategy}", None)
+            shutil.rmtree(store.root / "probes", ignore_errors=True)
+            return
         for strategy in store.probe_strategies():
             for k in keys:
                 shutil.rmtree(store.probe_dir(strategy, k), ignore_errors=True)
@@ -325,7 +344,9 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                     f"{name}{suffix}",
                     h_data,
                     lambda w=work, c=job_cfg: w(c),
-                    _clear_views(lay.dataset, keys, own if name == "render" else None),
+                    _clear_views(lay.dataset, keys, own)
+                    if name == "render"
+                    else _clear_pools(lay.dataset, keys),
                 )
             )
 
