@@ -96,10 +96,11 @@ def test_pool_selection_and_zero_clips():
     assert torch.isfinite(icwm(empty)[0]).all() and len(icwm.generate(empty)) == 1
 
 
-def test_the_estimator_learns_the_rays():
+@pytest.mark.parametrize("form", ["rays", "camera"])
+def test_the_estimator_learns_the_rays(form):
     """A few Adam steps on the auxiliary loss alone bring the estimate to the true rays of
     the training cameras (the clips differ by camera, so icwm can tell them apart)."""
-    model = _model("icwm").train()
+    model = _model("icwm", ray_estimate_form=form).train()
     b = _batch(16, seed=5, azimuths=(30.0, 120.0, 240.0, 330.0))
     opt = torch.optim.Adam(model.ray_estimator.parameters(), lr=3e-3)
 
@@ -210,3 +211,64 @@ def test_policy_ray_source_truth_supplies_the_true_camera():
         ModelPolicy(_model("mv", ray_estimate=False), TOKENIZER, ray_source="truth")
     with pytest.raises(ValueError, match="valid: estimate, truth"):
         ModelPolicy(model, TOKENIZER, ray_source="oracle")
+
+
+@pytest.mark.parametrize("align_corners", [True, False])
+def test_orbit_rays_are_the_ray_maps_rays(align_corners):
+    """The closed-form rays of the "camera" estimate equal icwm.envs.raymap's map read at
+    the same points (exactly at pixel centres; to bilinear precision between them)."""
+    import math
+
+    from icwm.envs.psi import CameraConfig
+    from icwm.models.encoders import read_rays
+    from icwm.models.ray_estimate import orbit_rays
+
+    cams = [CameraConfig(azimuth_deg=az, elevation_deg=el, distance=d, fovy_deg=f)
+            for az, el, d, f in ((135.0, 28.0, 1.42, 41.0), (330.0, 50.0, 1.0, 45.0))]  # fmt: skip
+    size = 16
+    maps = torch.from_numpy(np.stack([ray_map(c, size) for c in cams]))
+    camera = {
+        "azimuth": torch.tensor([math.radians(c.azimuth_deg) for c in cams]),
+        "elevation": torch.tensor([math.radians(c.elevation_deg) for c in cams]),
+        "distance": torch.tensor([c.distance for c in cams]),
+        "fovy": torch.tensor([math.radians(c.fovy_deg) for c in cams]),
+    }
+    centres = (torch.arange(size) + 0.5) / size * 2 - 1  # pixel centres, align_corners=False
+    if align_corners:
+        centres = torch.linspace(-1, 1, size)
+    grid = torch.stack(torch.meshgrid(centres, centres, indexing="xy"), -1).reshape(1, -1, 2)
+    points = grid.expand(2, -1, -1)
+    exact = orbit_rays(camera, points, size, align_corners)
+    torch.testing.assert_close(exact, read_rays(maps, points, align_corners), atol=2e-6, rtol=0)
+    between = torch.rand(2, 40, 2, generator=torch.Generator().manual_seed(0)) * 1.8 - 0.9
+    torch.testing.assert_close(
+        orbit_rays(camera, between, size, align_corners),
+        read_rays(maps, between, align_corners),
+        atol=2e-3,
+        rtol=0,
+    )
+
+
+def test_the_camera_estimate_is_a_real_cameras_rays():
+    """Whatever its weights, the "camera" form's rays are unit directions with moments
+    perpendicular to them, all through one centre: some orbit camera's rays."""
+    model = _model("icwm", ray_estimate_form="camera")
+    assert model.ray_estimator.head[-1].out_features == 5
+    b = _batch(3)
+    features = model.obs_encoder.encode(torch.as_tensor(b["query_obs"])).float()
+    rays = model.estimate_rays(features, model.encode_context(b))
+    d, m = rays[..., :3], rays[..., 3:]
+    torch.testing.assert_close(d.norm(dim=-1), torch.ones(d.shape[:2]))
+    torch.testing.assert_close((d * m).sum(-1), torch.zeros(d.shape[:2]), atol=1e-6, rtol=0)
+    # one centre c for all K rays of a row: m_k = c x d_k = -[d_k]x c, solved for c
+    zero = torch.zeros_like(d[..., 0])
+    skew = torch.stack([
+        torch.stack([zero, -d[..., 2], d[..., 1]], -1),
+        torch.stack([d[..., 2], zero, -d[..., 0]], -1),
+        torch.stack([-d[..., 1], d[..., 0], zero], -1),
+    ], -2)  # [B, K, 3, 3]  # fmt: skip
+    a, rhs = -skew.reshape(len(d), -1, 3), m.reshape(len(d), -1, 1)
+    centre = torch.linalg.lstsq(a, rhs).solution
+    torch.testing.assert_close(a @ centre, rhs, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="ray_estimate=True"):
+        _model("icwm", ray_estimate=False, ray_estimate_form="camera")

@@ -16,24 +16,91 @@ only, for every variant alike. What the estimator may read is the variant's own 
   camera maps a commanded translation to image motion: the lesson of ``clip_bilinear``),
   through one MLP, mean-pooled over the valid clips. No clips (mv, exp, the no-context
   ablation) pool to zeros, so every variant builds the same parameters.
+
+Two forms of the estimate (``SmallBackboneConfig.ray_estimate_form``). "rays": the head
+predicts the K rays [K, 6] freely; at views no training camera had it is biased (docs/
+science.md: its error at 135 / 225 degrees is that of a camera ~15 degrees off). "camera":
+the head predicts the orbit camera itself (azimuth as a unit vector, elevation, distance,
+field of view; 5 numbers) and the rays follow in closed form at the query's keypoints
+(``orbit_rays``, the geometry of ``icwm.envs.raymap``), so every estimate is a real
+camera's rays and a new view is a new value of a smooth parameter, not a new output
+pattern. Both are trained by the same ray loss against the true map.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
+from icwm.envs.psi import CameraConfig
 from icwm.models.calibration import MOTION_DIM, TRANSLATION_DIM
 from icwm.models.encoders import RAY_CHANNELS
+
+CAMERA_PARAMS = 5  # (cos az, sin az) unnormalised, elevation, distance, fov
+# The "camera" head's outputs are offsets from the nominal camera in these units, so a
+# zero output is the nominal camera and the training spread is about one unit.
+_NOMINAL = CameraConfig()
+_EL0, _EL_SCALE = math.radians(_NOMINAL.elevation_deg), math.radians(10.0)
+_DIST0, _DIST_SCALE = _NOMINAL.distance, 0.15
+_FOV0, _FOV_SCALE = math.radians(_NOMINAL.fovy_deg), math.radians(5.0)
+
+
+def decode_camera(raw: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The "camera" head's outputs [B, 5] -> azimuth, elevation, fovy (radians) and
+    distance (metres), each [B]."""
+    az = torch.atan2(raw[:, 1], raw[:, 0])
+    return {
+        "azimuth": az,
+        "elevation": _EL0 + _EL_SCALE * raw[:, 2],
+        "distance": _DIST0 + _DIST_SCALE * raw[:, 3],
+        "fovy": _FOV0 + _FOV_SCALE * raw[:, 4],
+    }
+
+
+def orbit_rays(
+    camera: dict[str, torch.Tensor], points: torch.Tensor, size: int, align_corners: bool
+) -> torch.Tensor:
+    """Plücker rays [B, K, 6] through image points [B, K, 2] ((x, y) in [-1, 1], as
+    ``read_rays`` reads them) of orbit cameras (``decode_camera``'s [B] tensors) looking at
+    the origin, in a size x size image; differentiable in the camera. The same geometry
+    as ``icwm.envs.raymap.ray_map`` (tests/models/test_ray_estimate.py checks it there)."""
+    az, el = camera["azimuth"][:, None], camera["elevation"][:, None]  # [B, 1]
+    dist, fovy = camera["distance"][:, None], camera["fovy"][:, None]
+    ca, sa, ce, se = torch.cos(az), torch.sin(az), torch.cos(el), torch.sin(el)
+    back = torch.stack([ce * ca, ce * sa, se], dim=-1)  # [B, 1, 3]: from look-at to camera
+    centre = torch.tensor(_NOMINAL.lookat, dtype=points.dtype) + dist[..., None] * back
+    forward, right = -back, torch.stack([-sa, ca, torch.zeros_like(sa)], dim=-1)
+    up = torch.cross(right, forward, dim=-1)
+    # pixel coordinates of the points, then the camera-frame direction K^-1 [u, v, 1]
+    scale = (size - 1) / 2.0 if align_corners else size / 2.0
+    offset = 0.5 if align_corners else 0.0
+    pixel = (points + 1.0) * scale + offset - size / 2.0  # [B, K, 2], from the centre
+    focal = (size / 2.0) / torch.tan(fovy / 2.0)  # [B, 1]
+    x, y = pixel[..., 0] / focal, pixel[..., 1] / focal  # [B, K]
+    d = x[..., None] * right + y[..., None] * (-up) + forward  # R^T K^-1 [u, v, 1]
+    d = d / d.norm(dim=-1, keepdim=True)
+    m = torch.cross(centre.expand_as(d), d, dim=-1)
+    return torch.cat([d, m], dim=-1)
 
 
 class RayEstimator(nn.Module):
     """(query features [B, F], clips' motion [B, N, F] / moves [B, N, 6] / valid [B, N])
     -> per-keypoint rays [B, K, 6] of the query camera."""
 
-    def __init__(self, feature_dim: int, n_points: int, hidden: int):
+    def __init__(
+        self,
+        feature_dim: int,
+        n_points: int,
+        hidden: int,
+        form: str = "rays",
+        image_size: int = 64,
+        align_corners: bool = True,
+    ):
         super().__init__()
-        self.n_points, self.hidden = n_points, hidden
+        self.n_points, self.hidden, self.form = n_points, hidden, form
+        self.image_size, self.align_corners = image_size, align_corners
         point_dims = 2 * n_points
         self.clip_mlp = nn.Sequential(
             nn.Linear(point_dims + MOTION_DIM + TRANSLATION_DIM * point_dims, hidden),
@@ -43,7 +110,7 @@ class RayEstimator(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(feature_dim + hidden, hidden),
             nn.GELU(),
-            nn.Linear(hidden, RAY_CHANNELS * n_points),
+            nn.Linear(hidden, CAMERA_PARAMS if form == "camera" else RAY_CHANNELS * n_points),
         )
 
     def pool_clips(
@@ -64,10 +131,18 @@ class RayEstimator(nn.Module):
         moves: torch.Tensor | None = None,
         valid: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """query features [B, F]; the clips' tensors, or None for a model without clips."""
+        """query features [B, F] (the first 2K: the keypoints' (x, y)); the clips' tensors,
+        or None for a model without clips."""
+        out = self.raw(query, motion, moves, valid)
+        if self.form == "camera":
+            points = query[:, : 2 * self.n_points].reshape(len(query), self.n_points, 2)
+            return orbit_rays(decode_camera(out), points, self.image_size, self.align_corners)
+        return out.view(len(query), self.n_points, RAY_CHANNELS)
+
+    def raw(self, query, motion=None, moves=None, valid=None) -> torch.Tensor:
+        """The head's output: [B, 6K] rays, or [B, 5] camera (``decode_camera``)."""
         if motion is None:
             summary = query.new_zeros(len(query), self.hidden)
         else:
             summary = self.pool_clips(motion.to(query.dtype), moves.to(query.dtype), valid)
-        rays = self.head(torch.cat([query, summary], dim=-1))
-        return rays.view(len(query), self.n_points, RAY_CHANNELS)
+        return self.head(torch.cat([query, summary], dim=-1))

@@ -73,7 +73,12 @@ class SmallICWM(ActionModel):
         )
         self.ray_estimator = (
             RayEstimator(
-                self.obs_encoder.feature_dim, self.obs_encoder.n_points, cfg.small.keypoint_hidden
+                self.obs_encoder.feature_dim,
+                self.obs_encoder.n_points,
+                cfg.small.keypoint_hidden,
+                form=cfg.small.ray_estimate_form,
+                image_size=cfg.image_size,
+                align_corners=cfg.obs_mode == "rgb",  # as ObsEncoder.rays_at_points reads
             )
             if cfg.estimates_rays
             else None

@@ -15,9 +15,10 @@ from icwm.hashing import hashed_if_set
 
 ClipLayout = Literal["fused", "separate"]
 RayPolicyInput = Literal["estimate", "noisy_truth"]
+RayEstimateForm = Literal["rays", "camera"]
 ContextAttention = Literal["per_clip", "causal"]
 CLIP_LAYOUTS, CONTEXT_ATTENTIONS = get_args(ClipLayout), get_args(ContextAttention)
-RAY_POLICY_INPUTS = get_args(RayPolicyInput)
+RAY_POLICY_INPUTS, RAY_ESTIMATE_FORMS = get_args(RayPolicyInput), get_args(RayEstimateForm)
 
 
 # Words of the tabletop instructions (colors, objects, verbs) and of the EXP camera text.
@@ -113,6 +114,10 @@ class SmallBackboneConfig:
     # ray_estimate). exp_ray keeps reading the true map and builds no estimator.
     ray_estimate: bool = hashed_if_set(False)
     ray_estimate_weight: float = hashed_if_set(1.0)
+    # "rays": the estimator predicts the K rays freely. "camera": it predicts the orbit
+    # camera (azimuth, elevation, distance, fov) and the rays follow in closed form at the
+    # keypoints, so every estimate is some real camera's (icwm.models.ray_estimate).
+    ray_estimate_form: RayEstimateForm = hashed_if_set("rays")
     # What the policy reads in that slot while training. "estimate": its own estimate (the
     # policy loss reaches the estimator too). "noisy_truth": the true rays plus Gaussian
     # noise of std ray_truth_noise, so the slot can only mean the camera; the estimator
@@ -152,7 +157,7 @@ class SmallBackboneConfig:
         check_fields(
             self,
             {"clip_layout": CLIP_LAYOUTS, "context_attention": CONTEXT_ATTENTIONS,
-             "ray_policy_input": RAY_POLICY_INPUTS},
+             "ray_policy_input": RAY_POLICY_INPUTS, "ray_estimate_form": RAY_ESTIMATE_FORMS},
             positive=("clip_tokens", "d_model", "n_layer", "n_head", "spatial_keypoints",
                       "tokens_per_image", "keypoint_hidden", "max_instruction_words",
                       "number_frequencies"),
@@ -171,6 +176,11 @@ class SmallBackboneConfig:
             raise ValueError(
                 f"ray_policy_input={self.ray_policy_input!r} needs ray_estimate=True (the "
                 "estimate replaces the truth at evaluation)"
+            )
+        if self.ray_estimate_form != "rays" and not self.ray_estimate:
+            raise ValueError(
+                f"ray_estimate_form={self.ray_estimate_form!r} shapes the ray estimator: "
+                "set ray_estimate=True too"
             )
         if self.jacobian_ridge <= 0:
             raise ValueError(f"jacobian_ridge must be > 0, got {self.jacobian_ridge}")
