@@ -18,6 +18,10 @@ views to test into a copy first (the stored settings must match the run's):
     python benchmarks/ray_estimate_error.py --data runs/diag/dataset \
         --checkpoints runs/sci-ray/checkpoints/mv_s0 runs/sci-ray/checkpoints/icwm_s0
 
+For a checkpoint trained with ``--train.model.small.ray-estimate-form camera`` it also
+prints the estimated azimuth's mean absolute error and the mean estimated elevation (the
+frames are at the nominal 35 degrees).
+
 With ``--n-context 1 5 16`` the same frames are read with that many clips each (icwm's
 estimate pools them by a mean, so any N works; mv reads none whatever N says).
 Seed 0 of the teacher recipe (``runs/sci-teach``, trained with N = 5), unseen 135+225:
@@ -76,6 +80,26 @@ def ray_errors(model, batch: dict, shift: int) -> dict[str, float]:
     return out
 
 
+def camera_error(model, batch: dict, azimuths: list[float]) -> str:
+    """For a ``ray_estimate_form="camera"`` checkpoint: the mean absolute error of its
+    estimated azimuth and elevation with its own clips, in degrees ("" for the rays form)."""
+    from icwm.models.ray_estimate import decode_camera
+
+    est = model.ray_estimator
+    if est.form != "camera":
+        return ""
+    with torch.no_grad():
+        f = model.obs_encoder.encode(torch.as_tensor(batch["query_obs"])).float()
+        ctx = model.encode_context(batch) if model.variant == "icwm" else None
+        clips = () if ctx is None else (ctx.clip_motion, ctx.clip_moves, ctx.clip_valid)
+        cam = decode_camera(est.raw(f, *clips))
+    true_az = torch.tensor(np.repeat(azimuths, len(f) // len(azimuths)))
+    az = torch.rad2deg(cam["azimuth"])
+    d_az = ((az - true_az + 180.0) % 360.0 - 180.0).abs().mean()
+    el = torch.rad2deg(cam["elevation"])
+    return f"; azimuth error {float(d_az):.1f} deg, elevation {float(el.mean()):.1f} deg"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="dataset with the views rendered")
@@ -106,7 +130,7 @@ def main() -> None:
                 where = "+".join(f"{a:g}" for a in azimuths)
                 print(
                     f"{path.name:12s} N={n:<2d} {label:6s} {where:8s} ray MSE {shown} "
-                    f"(variance {variance:.4f})"
+                    f"(variance {variance:.4f}){camera_error(model, batch, azimuths)}"
                 )
 
 

@@ -28,9 +28,12 @@ def _model(variant: str, **small):
 
 def _batch(n: int = 4, seed: int = 0, azimuths=(30.0, 120.0)) -> dict:
     b = ENV.batch(n, azimuths, np.random.default_rng(seed))
-    b["ray_map"] = torch.from_numpy(
-        np.stack([ray_map(ENV.camera(az), 32) for az, _ in b["camera"]])
-    )
+    cams = [ENV.camera(az) for az, _ in b["camera"]]
+    b["ray_map"] = torch.from_numpy(np.stack([ray_map(c, 32) for c in cams]))
+    b["camera_params"] = torch.tensor(
+        [[np.radians(c.azimuth_deg), np.radians(c.elevation_deg), c.distance,
+          np.radians(c.fovy_deg)] for c in cams], dtype=torch.float32,
+    )  # fmt: skip
     return b
 
 
@@ -272,3 +275,41 @@ def test_the_camera_estimate_is_a_real_cameras_rays():
     torch.testing.assert_close(a @ centre, rhs, atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="ray_estimate=True"):
         _model("icwm", ray_estimate=False, ray_estimate_form="camera")
+
+
+def test_noisy_camera_trains_the_policy_on_a_moved_cameras_rays():
+    """The teacher input of ray_policy_input="noisy_camera": without noise, the true
+    camera's rays at the keypoints (as the map gives them); with it, another camera's
+    (still one centre, unit directions), different in every call; evaluation (no map) reads
+    the estimate, and a training batch without camera_params is refused by name."""
+    b = _batch()
+    still = _model("icwm", ray_policy_input="noisy_camera", ray_truth_noise=0.0,
+                   ray_camera_noise=(0.0, 0.0, 0.0, 0.0))  # fmt: skip
+    features = still.obs_encoder.encode(torch.as_tensor(b["query_obs"])).float()
+    true = still.obs_encoder.rays_at_points(features, b["ray_map"])
+    torch.testing.assert_close(still.moved_camera_rays(features, b), true, atol=5e-3, rtol=0)
+    moved = _model("icwm", ray_policy_input="noisy_camera", ray_truth_noise=0.0)
+    torch.manual_seed(0)
+    r1, r2 = moved.moved_camera_rays(features, b), moved.moved_camera_rays(features, b)
+    assert (r1 - true).abs().max() > 0.01 and (r1 - r2).abs().max() > 0.01
+    torch.testing.assert_close(r1[..., :3].norm(dim=-1), torch.ones(r1.shape[:2]))
+    torch.testing.assert_close((r1[..., :3] * r1[..., 3:]).sum(-1), torch.zeros(r1.shape[:2]),
+                               atol=1e-6, rtol=0)  # fmt: skip
+    without = {k: v for k, v in b.items() if k != "ray_map"}
+    torch.testing.assert_close(moved(without)[0], moved(without)[0])  # no noise at evaluation
+    with pytest.raises(ValueError, match="camera_params"):
+        moved({k: v for k, v in b.items() if k != "camera_params"}, extras={})
+
+
+def test_ray_map_collate_adds_the_camera_params():
+    from icwm.envs.psi import CameraConfig, SystemConfig
+
+    psi = SystemConfig(camera=CameraConfig(azimuth_deg=90.0, elevation_deg=30.0, distance=1.2))
+    out = RayMapCollate(lambda rows: {"psi_key": [r["k"] for r in rows]}, {"a": psi}, 8)(
+        [{"k": "a"}]
+    )
+    assert out["ray_map"].shape == (1, 6, 8, 8)
+    torch.testing.assert_close(
+        out["camera_params"],
+        torch.tensor([[np.pi / 2, np.radians(30.0), 1.2, np.radians(45.0)]], dtype=torch.float32),
+    )

@@ -18,6 +18,7 @@ predict those rays (``icwm.models.ray_estimate``) and read the prediction there 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import torch
@@ -29,7 +30,7 @@ from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration, clip_motion, context_jacobian
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import ActionEmbedding, FusedClipEncoder, ObsEncoder
-from icwm.models.ray_estimate import RayEstimator
+from icwm.models.ray_estimate import RayEstimator, orbit_rays
 from icwm.models.text import InstructionEmbedding, WordTokenizer, camera_text
 from icwm.models.transformer import KV, Decoder, concat_kv
 
@@ -248,8 +249,11 @@ class SmallICWM(ActionModel):
                 true = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
                 true = true.to(point_rays.dtype)
                 extras["ray_loss"] = F.mse_loss(point_rays, true)
-                if cfg.small.ray_policy_input == "noisy_truth":  # teacher input; the
-                    # estimate (trained by ray_loss alone) takes its place at evaluation
+                teacher = cfg.small.ray_policy_input
+                if teacher == "noisy_camera":  # a moved camera's rays: an estimate's error
+                    true = self.moved_camera_rays(features, batch).to(point_rays.dtype)
+                if teacher != "estimate":  # teacher input; the estimate (trained by
+                    # ray_loss alone) takes its place at evaluation
                     noise = cfg.small.ray_truth_noise * torch.randn_like(true)
                     point_rays = true + noise
         obs = self.obs_encoder.tokens(features, point_rays, self.context_jacobian(context))
@@ -283,6 +287,23 @@ class SmallICWM(ActionModel):
         valid.append(torch.ones(b, 1, dtype=torch.bool, device=device))
         x = torch.cat(parts, dim=1)
         return x + self.tail_position.weight[: x.shape[1]], torch.cat(valid, dim=1)
+
+    def moved_camera_rays(self, features: torch.Tensor, batch: dict) -> torch.Tensor:
+        """Rays [B, K, 6] at the query's keypoints of its true camera (``camera_params``
+        [B, 4] from ``RayMapCollate``) moved by Gaussian noise of std ``ray_camera_noise``."""
+        if batch.get("camera_params") is None:
+            raise ValueError(
+                "ray_policy_input='noisy_camera' needs batch['camera_params'] [B, 4] "
+                "(icwm.train.batches.RayMapCollate adds it)"
+            )
+        params = as_tensor(batch["camera_params"], self.device).float()
+        az, el, dist, fov = self.cfg.small.ray_camera_noise
+        std = params.new_tensor([math.radians(az), math.radians(el), dist, math.radians(fov)])
+        p = params + std * torch.randn_like(params)
+        camera = {"azimuth": p[:, 0], "elevation": p[:, 1], "distance": p[:, 2], "fovy": p[:, 3]}
+        k = self.obs_encoder.n_points
+        points = features[:, : 2 * k].float().reshape(len(features), k, 2)
+        return orbit_rays(camera, points, self.cfg.image_size, self.cfg.obs_mode == "rgb")
 
     def estimate_rays(self, features: torch.Tensor, context: ContextCache | None):
         """Query features [B, F] -> estimated rays [B, K, 6], from the clips where the

@@ -14,7 +14,7 @@ from icwm.errors import check_fields
 from icwm.hashing import hashed_if_set
 
 ClipLayout = Literal["fused", "separate"]
-RayPolicyInput = Literal["estimate", "noisy_truth"]
+RayPolicyInput = Literal["estimate", "noisy_truth", "noisy_camera"]
 RayEstimateForm = Literal["rays", "camera"]
 ContextAttention = Literal["per_clip", "causal"]
 CLIP_LAYOUTS, CONTEXT_ATTENTIONS = get_args(ClipLayout), get_args(ContextAttention)
@@ -123,8 +123,12 @@ class SmallBackboneConfig:
     # noise of std ray_truth_noise, so the slot can only mean the camera; the estimator
     # learns from the auxiliary loss alone and takes the truth's place at evaluation (the
     # privileged-teacher recipe of rapid motor adaptation). mv and icwm train alike.
+    # "noisy_camera": the rays of the true camera moved at random (std ray_camera_noise:
+    # azimuth deg, elevation deg, distance m, fov deg; plus ray_truth_noise), the error an
+    # estimate of the camera makes, so the policy learns how far to trust the slot.
     ray_policy_input: RayPolicyInput = hashed_if_set("estimate")
     ray_truth_noise: float = hashed_if_set(0.15)
+    ray_camera_noise: tuple[float, float, float, float] = hashed_if_set((8.0, 4.0, 0.05, 2.0))
 
     # Transformer decoder.
     d_model: int = 128
@@ -170,6 +174,8 @@ class SmallBackboneConfig:
             raise ValueError(f"conv_channels must be positive, got {self.conv_channels}")
         if self.ray_estimate_weight < 0:
             raise ValueError(f"ray_estimate_weight must be >= 0, got {self.ray_estimate_weight}")
+        if min(self.ray_camera_noise) < 0:
+            raise ValueError(f"ray_camera_noise must be >= 0, got {self.ray_camera_noise}")
         if self.ray_truth_noise < 0:
             raise ValueError(f"ray_truth_noise must be >= 0, got {self.ray_truth_noise}")
         if self.ray_policy_input != "estimate" and not self.ray_estimate:

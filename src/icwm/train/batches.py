@@ -20,6 +20,7 @@ them into ``action_tokens`` [B, L] (``-100`` marks padding, which the loss ignor
 from __future__ import annotations
 
 import contextlib
+import math
 import random
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -214,7 +215,9 @@ class SharedContextPool:
 class RayMapCollate:
     """samples -> ``collate(samples)`` plus ``ray_map`` [B, 6, S, S] float32: the Plücker
     ray map (``icwm.envs.raymap``) of each row's camera, looked up by its ``psi_key`` in
-    ``psis`` (key -> SystemConfig). What an exp_ray model reads instead of camera words."""
+    ``psis`` (key -> SystemConfig), what an exp_ray model reads instead of camera words;
+    and ``camera_params`` [B, 4] (azimuth, elevation, distance, fovy; radians / metres),
+    a ray-estimating model's teacher input under ``ray_policy_input="noisy_camera"``."""
 
     def __init__(self, collate: Callable[[list[dict]], dict], psis: dict[str, Any], size: int):
         self.collate, self.psis, self.size = collate, dict(psis), int(size)
@@ -226,6 +229,10 @@ class RayMapCollate:
         missing = sorted({k for k in batch["psi_key"] if k not in self.psis})
         if missing:
             raise KeyError(f"no psi for views {missing}; known: {sorted(self.psis)}")
-        maps = [ray_map(self.psis[k].camera, self.size) for k in batch["psi_key"]]
-        batch["ray_map"] = torch.from_numpy(np.stack(maps))
+        cams = [self.psis[k].camera for k in batch["psi_key"]]
+        batch["ray_map"] = torch.from_numpy(np.stack([ray_map(c, self.size) for c in cams]))
+        batch["camera_params"] = torch.tensor(
+            [[math.radians(c.azimuth_deg), math.radians(c.elevation_deg), c.distance,
+              math.radians(c.fovy_deg)] for c in cams], dtype=torch.float32,
+        )  # fmt: skip
         return batch
