@@ -313,3 +313,14 @@ def test_ray_map_collate_adds_the_camera_params():
         out["camera_params"],
         torch.tensor([[np.pi / 2, np.radians(30.0), 1.2, np.radians(45.0)]], dtype=torch.float32),
     )
+
+
+def test_orbit_camera_rays_refuse_random_crop(tmp_path):
+    """A crop shifts the image's principal point: no orbit camera has those rays."""
+    from icwm.errors import UserError
+
+    base = tiny_config(tmp_path, "icwm")
+    for small in ({"ray_estimate_form": "camera"}, {"ray_policy_input": "noisy_camera"}):
+        s = dataclasses.replace(base.model.small, ray_estimate=True, **small)
+        with pytest.raises(UserError, match="random_crop"):
+            dataclasses.replace(base, model=dataclasses.replace(base.model, small=s), random_crop=2)

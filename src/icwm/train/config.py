@@ -73,6 +73,15 @@ class TrainConfig:
             )
         if self.random_crop and self.model.obs_mode != "rgb":
             raise UserError("random_crop shifts images: model.obs_mode='rgb' only")
+        small = self.model.small
+        if self.random_crop and (
+            small.ray_estimate_form == "camera" or small.ray_policy_input == "noisy_camera"
+        ):
+            raise UserError(
+                "random_crop moves the ray map with the image, which no orbit camera's rays "
+                "do: use it without ray_estimate_form='camera' and ray_policy_input="
+                "'noisy_camera', or set random_crop=0"
+            )
         if self.context_pool_per_view and self.context_pool_per_view < self.model.context_size:
             raise UserError(
                 f"context_pool_per_view={self.context_pool_per_view} must be 0 or at least "
