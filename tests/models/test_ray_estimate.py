@@ -252,6 +252,22 @@ def test_orbit_rays_are_the_ray_maps_rays(align_corners):
     )
 
 
+def test_the_camera_heads_nominal_camera_is_the_simulators():
+    """ray_estimate restates CameraConfig's defaults (a model does not import envs): a zero
+    head output must be the simulator's nominal camera."""
+    from icwm.envs.psi import CameraConfig
+    from icwm.models import ray_estimate
+
+    nominal = CameraConfig()
+    restated = (
+        ray_estimate.NOMINAL_ELEVATION_DEG,
+        ray_estimate.NOMINAL_DISTANCE,
+        ray_estimate.NOMINAL_FOVY_DEG,
+        ray_estimate.NOMINAL_LOOKAT,
+    )
+    assert restated == (nominal.elevation_deg, nominal.distance, nominal.fovy_deg, nominal.lookat)
+
+
 def test_the_camera_estimate_is_a_real_cameras_rays():
     """Whatever its weights, the "camera" form's rays are unit directions with moments
     perpendicular to them, all through one centre: some orbit camera's rays."""

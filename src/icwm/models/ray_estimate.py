@@ -34,17 +34,19 @@ import math
 import torch
 from torch import nn
 
-from icwm.envs.psi import CameraConfig
 from icwm.models.calibration import MOTION_DIM, TRANSLATION_DIM
 from icwm.models.encoders import RAY_CHANNELS
 
 CAMERA_PARAMS = 5  # (cos az, sin az) unnormalised, elevation, distance, fov
 # The "camera" head's outputs are offsets from the nominal camera in these units, so a
 # zero output is the nominal camera and the training spread is about one unit.
-_NOMINAL = CameraConfig()
-_EL0, _EL_SCALE = math.radians(_NOMINAL.elevation_deg), math.radians(10.0)
-_DIST0, _DIST_SCALE = _NOMINAL.distance, 0.15
-_FOV0, _FOV_SCALE = math.radians(_NOMINAL.fovy_deg), math.radians(5.0)
+# The nominal camera is icwm.envs.psi.CameraConfig's default, restated here because a model
+# does not import the simulator (tests/models/test_ray_estimate.py checks they agree).
+NOMINAL_ELEVATION_DEG, NOMINAL_DISTANCE, NOMINAL_FOVY_DEG = 35.0, 1.3, 45.0
+NOMINAL_LOOKAT = (0.0, 0.0, 0.0)
+_EL0, _EL_SCALE = math.radians(NOMINAL_ELEVATION_DEG), math.radians(10.0)
+_DIST0, _DIST_SCALE = NOMINAL_DISTANCE, 0.15
+_FOV0, _FOV_SCALE = math.radians(NOMINAL_FOVY_DEG), math.radians(5.0)
 
 
 def decode_camera(raw: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -70,7 +72,7 @@ def orbit_rays(
     dist, fovy = camera["distance"][:, None], camera["fovy"][:, None]
     ca, sa, ce, se = torch.cos(az), torch.sin(az), torch.cos(el), torch.sin(el)
     back = torch.stack([ce * ca, ce * sa, se], dim=-1)  # [B, 1, 3]: from look-at to camera
-    centre = torch.tensor(_NOMINAL.lookat, dtype=points.dtype) + dist[..., None] * back
+    centre = torch.tensor(NOMINAL_LOOKAT, dtype=points.dtype) + dist[..., None] * back
     forward, right = -back, torch.stack([-sa, ca, torch.zeros_like(sa)], dim=-1)
     up = torch.cross(right, forward, dim=-1)
     # pixel coordinates of the points, then the camera-frame direction K^-1 [u, v, 1]
