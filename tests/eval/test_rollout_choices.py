@@ -86,3 +86,10 @@ def test_true_rays_rows_get_their_own_name():
     assert run_info(EvalConfig(checkpoint="ck"), Meta()).model == "icwm"
     labelled = EvalConfig(checkpoint="ck", ray_source="truth", label="oracle")
     assert run_info(labelled, Meta()).model == "oracle"
+    turned = EvalConfig(checkpoint="ck", ray_source="truth", ray_truth_azimuth_error_deg=-10)
+    assert run_info(turned, Meta()).model == "icwm_true_rays_az-10"
+
+
+def test_a_turned_true_camera_needs_the_true_rays():
+    with pytest.raises(UserError, match="needs ray_source='truth'.*'estimate'"):
+        EvalConfig(checkpoint="ck", ray_truth_azimuth_error_deg=10.0)

@@ -210,6 +210,15 @@ def test_policy_ray_source_truth_supplies_the_true_camera():
     assert "true_ray_map" not in ModelPolicy(model, TOKENIZER).query_batch(obs, "reach")
     assert policy.predict_action(obs, "reach").shape[1] == 7
     assert policy.metadata()["ray_source"] == "truth"
+    turned = ModelPolicy(model, TOKENIZER, ray_source="truth", ray_truth_azimuth_error_deg=15)
+    turned.set_system(psi)
+    np.testing.assert_allclose(
+        turned.query_batch(obs, "reach")["true_ray_map"][0].numpy(),
+        ray_map(ENV.camera(135.0), model.cfg.image_size),
+    )
+    assert not np.allclose(ray_map(ENV.camera(135.0), model.cfg.image_size), want)
+    with pytest.raises(ValueError, match="needs ray_source='truth'"):
+        ModelPolicy(model, TOKENIZER, ray_truth_azimuth_error_deg=15)
     with pytest.raises(ValueError, match="has none"):
         ModelPolicy(_model("mv", ray_estimate=False), TOKENIZER, ray_source="truth")
     with pytest.raises(ValueError, match="valid: estimate, truth"):

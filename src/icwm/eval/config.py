@@ -55,6 +55,9 @@ class EvalConfig:
     # ray_estimate checkpoints: "truth" reads the true camera's rays in place of the
     # estimate (the identification upper bound; a diagnostic that reveals psi: label it)
     ray_source: RaySource = hashed_if_set("estimate")
+    # ray_source="truth" only: the rays given are those of the true camera turned by this
+    # many degrees of azimuth, to measure what an identification error of that size costs
+    ray_truth_azimuth_error_deg: float = hashed_if_set(0.0)
     obs_mode: Literal["", ObsMode] = ""  # "": the checkpoint's (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
@@ -117,6 +120,11 @@ class EvalConfig:
             check_min("EvalConfig", "n_context", self.n_context, 0)
         check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", *OBS_MODES))
         check_choice("EvalConfig", "ray_source", self.ray_source, RAY_SOURCES)
+        if self.ray_truth_azimuth_error_deg and self.ray_source != "truth":
+            raise UserError(
+                "ray_truth_azimuth_error_deg turns the true camera's rays, so it needs "
+                f"ray_source='truth' (got ray_source={self.ray_source!r})"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

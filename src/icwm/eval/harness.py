@@ -50,6 +50,7 @@ def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
         device=device,
         ablation_mode=cfg.ablation_mode,
         ray_source=cfg.ray_source,
+        ray_truth_azimuth_error_deg=cfg.ray_truth_azimuth_error_deg,
     )
 
 
@@ -69,7 +70,10 @@ def run_info(cfg: EvalConfig, policy) -> RunInfo:
     meta = policy.metadata()
     variant = str(meta.get("variant", cfg.policy))
     # the true-rays diagnostic is not the policy: its rows get their own name
-    default_label = f"{variant}_true_rays" if cfg.ray_source == "truth" else variant
+    default_label = variant
+    if cfg.ray_source == "truth":
+        err = cfg.ray_truth_azimuth_error_deg
+        default_label = f"{variant}_true_rays" + (f"_az{err:+g}" if err else "")
     return RunInfo(
         model=cfg.label or default_label,
         variant=variant,

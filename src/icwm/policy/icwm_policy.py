@@ -14,6 +14,7 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,8 @@ class ModelPolicy(Policy):
     ray_source: "truth" gives a ``ray_estimate`` model the true camera's rays in place of
       its estimate (``set_system`` supplies them): the identification upper bound, a
       diagnostic that reveals psi, never a policy to report as ICWM or MV.
+    ray_truth_azimuth_error_deg: with ray_source "truth", the rays of the true camera
+      turned by this azimuth: what an identification error of that size costs.
     """
 
     def __init__(
@@ -82,6 +85,7 @@ class ModelPolicy(Policy):
         seed: int = 0,
         ablation_mode: AblationMode = "auto",
         ray_source: RaySource = "estimate",
+        ray_truth_azimuth_error_deg: float = 0.0,
     ) -> None:
         if ablation not in POLICY_ABLATIONS:
             raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(POLICY_ABLATIONS)}")
@@ -103,7 +107,10 @@ class ModelPolicy(Policy):
                 "ray_source='truth' replaces a ray estimate; this checkpoint has none (train "
                 "with --train.model.small.ray-estimate; exp_ray reads the true rays anyway)"
             )
+        if ray_truth_azimuth_error_deg and ray_source != "truth":
+            raise ValueError("ray_truth_azimuth_error_deg needs ray_source='truth'")
         self.ray_source: RaySource = ray_source
+        self.ray_truth_azimuth_error_deg = float(ray_truth_azimuth_error_deg)
         n = self.cfg.n_context if n_context is None else int(n_context)
         if self.variant == "icwm" and not 0 <= n <= self.cfg.max_context:
             raise ValueError(f"n_context={n} must be in [0, max_context={self.cfg.max_context}]")
@@ -152,7 +159,11 @@ class ModelPolicy(Policy):
         if self.variant == "exp_ray" or self.ray_source == "truth":
             from icwm.envs.raymap import ray_map
 
-            self.ray_map = torch.from_numpy(ray_map(psi.camera, self.cfg.image_size).copy())
+            camera = psi.camera
+            if self.ray_source == "truth" and self.ray_truth_azimuth_error_deg:
+                turned = camera.azimuth_deg + self.ray_truth_azimuth_error_deg
+                camera = dataclasses.replace(camera, azimuth_deg=turned)
+            self.ray_map = torch.from_numpy(ray_map(camera, self.cfg.image_size).copy())
 
     def reset(self) -> None:
         self._held = None  # per_episode: a fresh draw of N clips for the next episode
@@ -264,6 +275,7 @@ class ModelPolicy(Policy):
             "clip_steps": cfg.clip_steps, "context_sampling": self.context_sampling,
             "ablation": self.ablation, "ablation_mode": self.ablation_mode,
             "use_proprio": cfg.use_proprio, "ray_source": self.ray_source,
+            "ray_truth_azimuth_error_deg": self.ray_truth_azimuth_error_deg,
         }  # fmt: skip
 
     # ---- internals ------------------------------------------------------------------------

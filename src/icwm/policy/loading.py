@@ -20,6 +20,7 @@ def load_policy(
     device: str = "cpu",
     ablation_mode: AblationMode = "auto",
     ray_source: RaySource = "estimate",
+    ray_truth_azimuth_error_deg: float = 0.0,
     **unknown: Any,
 ) -> ModelPolicy:
     """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint
@@ -27,7 +28,8 @@ def load_policy(
     if unknown:
         raise TypeError(
             f"load_policy got unknown options {sorted(unknown)}; valid: n_context, "
-            "context_sampling, ablation, use_cache, seed, device, ablation_mode, ray_source"
+            "context_sampling, ablation, use_cache, seed, device, ablation_mode, ray_source, "
+            "ray_truth_azimuth_error_deg"
         )
     from icwm.train.checkpoint import load_model
 
@@ -35,5 +37,5 @@ def load_policy(
     return ModelPolicy(
         model, tokenizer, n_context=n_context, context_sampling=context_sampling,
         ablation=ablation, use_cache=use_cache, seed=seed, ablation_mode=ablation_mode,
-        ray_source=ray_source,
+        ray_source=ray_source, ray_truth_azimuth_error_deg=ray_truth_azimuth_error_deg,
     )  # fmt: skip
