@@ -13,7 +13,7 @@ from icwm import cli
 from icwm.pipeline.config import PipelineConfig
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.stages import StageRunner
-from icwm.pipeline.steps import Layout, plan
+from icwm.pipeline.steps import Layout, encoder_config, plan
 
 
 class Recorder:
@@ -137,6 +137,18 @@ def test_random_crop_reaches_training_and_its_hash(tmp_path):
     digests = [{s.name: s.digest for s in plan(c, Layout(tmp_path))} for c in (cfg, crop)]
     assert digests[0]["train_mv"] != digests[1]["train_mv"]
     assert digests[0]["tokenizer"] == digests[1]["tokenizer"]
+
+
+def test_added_seeds_reuse_the_shared_stages(tmp_path):
+    """The encoder (and tiny Qwen) take ``shared_seed``, not the first training seed: a
+    folder trained with seeds 0-2 gets seeds 3-4 added without redoing them."""
+    cfg = PRESETS["tiny"]
+    more = dataclasses.replace(cfg, train=cfg.train.replace(seeds=(3, 4)))
+    before, after = _digests(cfg, tmp_path), _digests(more, tmp_path)
+    assert before["encoder"] == after["encoder"]
+    assert encoder_config(more, Layout(tmp_path)).seed == 0
+    other = dataclasses.replace(cfg, train=cfg.train.replace(shared_seed=7))
+    assert _digests(other, tmp_path)["encoder"] != before["encoder"]
 
 
 def test_invalid_settings_name_the_valid_choices():

@@ -152,8 +152,12 @@ class TrainStage:
     run: Annotated[TrainConfig, tyro.conf.arg(name="")] = TRAIN
     variants: tuple[Variant, ...] = PAPER_VARIANTS  # exp_ray: the ray-map oracle (opt in)
     # One run per seed and variant (the same data; init, batch order and context draws
-    # differ); the encoder is pretrained once, with the first seed. Tables pool the seeds.
+    # differ). Tables pool the seeds.
     seeds: tuple[int, ...] = (0,)
+    # Seed of what every run shares: the encoder pretraining and the tiny Qwen. Its own
+    # field (not the first of ``seeds``), so more seeds can be added to a folder later
+    # (``--train.seeds 3 4``) and reuse the shared stages instead of redoing them all.
+    shared_seed: int = 0
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
     # (icwm.train.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
     encoder_pretrain_steps: int = 800

@@ -187,7 +187,7 @@ def encoder_config(cfg: PipelineConfig, lay: Layout):
         dataset=str(lay.dataset), out=str(lay.encoder), views=cfg.trained_views,
         conv_channels=m.conv_channels, spatial_keypoints=m.spatial_keypoints,
         image_size=r.image_size, steps=cfg.train.encoder_pretrain_steps,
-        seed=cfg.train.seeds[0],
+        seed=cfg.train.shared_seed,
     )  # fmt: skip
 
 
@@ -363,7 +363,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     if cfg.train.qwen_tiny:
         from icwm.models.qwen.tiny import write_tiny_checkpoint
 
-        seed = cfg.train.seeds[0]
+        seed = cfg.train.shared_seed
         h_tok = config_hash("qwen_tiny", h_tok, seed)
         stages.append(
             Stage("qwen_tiny", h_tok, lambda: write_tiny_checkpoint(lay.qwen_tiny, seed=seed),
