@@ -21,10 +21,9 @@ import hashlib
 import tempfile
 from pathlib import Path
 
-import torch
-
+from icwm.models.config import VARIANTS
 from icwm.pipeline.presets import PRESETS
-from icwm.pipeline.steps import Layout, encoder_config, train, train_config
+from icwm.pipeline.steps import Layout, encoder_config, torch_threads, train, train_config
 from icwm.train.pretrain import pretrain_encoder
 
 
@@ -43,7 +42,7 @@ def main() -> None:
     ap.add_argument("--run-dir", type=Path, required=True, help="a pipeline folder with data")
     ap.add_argument("--preset", default="science", choices=sorted(PRESETS))
     ap.add_argument("--azimuth-offsets", type=float, nargs="*", default=())
-    ap.add_argument("--variant", default="icwm")
+    ap.add_argument("--variant", default="icwm", choices=VARIANTS)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--encoder-threads", type=int, default=2)
     ap.add_argument("--train-threads", type=int, default=1)
@@ -59,8 +58,8 @@ def main() -> None:
             enc = dataclasses.replace(
                 encoder_config(cfg, lay), out=f"{tmp}/enc{i}", steps=args.steps
             )
-            torch.set_num_threads(args.encoder_threads)
-            pretrain_encoder(enc)
+            with torch_threads(args.encoder_threads):
+                pretrain_encoder(enc)
             run = dataclasses.replace(
                 train_config(cfg, lay, args.variant, 0), out=f"{tmp}/run{i}", steps=args.steps,
                 encoder_init=f"{tmp}/enc{i}",

@@ -14,7 +14,6 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
-import dataclasses
 from typing import Any
 
 import numpy as np
@@ -159,11 +158,9 @@ class ModelPolicy(Policy):
         if self.variant == "exp_ray" or self.ray_source == "truth":
             from icwm.envs.raymap import ray_map
 
-            camera = psi.camera
             if self.ray_source == "truth" and self.ray_truth_azimuth_error_deg:
-                turned = camera.azimuth_deg + self.ray_truth_azimuth_error_deg
-                camera = dataclasses.replace(camera, azimuth_deg=turned)
-            self.ray_map = torch.from_numpy(ray_map(camera, self.cfg.image_size).copy())
+                psi = psi.rotated(self.ray_truth_azimuth_error_deg)  # a camera this far off
+            self.ray_map = torch.from_numpy(ray_map(psi.camera, self.cfg.image_size).copy())
 
     def reset(self) -> None:
         self._held = None  # per_episode: a fresh draw of N clips for the next episode
