@@ -28,6 +28,12 @@ Seed 0 of the teacher recipe (``runs/sci-teach``, trained with N = 5), unseen 13
 N = 1 / 2 / 5 / 10 / 16 clips: 0.038 / 0.030 / 0.016 / 0.010 / 0.0085 (seen 90+270: 0.016
 / 0.012 / 0.0066 / 0.0047 / 0.0041).
 
+The noisy_camera checkpoints (``icwm run --preset science-camera``, 3 seeds, 2026-12-23,
+load 3-6), azimuth error at seen 90+270 / unseen 135+225: mv 14.5 / 24.3, 13.9 / 23.7,
+13.5 / 24.0 deg; icwm (5 clips, as trained) 7.7 / 13.4, 8.0 / 11.9, 8.1 / 11.9; the same
+icwm read with 16 clips 5.4 / 10.7, 5.4 / 10.2, 5.1 / 10.4. At 135 / 225 the estimated
+elevation is 38 (icwm) and 40 (mv) degrees against the true 35.
+
 Measured 2026-12-21 (seed 0 of `icwm run --preset science --train.model.small.ray-estimate`,
 64 frames per view): seen 90+270: mv 0.021, icwm 0.011 (none 0.017, other view 0.045),
 variance 0.124; unseen 135+225: mv 0.052, icwm 0.024 (none 0.044, other view 0.030),
@@ -130,7 +136,8 @@ def main() -> None:
                 where = "+".join(f"{a:g}" for a in azimuths)
                 print(
                     f"{path.name:12s} N={n:<2d} {label:6s} {where:8s} ray MSE {shown} "
-                    f"(variance {variance:.4f}){camera_error(model, batch, azimuths)}"
+                    f"(variance {variance:.4f}){camera_error(model, batch, azimuths)}",
+                    flush=True,  # a line per row as it comes, also into a file
                 )
 
 

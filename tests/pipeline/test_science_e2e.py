@@ -193,3 +193,43 @@ def test_redone_stages_clear_only_their_own_outputs(tmp_path, keys):
         assert views == {"ep0": [], "ep1": [], "ep2": [], "ep3": []}
     else:
         assert views == {"ep0": ["k0"], "ep1": [], "ep2": ["k0"], "ep3": []}
+
+
+# The flags docs/science.md and the README give for the camera-estimate recipe.
+SCIENCE_CAMERA_FLAGS = [
+    "--data.azimuth-offsets", "0", "-7", "7", "3.5", "-3.5",
+    "--train.model.small.ray-estimate",
+    "--train.model.small.ray-estimate-form", "camera",
+    "--train.model.small.ray-policy-input", "noisy_camera",
+    "--train.model.small.ray-truth-noise", "0.05",
+]  # fmt: skip
+
+
+def test_science_camera_preset_is_the_documented_recipe(tmp_path):
+    """``--preset science-camera`` plans exactly the stages of ``--preset science`` plus
+    the recipe's flags (so the runs measured with the flags are the preset's), and turns
+    only the rigs of the non-nominal settings."""
+    import tyro
+
+    from icwm.pipeline.config import PipelineConfig
+    from icwm.pipeline.steps import plan
+
+    preset = dataclasses.replace(PRESETS["science-camera"], out=str(tmp_path))
+    flags = tyro.cli(
+        PipelineConfig,
+        args=[*SCIENCE_CAMERA_FLAGS, "--out", str(tmp_path)],
+        default=PRESETS["science"],
+    )
+    lay = Layout(tmp_path)
+    assert [s.digest for s in plan(preset, lay)] == [s.digest for s in plan(flags, lay)]
+    plain = dataclasses.replace(PRESETS["science"], out=str(tmp_path))
+    science = [s.digest for s in plan(plain, lay)]
+    camera = plan(preset, lay)
+    # the collect stage and the nominal setting's render are shared; everything the
+    # turned rigs or the recipe touch is not
+    assert camera[0].digest == science[0] and camera[1].digest == science[1]
+    assert all(s.digest not in science for s in camera if s.name.startswith("train_"))
+    small = preset.train.model.small
+    assert (small.ray_estimate, small.ray_estimate_form, small.ray_policy_input) == (
+        True, "camera", "noisy_camera",
+    )  # fmt: skip

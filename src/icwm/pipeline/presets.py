@@ -2,7 +2,8 @@
 
 One registry, each name once: ``tiny`` (CI), ``cpu`` (the quickstart), ``cpu-large``,
 ``gpu`` (the paper's scale of data; not runnable here), ``science`` (several seeds and
-camera settings: the benchmark of docs/science.md), ``keypoints`` (perfect keypoints),
+camera settings: the benchmark of docs/science.md), ``science-camera`` (the same with
+the camera-estimate recipe), ``keypoints`` (perfect keypoints),
 and the LIBERO and Qwen presets.
 """
 
@@ -352,4 +353,28 @@ PRESETS: dict[str, PipelineConfig] = {
         preset="libero-paper",
     ),
 }
+
+# The science benchmark with the recipe that put ICWM ahead of MV in every seed
+# (docs/science.md, "Teacher noise shaped like a camera error"): each camera setting's rig
+# turned by its azimuth offset (40 training azimuths, every held-out one 8 deg from the
+# nearest), every model estimating the query camera (azimuth, elevation, distance, fov;
+# icwm from its clips, the others from the frame), and the policy trained on the rays of
+# the true camera moved at random by about icwm's own error, so that a better estimate
+# pays. Same data, steps and parameters for every model; the camera is a training target
+# only, never an input.
+_SCIENCE = PRESETS["science"]
+PRESETS["science-camera"] = _rep(
+    _SCIENCE,
+    out="runs/science-camera",
+    data=_rep(_SCIENCE.data, azimuth_offsets=(0.0, -7.0, 7.0, 3.5, -3.5)),
+    train=_SCIENCE.train.replace(
+        model=_SCIENCE.train.model.with_small(
+            ray_estimate=True,
+            ray_estimate_form="camera",
+            ray_policy_input="noisy_camera",
+            ray_truth_noise=0.05,
+        )
+    ),
+    preset="science-camera",
+)
 register("run", PRESETS)  # names unique across commands (icwm.registry)
