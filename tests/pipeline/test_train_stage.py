@@ -40,7 +40,12 @@ def _flat_train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int
     ).aligned()  # fmt: skip
 
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+# The mirrored stage predates data.azimuth_offsets (turned rigs train on other views); the
+# presets with offsets are checked against their flags in tests/pipeline/test_science_e2e.py.
+UNTURNED = [n for n in sorted(PRESETS) if not PRESETS[n].data.azimuth_offsets]
+
+
+@pytest.mark.parametrize("name", UNTURNED)
 def test_every_run_gets_the_train_config_the_mirrored_stage_gave(name):
     cfg = PRESETS[name]
     lay = Layout(Path(cfg.out))
