@@ -88,7 +88,8 @@ def ray_errors(model, batch: dict, shift: int) -> dict[str, float]:
 
 def camera_error(model, batch: dict, azimuths: list[float]) -> str:
     """For a ``ray_estimate_form="camera"`` checkpoint: the mean absolute error of its
-    estimated azimuth and elevation with its own clips, in degrees ("" for the rays form)."""
+    estimated azimuth (and its signed mean per view) and the mean estimated elevation with
+    its own clips, in degrees ("" for the rays form)."""
     from icwm.models.ray_estimate import decode_camera
 
     est = model.ray_estimator
@@ -101,9 +102,15 @@ def camera_error(model, batch: dict, azimuths: list[float]) -> str:
         cam = decode_camera(est.raw(f, *clips))
     true_az = torch.tensor(np.repeat(azimuths, len(f) // len(azimuths)))
     az = torch.rad2deg(cam["azimuth"])
-    d_az = ((az - true_az + 180.0) % 360.0 - 180.0).abs().mean()
+    signed = (az - true_az + 180.0) % 360.0 - 180.0  # estimate - truth, in (-180, 180]
+    per_view = ", ".join(
+        f"{a:g}: {float(signed[true_az == a].mean()):+.1f}" for a in azimuths
+    )  # the sign says which way it leans (e.g. toward the nearest training azimuth)
     el = torch.rad2deg(cam["elevation"])
-    return f"; azimuth error {float(d_az):.1f} deg, elevation {float(el.mean()):.1f} deg"
+    return (
+        f"; azimuth error {float(signed.abs().mean()):.1f} deg (signed mean per view "
+        f"{per_view}), elevation {float(el.mean()):.1f} deg"
+    )
 
 
 def main() -> None:
