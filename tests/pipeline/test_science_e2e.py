@@ -221,10 +221,10 @@ def test_science_camera_preset_is_the_documented_recipe(tmp_path):
         default=PRESETS["science"],
     )
     lay = Layout(tmp_path)
-    assert [s.digest for s in plan(preset, lay)] == [s.digest for s in plan(flags, lay)]
+    camera = plan(preset, lay)
+    assert [s.digest for s in camera] == [s.digest for s in plan(flags, lay)]
     plain = dataclasses.replace(PRESETS["science"], out=str(tmp_path))
     science = [s.digest for s in plan(plain, lay)]
-    camera = plan(preset, lay)
     # the collect stage and the nominal setting's render are shared; everything the
     # turned rigs or the recipe touch is not
     assert camera[0].digest == science[0] and camera[1].digest == science[1]
