@@ -7,6 +7,10 @@ digests mean the same command on the same machine gives the same model.
     python benchmarks/train_determinism.py --run-dir runs/sci-jitp-b \
         --azimuth-offsets 0 -7 7 3.5 -3.5 --encoder-threads 2
 
+(``--preset science-camera`` has those offsets already.) Rerun 2026-12-24 with
+``--run-dir runs/sci-nc --preset science-camera --steps 5``: encoder 349120c50d6b5361 and
+icwm run bcd17bb851d82ed5 both tries (load 1-2).
+
 Measured 2026-12-23 on the 2-core machine (runs/sci-jitp-b, the science preset's folder
 with those offsets; idle, load 1-2; the command above): encoder 831586729d78e021 both
 tries, icwm run c261d35806505f61 both tries (30 steps each; encoder at 2 torch threads,
