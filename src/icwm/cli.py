@@ -46,6 +46,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tokenizer stats": ("icwm.tokenizers.commands:stats", "tokens/chunk, error, failures"),
     "train": ("icwm.train.commands:train", "train mv / exp / icwm"),
     "train encoder": ("icwm.train.pretrain:pretrain", "pretrain the RGB encoder on keypoints"),
+    "train tcp-detector": (
+        "icwm.train.tcp_detector:train_detector",
+        "the TCP detector clips_geometry reads clips with",
+    ),
     "bench latency": ("icwm.models.commands:bench_latency", "ms per inference step"),
     "eval": ("icwm.eval.commands:evaluate", "closed-loop evaluation across viewpoints"),
     "report": ("icwm.eval.commands:report", "tables (Wilson 95% CI) and figures"),

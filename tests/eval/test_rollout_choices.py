@@ -32,7 +32,7 @@ def test_eval_help_lists_the_literal_choices(capsys, monkeypatch):
     assert f"--strategy {braces(ProbeStrategy)}" in out and "{random,xy,z,r}" in out
     assert "--ablation-mode {auto,omit,zero}" in out
     assert "--context-sampling {per_step,per_episode}" in out
-    assert "--ray-source {estimate,truth}" in out
+    assert "--ray-source {estimate,clips_geometry,truth}" in out
 
 
 def test_run_help_lists_variants_ablations_layouts_and_model_choices(capsys, monkeypatch):
@@ -61,7 +61,7 @@ def test_a_bad_ablation_or_strategy_in_python_names_the_choices():
         EvalConfig(policy="expert", ablation="sideways")
     with pytest.raises(UserError, match=r"'spiral'; valid: random, xy, z, r"):
         EvalConfig(policy="expert", strategy="spiral")
-    with pytest.raises(UserError, match=r"ray_source.*'oracle'.*estimate, truth"):
+    with pytest.raises(UserError, match=r"ray_source.*'oracle'.*estimate, clips_geometry, truth"):
         EvalConfig(policy="expert", ray_source="oracle")
 
 

@@ -221,7 +221,7 @@ def test_policy_ray_source_truth_supplies_the_true_camera():
         ModelPolicy(model, TOKENIZER, ray_truth_azimuth_error_deg=15)
     with pytest.raises(ValueError, match="has none"):
         ModelPolicy(_model("mv", ray_estimate=False), TOKENIZER, ray_source="truth")
-    with pytest.raises(ValueError, match="valid: estimate, truth"):
+    with pytest.raises(ValueError, match="valid: estimate, clips_geometry, truth"):
         ModelPolicy(model, TOKENIZER, ray_source="oracle")
 
 

@@ -58,6 +58,9 @@ class EvalConfig:
     # ray_source="truth" only: the rays given are those of the true camera turned by this
     # many degrees of azimuth, to measure what an identification error of that size costs
     ray_truth_azimuth_error_deg: float = hashed_if_set(0.0)
+    # ray_source="clips_geometry" only: the TCP detector (`icwm train tcp-detector`) whose
+    # points in the clips give the azimuth (icwm.models.clip_geometry)
+    tcp_detector: str = hashed_if_set("")
     obs_mode: Literal["", ObsMode] = ""  # "": the checkpoint's (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
@@ -120,6 +123,11 @@ class EvalConfig:
             check_min("EvalConfig", "n_context", self.n_context, 0)
         check_choice("EvalConfig", "obs_mode", self.obs_mode, ("", *OBS_MODES))
         check_choice("EvalConfig", "ray_source", self.ray_source, RAY_SOURCES)
+        if (self.ray_source == "clips_geometry") != bool(self.tcp_detector):
+            raise UserError(
+                "EvalConfig: ray_source='clips_geometry' and tcp_detector go together (got "
+                f"ray_source={self.ray_source!r}, tcp_detector={self.tcp_detector!r})"
+            )
         if self.ray_truth_azimuth_error_deg and self.ray_source != "truth":
             raise UserError(
                 "ray_truth_azimuth_error_deg turns the true camera's rays, so it needs "

@@ -51,6 +51,7 @@ def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
         ablation_mode=cfg.ablation_mode,
         ray_source=cfg.ray_source,
         ray_truth_azimuth_error_deg=cfg.ray_truth_azimuth_error_deg,
+        tcp_detector=cfg.tcp_detector or None,
     )
 
 
@@ -74,6 +75,8 @@ def run_info(cfg: EvalConfig, policy) -> RunInfo:
     if cfg.ray_source == "truth":
         err = cfg.ray_truth_azimuth_error_deg
         default_label = f"{variant}_true_rays" + (f"_az{err:+g}" if err else "")
+    elif cfg.ray_source == "clips_geometry":
+        default_label = f"{variant}_clips_geometry"
     return RunInfo(
         model=cfg.label or default_label,
         variant=variant,

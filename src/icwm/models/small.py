@@ -30,7 +30,7 @@ from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration, clip_motion, context_jacobian
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import ActionEmbedding, FusedClipEncoder, ObsEncoder
-from icwm.models.ray_estimate import RayEstimator, orbit_rays
+from icwm.models.ray_estimate import RayEstimator, decode_camera, orbit_rays
 from icwm.models.text import InstructionEmbedding, WordTokenizer, camera_text
 from icwm.models.transformer import KV, Decoder, concat_kv
 
@@ -244,7 +244,10 @@ class SmallICWM(ActionModel):
             true_map = as_tensor(batch["true_ray_map"], device)
             point_rays = self.obs_encoder.rays_at_points(features, true_map)
         elif self.ray_estimator is not None:
-            point_rays = self.estimate_rays(features.float(), context)
+            azimuth = batch.get("camera_azimuth")  # [B] rad (NaN: none), clips_geometry's
+            point_rays = self.estimate_rays(
+                features.float(), context, None if azimuth is None else as_tensor(azimuth, device)
+            )
             if extras is not None and ray_map is not None:  # training: the true map, a target
                 true = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
                 true = true.to(point_rays.dtype)
@@ -305,14 +308,32 @@ class SmallICWM(ActionModel):
         points = features[:, : 2 * k].float().reshape(len(features), k, 2)
         return orbit_rays(camera, points, self.cfg.image_size, self.cfg.obs_mode == "rgb")
 
-    def estimate_rays(self, features: torch.Tensor, context: ContextCache | None):
+    def estimate_rays(
+        self,
+        features: torch.Tensor,
+        context: ContextCache | None,
+        azimuth: torch.Tensor | None = None,
+    ):
         """Query features [B, F] -> estimated rays [B, K, 6], from the clips where the
-        model has them (``ray_estimate``)."""
-        if context is None or context.clip_motion is None:
-            return self.ray_estimator(features)
-        return self.ray_estimator(
-            features, context.clip_motion, context.clip_moves, context.clip_valid
-        )
+        model has them (``ray_estimate``). ``azimuth`` [B] (radians; NaN rows keep the
+        estimate's): a "camera" estimate with its azimuth replaced by this one."""
+        clips = () if context is None or context.clip_motion is None else (
+            context.clip_motion, context.clip_moves, context.clip_valid
+        )  # fmt: skip
+        if azimuth is None:
+            return self.ray_estimator(features, *clips)
+        if self.cfg.small.ray_estimate_form != "camera":
+            raise ValueError(
+                "an azimuth for the estimate (ray_source='clips_geometry') needs a model "
+                "trained with ray_estimate_form='camera'"
+            )
+        camera = decode_camera(self.ray_estimator.raw(features, *clips))
+        azimuth = azimuth.to(camera["azimuth"].dtype)
+        camera["azimuth"] = torch.where(azimuth.isnan(), camera["azimuth"], azimuth)
+        k = self.obs_encoder.n_points
+        points = features[:, : 2 * k].reshape(len(features), k, 2)
+        est = self.ray_estimator
+        return orbit_rays(camera, points, est.image_size, est.align_corners)
 
     def context_jacobian(self, context: ContextCache | None) -> torch.Tensor | None:
         """[B, K, 6] per-keypoint Jacobians fit on the context's clips (``context_jacobian``

@@ -37,8 +37,10 @@ ContextSampling = Literal["per_step", "per_episode"]
 # where the model can and zeroes otherwise. no_context always removes the clips (N = 0).
 AblationMode = Literal["auto", "omit", "zero"]
 # Where a ray_estimate model's per-keypoint rays come from at test time: its own estimate
-# (the policy), or the true camera's (a diagnostic: the success a perfect estimate buys).
-RaySource = Literal["estimate", "truth"]
+# (the policy), the same with the azimuth its clips' geometry gives (clips_geometry: icwm
+# only, with a TCP detector; icwm.models.clip_geometry), or the true camera's (a
+# diagnostic: the success a perfect estimate buys).
+RaySource = Literal["estimate", "clips_geometry", "truth"]
 CONTEXT_SAMPLINGS: tuple[str, ...] = get_args(ContextSampling)
 ABLATION_MODES: tuple[str, ...] = get_args(AblationMode)
 RAY_SOURCES: tuple[str, ...] = get_args(RaySource)

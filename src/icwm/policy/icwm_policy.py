@@ -14,6 +14,7 @@ gathered from that cache, so resampling every step costs no re-encoding.
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,7 @@ from icwm.envs.psi import SystemConfig
 from icwm.errors import UserError
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
+from icwm.models.clip_geometry import TcpDetector
 from icwm.policy.base import (
     ABLATION_MODES,
     CONTEXT_SAMPLINGS,
@@ -71,6 +73,10 @@ class ModelPolicy(Policy):
       diagnostic that reveals psi, never a policy to report as ICWM or MV.
     ray_truth_azimuth_error_deg: with ray_source "truth", the rays of the true camera
       turned by this azimuth: what an identification error of that size costs.
+    tcp_detector: with ray_source "clips_geometry" (icwm, a "camera" estimate), the
+      ``TcpDetector`` that finds the TCP in the clips' frames; every step the drawn
+      clips' TCP motion gives the azimuth (``icwm.models.clip_geometry``) that replaces
+      the estimate's. It reads the clips only, never psi.
     """
 
     def __init__(
@@ -85,6 +91,7 @@ class ModelPolicy(Policy):
         ablation_mode: AblationMode = "auto",
         ray_source: RaySource = "estimate",
         ray_truth_azimuth_error_deg: float = 0.0,
+        tcp_detector: TcpDetector | None = None,
     ) -> None:
         if ablation not in POLICY_ABLATIONS:
             raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(POLICY_ABLATIONS)}")
@@ -108,6 +115,26 @@ class ModelPolicy(Policy):
             )
         if ray_truth_azimuth_error_deg and ray_source != "truth":
             raise ValueError("ray_truth_azimuth_error_deg needs ray_source='truth'")
+        if ray_source == "clips_geometry":
+            if self.variant != "icwm" or self.cfg.small.ray_estimate_form != "camera":
+                raise UserError(
+                    "ray_source='clips_geometry' reads the clips into a camera estimate: it "
+                    "needs an icwm checkpoint trained with --train.model.small.ray-estimate "
+                    f"and ray-estimate-form camera (this one: {self.variant}, form "
+                    f"{self.cfg.small.ray_estimate_form!r}, ray_estimate "
+                    f"{self.cfg.small.ray_estimate})"
+                )
+            if tcp_detector is None:
+                raise UserError(
+                    "ray_source='clips_geometry' needs a TCP detector (--tcp-detector DIR, "
+                    "trained with `icwm train tcp-detector`)"
+                )
+        if tcp_detector is not None and ray_source != "clips_geometry":
+            raise ValueError("a tcp_detector is read only with ray_source='clips_geometry'")
+        self.tcp_detector = tcp_detector
+        # per pool clip: TCP start [M, 2], its motion [M, 2], the commanded move [M, 3]
+        self._clip_tcp: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._index: torch.Tensor | None = None  # the clips drawn for this step
         self.ray_source: RaySource = ray_source
         self.ray_truth_azimuth_error_deg = float(ray_truth_azimuth_error_deg)
         n = self.cfg.n_context if n_context is None else int(n_context)
@@ -169,6 +196,7 @@ class ModelPolicy(Policy):
         """A copy for another session: shared weights, own pool, cache and counters."""
         other = copy.copy(self)
         other.pool, other._pool_batch, other._pool_cache, other._held = None, None, None, None
+        other._clip_tcp, other._index = None, None
         other.rng = np.random.default_rng(self.rng.integers(2**63))
         other.decode_failures = 0
         return other
@@ -197,6 +225,7 @@ class ModelPolicy(Policy):
     def set_context(self, pool: ClipPool | None) -> None:
         """Install the probe pool (None: no context). Encodes the whole pool once."""
         self.pool, self._pool_batch, self._pool_cache, self._held = pool, None, None, None
+        self._clip_tcp = None
         if pool is None or not self.uses_context:
             return
         if len(pool) == 0:
@@ -216,6 +245,11 @@ class ModelPolicy(Policy):
             # Ablating the pool = ablating every sample drawn from it (element-wise zeros).
             batch = apply_context_ablation(batch, self.ablation)
         self._pool_batch = batch
+        if self.tcp_detector is not None and self.ablation != "no_images":
+            start = self.tcp_detector.points(batch["context_start"][0])
+            end = self.tcp_detector.points(batch["context_end"][0])
+            moves = batch["context_actions"][0, :, :, :3].sum(1)  # [M, 3] commanded
+            self._clip_tcp = (start, end - start, moves)
         if self.use_cache:
             # The pool's cache, or None when the model cannot cache it (every step then
             # encodes its own N clips). Built under this policy's ablation.
@@ -226,6 +260,8 @@ class ModelPolicy(Policy):
         """obs (env layout) -> actions [T, 7] in [-1, 1]."""
         batch = self.query_batch(obs, instruction)
         cache = self._context(batch)
+        if self.ray_source == "clips_geometry":
+            batch["camera_azimuth"] = self._clips_azimuth()
         self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
         ids = self.model.generate(batch, context_cache=cache)[0]
         return self._decode(ids)
@@ -282,6 +318,7 @@ class ModelPolicy(Policy):
 
     def _context(self, batch: dict[str, Any]):
         """Adds the step's clips to ``batch`` or returns their cache (None for mv / exp)."""
+        self._index = None
         if not self.uses_context:
             return None
         if self.ablation == "no_context" or self.n_context == 0:
@@ -299,10 +336,29 @@ class ModelPolicy(Policy):
         else:
             index = self._draw()
         index_t = torch.as_tensor(index, dtype=torch.long)
+        self._index = index_t
         if self._pool_cache is not None:
             return self._pool_cache.select(index_t)
         batch.update({k: v[:, index_t] for k, v in self._pool_batch.items()})
         return None
+
+    def _clips_azimuth(self) -> torch.Tensor:
+        """[1] radians: the azimuth the step's clips' TCP motion gives; NaN (the estimate's
+        own) without clips (no_context, no_images)."""
+        from icwm.models.clip_geometry import orbit_view_from_clips
+        from icwm.models.ray_estimate import NOMINAL_FOVY_DEG
+
+        if self._clip_tcp is None or self._index is None or len(self._index) == 0:
+            return torch.full((1,), math.nan)
+        start, motion, moves = (t[self._index][None] for t in self._clip_tcp)
+        valid = torch.ones(1, len(self._index), dtype=torch.bool)
+        if self.ablation == "no_actions":
+            moves = torch.zeros_like(moves)  # as the model sees them: no commands, no fit
+            valid = torch.zeros_like(valid)
+        # the fov enters only the perspective correction: the nominal one, the estimate's prior
+        fovy = torch.full((1,), math.radians(NOMINAL_FOVY_DEG))
+        azimuth, _ = orbit_view_from_clips(start, motion, moves, valid, fovy)
+        return azimuth
 
     def _empty_context(self) -> dict[str, torch.Tensor]:
         cfg = self.cfg

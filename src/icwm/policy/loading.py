@@ -21,6 +21,7 @@ def load_policy(
     ablation_mode: AblationMode = "auto",
     ray_source: RaySource = "estimate",
     ray_truth_azimuth_error_deg: float = 0.0,
+    tcp_detector: str | os.PathLike | None = None,
     **unknown: Any,
 ) -> ModelPolicy:
     """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint
@@ -29,13 +30,19 @@ def load_policy(
         raise TypeError(
             f"load_policy got unknown options {sorted(unknown)}; valid: n_context, "
             "context_sampling, ablation, use_cache, seed, device, ablation_mode, ray_source, "
-            "ray_truth_azimuth_error_deg"
+            "ray_truth_azimuth_error_deg, tcp_detector"
         )
     from icwm.train.checkpoint import load_model
 
     model, tokenizer, _cfg = load_model(checkpoint_dir, device=device)
+    detector = None
+    if tcp_detector:  # ray_source="clips_geometry"'s TCP finder (ModelPolicy checks the pair)
+        from icwm.models.clip_geometry import TcpDetector
+
+        detector = TcpDetector.load(tcp_detector)
     return ModelPolicy(
         model, tokenizer, n_context=n_context, context_sampling=context_sampling,
         ablation=ablation, use_cache=use_cache, seed=seed, ablation_mode=ablation_mode,
         ray_source=ray_source, ray_truth_azimuth_error_deg=ray_truth_azimuth_error_deg,
+        tcp_detector=detector,
     )  # fmt: skip

@@ -1,0 +1,162 @@
+"""The camera's azimuth and elevation from the clips' geometry: a world model in closed form.
+
+The learned camera estimate (``icwm.models.ray_estimate``) halves MV's error at views no
+training camera had, but it leans back into the trained range: at 135 and 225 degrees it
+reads about 123 and 237 (docs/science.md). A regressor does not name values its targets
+never had. Geometry does. A clip commands a translation u [3] (the summed command, in the
+world frame, whatever the camera) and the tool centre point (TCP) moves in the image by
+m [2]. For an orbit camera at azimuth a and elevation e looking at the origin, a small
+world motion dp moves an image point at normalised coordinates (x, y) by
+
+    m ~ s * [right - x' forward ; -up - y' forward] . dp,   x' = x tan(fovy / 2), ...
+
+with right, up, forward the camera's axes (``orbit_rays``' convention) and s > 0 one
+scale (focal length over depth times the controller's gain). So a few clips pin (a, e)
+down: ``orbit_view_from_clips`` searches a grid of (a, e) for the direction pattern that
+explains the clips' motions best, with s solved in closed form per candidate. With the
+simulator's true TCP points this reads 135 and 225 degrees to 2.6 and 2.4 degrees from 5
+clips, unbiased (2026-12-24, docs/science.md).
+
+What it needs from the image is where the TCP is, to a fraction of a pixel: the clips move
+it ~3.3 px (64 px images), so the policy's frozen 16-keypoint encoder (~2 px off on probe
+frames) is too coarse. ``TcpDetector`` is a separate small network trained to regress the
+rendered TCP point (``icwm train tcp-detector``); it reads only images, never the camera.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from icwm.models.config import ModelConfig
+from icwm.models.encoders import RGBEncoder
+from icwm.models.small_config import SmallBackboneConfig
+
+WEIGHTS, META = "tcp_detector.safetensors", "tcp_detector.json"
+AZIMUTH_STEP_DEG = 1.0
+ELEVATION_GRID_DEG = (10.0, 66.0, 2.0)  # start, stop (exclusive), step: past every trained one
+
+
+class TcpDetector(nn.Module):
+    """RGB images uint8 [B, 3, H, W] -> the TCP's image point [B, 2] in [-1, 1] ((x, y),
+    the layout of the simulator's keypoints): a conv stem with spatial softmax keypoints
+    (``RGBEncoder``) and an MLP head."""
+
+    def __init__(
+        self,
+        image_size: int = 64,
+        conv_channels: tuple[int, ...] = (32, 32, 32),
+        spatial_keypoints: int = 16,
+        hidden: int = 128,
+    ):
+        super().__init__()
+        self.arch = {
+            "image_size": image_size,
+            "conv_channels": list(conv_channels),
+            "spatial_keypoints": spatial_keypoints,
+            "hidden": hidden,
+        }
+        small = SmallBackboneConfig(
+            conv_channels=tuple(conv_channels), spatial_keypoints=spatial_keypoints
+        )
+        self.encoder = RGBEncoder(ModelConfig(obs_mode="rgb", image_size=image_size, small=small))
+        self.head = nn.Sequential(
+            nn.Linear(self.encoder.out_dim, hidden), nn.GELU(), nn.Linear(hidden, 2)
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.head(self.encoder(images))
+
+    @torch.no_grad()
+    def points(self, images: torch.Tensor, batch: int = 512) -> torch.Tensor:
+        """[M, 3, H, W] -> [M, 2], in chunks, without gradients."""
+        out = [self(images[i : i + batch]) for i in range(0, len(images), batch)]
+        return torch.cat(out) if out else images.new_zeros(0, 2, dtype=torch.float32)
+
+    def save(self, out: str | Path, meta: dict) -> Path:
+        """Writes ``tcp_detector.safetensors`` and ``tcp_detector.json`` (architecture +
+        ``meta``) into ``out``, each atomically."""
+        from safetensors.torch import save_file
+
+        from icwm.io import write_json_atomic
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = out / (WEIGHTS + ".tmp")
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
+        tmp.replace(out / WEIGHTS)
+        write_json_atomic(out / META, {"arch": self.arch, **meta})
+        return out
+
+    @classmethod
+    def load(cls, path: str | Path) -> TcpDetector:
+        from safetensors.torch import load_file
+
+        path = Path(path)
+        if not (path / WEIGHTS).is_file() or not (path / META).is_file():
+            raise FileNotFoundError(
+                f"{path} is not a TCP detector (needs {WEIGHTS} and {META}); train one with "
+                "`icwm train tcp-detector`"
+            )
+        arch = json.loads((path / META).read_text())["arch"]
+        detector = cls(
+            image_size=arch["image_size"],
+            conv_channels=tuple(arch["conv_channels"]),
+            spatial_keypoints=arch["spatial_keypoints"],
+            hidden=arch["hidden"],
+        )
+        detector.load_state_dict(load_file(str(path / WEIGHTS)))
+        return detector.eval()
+
+
+def _grid(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    az = torch.deg2rad(torch.arange(0.0, 360.0, AZIMUTH_STEP_DEG, dtype=dtype))
+    el = torch.deg2rad(torch.arange(*ELEVATION_GRID_DEG, dtype=dtype))
+    return torch.meshgrid(az, el, indexing="ij")  # [A, E] each
+
+
+def orbit_view_from_clips(
+    start: torch.Tensor,
+    motion: torch.Tensor,
+    moves: torch.Tensor,
+    valid: torch.Tensor,
+    fovy: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The orbit camera's (azimuth, elevation) [B] each, radians, that best explains each
+    batch row's clips.
+
+    start [B, N, 2]: the TCP point at each clip's start ((x, y) in [-1, 1]); motion
+    [B, N, 2]: its image motion over the clip; moves [B, N, 3]: the clip's summed commanded
+    translation; valid [B, N]; fovy [B] (radians; the model's own estimate, or nominal).
+    Rows without a valid clip get NaN: the caller keeps its other estimate there."""
+    dtype = start.dtype
+    az, el = _grid(dtype)
+    ca, sa, ce, se = az.cos(), az.sin(), el.cos(), el.sin()
+    right = torch.stack([-sa, ca, torch.zeros_like(sa)], -1)  # [A, E, 3]
+    forward = -torch.stack([ce * ca, ce * sa, se], -1)
+    up = torch.stack([-ca * se, -sa * se, ce], -1)
+    tan = torch.tan(fovy / 2)[:, None, None]  # [B, 1, 1]
+    x, y = start[..., 0:1] * tan, start[..., 1:2] * tan  # [B, N, 1]
+    # predicted motion directions for every candidate: [B, A, E, N, 2]
+    px = torch.einsum("aed,bnd->baen", right, moves) - x[:, None, None, :, 0] * torch.einsum(
+        "aed,bnd->baen", forward, moves
+    )
+    py = -torch.einsum("aed,bnd->baen", up, moves) - y[:, None, None, :, 0] * torch.einsum(
+        "aed,bnd->baen", forward, moves
+    )
+    w = valid.to(dtype)[:, None, None, :]  # [B, 1, 1, N]
+    mx, my = motion[..., 0][:, None, None], motion[..., 1][:, None, None]  # [B, 1, 1, N]
+    cross = ((px * mx + py * my) * w).sum(-1)  # [B, A, E]
+    power = ((px**2 + py**2) * w).sum(-1).clamp(min=1e-12)
+    scale = (cross / power).clamp(min=0.0)  # the camera looks at the motion, not through it
+    observed = ((mx**2 + my**2) * w).sum(-1)
+    residual = observed - 2 * scale * cross + scale**2 * power  # [B, A, E]
+    best = residual.flatten(1).argmin(1)  # [B]
+    azimuth, elevation = az.flatten()[best], el.flatten()[best]
+    none = ~valid.any(1)
+    nan = torch.full_like(azimuth, math.nan)
+    return torch.where(none, nan, azimuth), torch.where(none, nan, elevation)

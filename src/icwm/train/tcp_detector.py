@@ -1,0 +1,125 @@
+"""Train the TCP detector that ``ray_source="clips_geometry"`` reads the clips with.
+
+``icwm.models.clip_geometry`` turns the clips' TCP image motion into the camera's azimuth
+and elevation; the motion is ~3.3 px per clip on 64 px frames, so the detector has to find
+the TCP to a fraction of a pixel on probe frames, where the tool tilts and the arm reaches
+further than in the demos. It is trained on the rendered TCP point of every demo frame at
+the training views and, where the dataset's probe pools were recorded with keypoints
+(``icwm data probe --modes both``), of their start and end frames as well: the camera is
+never an input, the rendered point a training target only, as for the encoder.
+
+    icwm train tcp-detector --dataset runs/x/dataset --out runs/x/tcp_detector
+
+Measured 2026-12-24 (2 cores, 3000 steps, 5.8 min): 0.33 px training L1; on fresh probe
+clips at 135 / 225 degrees (no training camera within 8 degrees) the point is 1.0 / 0.9
+px off and its motion 0.9 / 0.8 px, and 5 clips give the azimuth to 7.7 / 5.9 degrees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from icwm.hashing import not_hashed
+from icwm.models.clip_geometry import TcpDetector
+
+TCP = 0  # the TCP is keypoint 0 of every view and pool (icwm.envs.tabletop.keypoint_world)
+
+
+@dataclasses.dataclass(frozen=True)
+class TcpDetectorConfig:
+    dataset: str = not_hashed()  # demo views rendered with keypoints (modes "both")
+    out: str = not_hashed()  # directory for tcp_detector.safetensors + .json
+    # further datasets whose probe pools carry keypoints (the dataset's own are always read)
+    probe_datasets: tuple[str, ...] = not_hashed(())
+    views: str = "train"  # which stored demo views (DatasetConfig.views)
+    conv_channels: tuple[int, ...] = (32, 32, 32)
+    spatial_keypoints: int = 16
+    hidden: int = 128
+    image_size: int = 64
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 2e-3
+    max_frames: int = 20_000  # demo frames held in RAM (evenly spaced)
+    threads: int = not_hashed(0)  # torch threads; 0: torch's default
+    seed: int = 0
+
+
+def _probe_frames(path: str) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Start and end frames [M, 3, H, W] with their TCP points [M, 2] of every probe pool
+    in ``path`` that was recorded with keypoints."""
+    from icwm.data.store import EpisodeStore, read_json
+
+    store = EpisodeStore(path)
+    images, points = [], []
+    for strategy in store.probe_strategies():
+        for key in store.probe_keys(strategy):
+            modes = read_json(store.probe_dir(strategy, key) / "meta.json").get("modes", [])
+            if "keypoints" not in modes or "rgb" not in modes:
+                continue
+            rgb = store.read_probes(strategy, key, "rgb")
+            kp = store.read_probes(strategy, key, "keypoints")
+            for im, pt in ((rgb.start_obs, kp.start_obs), (rgb.end_obs, kp.end_obs)):
+                images.append(torch.from_numpy(np.ascontiguousarray(np.moveaxis(im, -1, 1))))
+                points.append(torch.from_numpy(np.asarray(pt)[:, TCP].astype(np.float32)))
+    return images, points
+
+
+def train_tcp_detector(cfg: TcpDetectorConfig) -> Path:
+    """Fit the detector; holds out every 10th demo episode and every 10th probe frame and
+    reports their error in pixels. Returns ``out``."""
+    from tqdm.auto import tqdm
+
+    from icwm.train.pretrain import EncoderPretrainConfig, _frames
+
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    demo = EncoderPretrainConfig(
+        dataset=cfg.dataset, out=cfg.out, views=cfg.views, image_size=cfg.image_size,
+        max_frames=cfg.max_frames,
+    )  # fmt: skip
+    x, y, ep = _frames(demo)
+    images, points, held = [x], [y[:, 2 * TCP : 2 * TCP + 2]], [ep % 10 == 0]
+    for path in (cfg.dataset, *cfg.probe_datasets):
+        more_x, more_y = _probe_frames(path)
+        images += more_x
+        points += more_y
+        held += [torch.arange(len(p)) % 10 == 0 for p in more_y]
+    x, y, held = torch.cat(images), torch.cat(points), torch.cat(held)
+    n_probe = len(x) - len(ep)
+    train, test = torch.nonzero(~held).flatten(), torch.nonzero(held).flatten()
+    detector = TcpDetector(cfg.image_size, cfg.conv_channels, cfg.spatial_keypoints, cfg.hidden)
+    opt = torch.optim.AdamW(detector.parameters(), cfg.lr)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps)
+    g = torch.Generator().manual_seed(cfg.seed)
+    bar = tqdm(range(cfg.steps), desc="train tcp detector", unit="step")
+    for _ in bar:
+        idx = train[torch.randint(len(train), (cfg.batch_size,), generator=g)]
+        loss = (detector(x[idx]) - y[idx]).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        bar.set_postfix(px=f"{loss.item() * cfg.image_size / 2:.2f}")
+    detector.eval()
+    err = (detector.points(x[test]) - y[test]).abs().mean().item() * cfg.image_size / 2
+    print(
+        f"tcp detector: held-out error {err:.2f} px over {len(test)} frames "
+        f"({len(ep)} demo frames, {n_probe} probe frames in all)"
+    )
+    meta = {
+        "config": dataclasses.asdict(cfg),
+        "heldout_error_px": err,
+        "demo_frames": len(ep),
+        "probe_frames": n_probe,
+    }
+    return detector.save(cfg.out, meta)
+
+
+def train_detector(cfg: TcpDetectorConfig) -> None:
+    """Train the TCP detector on the dataset's rendered TCP points."""
+    print(f"tcp detector: {train_tcp_detector(cfg)}")

@@ -1,0 +1,108 @@
+"""The clips' geometry (icwm.models.clip_geometry): the azimuth and elevation that explain
+the TCP's image motion under the clips' commands, at views no training camera had; the
+TCP detector's save / load; the model's azimuth override of its camera estimate."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from icwm.envs.camera import project
+from icwm.envs.psi import CameraConfig
+from icwm.models.clip_geometry import TcpDetector, orbit_view_from_clips
+from icwm.models.ray_estimate import decode_camera, orbit_rays
+from support.synthetic_models import tiny_model
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _clips(camera: CameraConfig, n: int, rng: np.random.Generator, noise_px: float = 0.0):
+    """n clips of a TCP near the table centre moved by commands u (metres here; any positive
+    gain is the same camera): start point, image motion, command, each [1, n, ...]."""
+    p0 = rng.uniform([-0.15, -0.15, 0.05], [0.15, 0.15, 0.3], (n, 3))
+    u = rng.uniform(-0.05, 0.05, (n, 3))
+    s, e = project(camera, p0), project(camera, p0 + u)
+    e = e + rng.normal(0, noise_px / 32, e.shape)  # 64 px images: 32 px per unit
+    t = lambda a: torch.tensor(a, dtype=torch.float32)[None]  # noqa: E731
+    return t(s), t(e - s), t(u)
+
+
+@pytest.mark.parametrize("azimuth", [135.0, 225.0, 200.0, 10.0, 300.0])
+@pytest.mark.parametrize("elevation", [20.0, 35.0, 50.0])
+def test_the_clips_name_the_camera_where_no_training_camera_was(azimuth, elevation):
+    camera = CameraConfig(azimuth_deg=azimuth, elevation_deg=elevation)
+    start, motion, moves = _clips(camera, 5, np.random.default_rng(int(azimuth + elevation)))
+    az, el = orbit_view_from_clips(
+        start, motion, moves, torch.ones(1, 5, dtype=torch.bool),
+        torch.full((1,), math.radians(camera.fovy_deg)),
+    )  # fmt: skip
+    # not exact: one scale serves every clip, whose depths differ by up to ~15 %
+    az_err = (math.degrees(float(az)) - azimuth + 180) % 360 - 180
+    assert abs(az_err) <= 4.0, (azimuth, elevation, az_err)
+    # elevation is read off the vertical motion only, and less well (the policy uses the
+    # azimuth alone)
+    assert abs(math.degrees(float(el)) - elevation) <= 6.0
+
+
+def test_noisy_points_give_an_unbiased_estimate():
+    """Half a pixel of noise on ~3 px motions: spread, no lean toward any value."""
+    rng = np.random.default_rng(0)
+    camera = CameraConfig(azimuth_deg=135.0)
+    errs = []
+    for _ in range(60):
+        start, motion, moves = _clips(camera, 5, rng, noise_px=0.5)
+        az, _ = orbit_view_from_clips(
+            start, motion, moves, torch.ones(1, 5, dtype=torch.bool),
+            torch.full((1,), math.radians(45.0)),
+        )  # fmt: skip
+        errs.append((math.degrees(float(az)) - 135.0 + 180) % 360 - 180)
+    assert abs(float(np.median(errs))) < 3.0
+    assert float(np.mean(np.abs(errs))) < 12.0
+
+
+def test_a_row_without_clips_gets_nan_and_the_others_their_own():
+    rng = np.random.default_rng(1)
+    rows = [_clips(CameraConfig(azimuth_deg=a), 4, rng) for a in (60.0, 240.0)]
+    start, motion, moves = (torch.cat(parts) for parts in zip(*rows, strict=True))
+    valid = torch.tensor([[True] * 4, [False] * 4])
+    az, el = orbit_view_from_clips(start, motion, moves, valid, torch.full((2,), 0.785))
+    assert abs(math.degrees(float(az[0])) - 60.0) <= 4.0
+    assert math.isnan(float(az[1])) and math.isnan(float(el[1]))
+
+
+def test_the_detector_saves_and_loads_the_same_function(tmp_path):
+    torch.manual_seed(0)
+    detector = TcpDetector(image_size=16, conv_channels=(4, 4), spatial_keypoints=4, hidden=8)
+    images = torch.randint(0, 255, (3, 3, 16, 16), dtype=torch.uint8)
+    detector.save(tmp_path / "det", {"note": "test"})
+    loaded = TcpDetector.load(tmp_path / "det")
+    torch.testing.assert_close(loaded.points(images), detector.eval().points(images))
+    with pytest.raises(FileNotFoundError, match="icwm train tcp-detector"):
+        TcpDetector.load(tmp_path / "nothing")
+
+
+def test_the_azimuth_replaces_only_the_estimates_azimuth():
+    model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="camera")
+    k = model.obs_encoder.n_points
+    features = torch.rand(2, model.obs_encoder.feature_dim) * 2 - 1
+    plain = model.estimate_rays(features, None)
+    given = torch.tensor([math.radians(135.0), math.nan])
+    moved = model.estimate_rays(features, None, given)
+    torch.testing.assert_close(moved[1], plain[1])  # NaN: the estimate's own
+    camera = decode_camera(model.ray_estimator.raw(features))
+    camera["azimuth"] = given[:1].expand(2).clone()
+    points = features[:, : 2 * k].reshape(2, k, 2)
+    est = model.ray_estimator
+    want = orbit_rays(camera, points, est.image_size, est.align_corners)
+    torch.testing.assert_close(moved[0], want[0])
+    assert not torch.allclose(moved[0], plain[0])
+
+
+def test_a_rays_form_estimate_refuses_an_azimuth():
+    model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="rays")
+    features = torch.rand(1, model.obs_encoder.feature_dim)
+    with pytest.raises(ValueError, match="ray_estimate_form='camera'"):
+        model.estimate_rays(features, None, torch.zeros(1))
