@@ -95,7 +95,13 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     settings = cfg.camera_settings
     renders = ["render"] if len(settings) == 1 else [f"render_{k}" for k in range(len(settings))]
     assert names[: 1 + len(renders)] == ["collect", *renders]
-    with_ray = name in ("tiny", "cpu", "science", "science-camera")  # they train the ray oracle
+    with_ray = name in (
+        "tiny",
+        "cpu",
+        "science",
+        "science-camera",
+        "science-geometry",
+    )  # they train the ray oracle
     variants = ("mv", "exp", "exp_ray", "icwm") if with_ray else ("mv", "exp", "icwm")
     from icwm.pipeline.steps import runs
 

@@ -227,6 +227,9 @@ class ProbeConfig:
     modes: Literal["both", "rgb", "keypoints"] = "both"
     workers: int = not_hashed(0)
     overwrite: bool = False  # delete this strategy's pools first (see RenderConfig)
+    # the dataset whose demos lay out the scene ("": ``path``'s own): pools recorded into a
+    # side folder then match the dataset's (the pipeline's tcp_probes)
+    scene_from: str = not_hashed("")
 
     def __post_init__(self) -> None:
         from icwm.envs.probing import PROBE_STRATEGIES
@@ -332,7 +335,7 @@ def probe(cfg: ProbeConfig) -> int:
     if cfg.overwrite:
         shutil.rmtree(store.root / "probes" / cfg.strategy, ignore_errors=True)
         record_settings(store, job, None)
-    env_meta = probe_env_meta(store, cfg.task)
+    env_meta = probe_env_meta(EpisodeStore(cfg.scene_from) if cfg.scene_from else store, cfg.task)
     task = env_meta["task"]
     check_settings(store, job, cfg.settings(task))
     morph = Morphology(link_scale=cfg.link_scale, spacer_m=cfg.spacer_m)

@@ -14,8 +14,8 @@ with right, up, forward the camera's axes (``orbit_rays``' convention) and s > 0
 scale (focal length over depth times the controller's gain). So a few clips pin (a, e)
 down: ``orbit_view_from_clips`` searches a grid of (a, e) for the direction pattern that
 explains the clips' motions best, with s solved in closed form per candidate. With the
-simulator's true TCP points this reads 135 and 225 degrees to 2.6 and 2.4 degrees from 5
-clips, unbiased (2026-12-24, docs/science.md).
+simulator's true TCP points this reads 135 and 225 degrees to 2.5 and 2.4 degrees from 5
+clips, unbiased (2026-12-24, ``benchmarks/clips_geometry_error.py``, docs/science.md).
 
 What it needs from the image is where the TCP is, to a fraction of a pixel: the clips move
 it ~3.3 px (64 px images), so the policy's frozen 16-keypoint encoder (~2 px off on probe

@@ -161,6 +161,12 @@ class TrainStage:
     # rgb: steps of encoder pretraining on the rendered keypoints before the three runs
     # (icwm.train.pretrain; the stand-in for a pretrained vision tower); 0: from scratch.
     encoder_pretrain_steps: int = 800
+    # rgb icwm with a "camera" ray estimate: steps of TCP detector training
+    # (icwm.train.tcp_detector) on the run's demo frames and its own probe clips, recorded
+    # again with keypoints into tcp_probes/ (the same seeds: the same clips). Every icwm
+    # run is then evaluated a second time as "icwm_geo", with ray_source="clips_geometry"
+    # (its clips' TCP motion names the azimuth; icwm.models.clip_geometry). 0: none.
+    tcp_detector_steps: int = 0
     # torch threads while training; 0: torch's default. 1 is ~3x faster on a 2-core
     # machine shared with other jobs (measured), the default is faster alone. (not hashed)
     threads: int = 0
@@ -265,6 +271,22 @@ class PipelineConfig:
             raise ValueError(
                 "train.model.small.freeze_image_encoder needs train.encoder_pretrain_steps > 0"
             )
+        if self.train.tcp_detector_steps:
+            m = self.train.model
+            need = {
+                "icwm in train.variants": "icwm" in self.train.variants,
+                "train.model.obs_mode rgb": m.obs_mode == "rgb",
+                "train.model.small.ray_estimate": m.small.ray_estimate,
+                "train.model.small.ray_estimate_form camera": m.small.ray_estimate_form == "camera",
+                "probe-pool context (train.context_source probes)": self.train.context_source
+                == "probes",
+            }
+            missing = [k for k, ok in need.items() if not ok]
+            if missing:
+                raise UserError(
+                    "train.tcp_detector_steps evaluates icwm with its clips' geometry; it "
+                    f"needs {', '.join(need)} (missing: {', '.join(missing)})"
+                )
         if self.train.qwen_tiny and self.train.model.backbone != "qwen":
             raise ValueError("train.qwen_tiny writes a Qwen checkpoint: model.backbone='qwen'")
         if self.train.model.use_proprio:

@@ -15,7 +15,7 @@ import dataclasses
 
 from icwm.envs.psi import resolve_azimuths
 from icwm.pipeline.config import PipelineConfig
-from icwm.pipeline.steps import runs, shift_label
+from icwm.pipeline.steps import GEO_SUFFIX, runs, shift_label
 
 # Seconds per unit: (this CPU, one GPU). Render: one frame at <= 256 px; physics: one
 # control step; reset: one episode reset with its settle steps; build: one scene.
@@ -141,6 +141,17 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     if t.qwen_tiny:
         add("qwen_tiny", "icwm.models.qwen.tiny", f"{root}/qwen-tiny", "a random tiny "
             "Qwen2.5-VL", (5.0, 5.0))  # fmt: skip
+    if t.tcp_detector_steps:  # the pools again with keypoints, then the TCP detector
+        scenes = -(-d.probe.n_probes // d.probe.probes_per_scene)
+        renders = 2 * d.probe.n_probes * views
+        for sfx in suffixes:
+            add(f"tcp_probes{sfx}", "the probe stage's seeds", f"{root}/tcp_probes x {views} "
+                "pools with keypoints", f"{scenes} scenes, {renders} frames",
+                both("render", renders), both("reset", scenes),
+                both("physics", d.probe.n_probes * t.model.clip_steps))  # fmt: skip
+        n = t.tcp_detector_steps * 64
+        add("tcp_detector", "demo frames + tcp_probes", f"{root}/tcp_detector",
+            f"{t.tcp_detector_steps} steps", (n * 2e-3, n * 4e-5))  # fmt: skip
     per_sample = _train_sample_s(cfg)
     infer = QWEN_INFER_S if t.model.backbone == "qwen" else SMALL_INFER_S
     eval_views = len(resolve_azimuths(e.harness.azimuths))
@@ -154,11 +165,15 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
         add(f"train_{run}", "dataset, tokenizer" + (", probe pools" if v == "icwm" else ""),
             f"{root}/checkpoints/{run}", f"{t.steps} steps x batch {t.batch_size} "
             f"({t.model.backbone})", (n * per_sample[0], n * per_sample[1]))  # fmt: skip
-        evals = [("none", eval_views, e.harness.episodes)]
-        evals += [(a, abl_views, e.harness.episodes) for a in e.ablations if v == "icwm"]
-        evals += [(f"shift {shift_label(run, a, x)}", shift_views, e.shift_episodes)
-                  for a, x in e.shifts]  # fmt: skip
-        for ablation, nv, n_eps in evals:
+        labels = [run] + ([run + GEO_SUFFIX] if v == "icwm" and t.tcp_detector_steps else [])
+        evals = []
+        for label in labels:  # icwm_geo's after the plain icwm's, as plan() orders them
+            evals += [("none", eval_views, e.harness.episodes, label)]
+            evals += [(a, abl_views, e.harness.episodes, label) for a in e.ablations
+                      if v == "icwm"]  # fmt: skip
+            evals += [(f"shift {shift_label(label, a, x)}", shift_views, e.shift_episodes,
+                       label) for a, x in e.shifts]  # fmt: skip
+        for ablation, nv, n_eps, label in evals:
             eps, per_task = n_tasks * nv * n_eps, nv * n_eps
             probing = v == "icwm" and ablation != "no_context"
             probe_steps = e.harness.n_probes * t.model.clip_steps if probing else 0
@@ -168,17 +183,18 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
             if ablation.startswith("shift "):
                 name = f"shift_{ablation.removeprefix('shift ')}"
             elif ablation == "none":
-                name = f"eval_{run}"
+                name = f"eval_{label}"
             else:  # the one-seed quickstart's names, as plan() gives them
-                name = f"ablation_{ablation}" if run == v else f"ablation_{run}_{ablation}"
+                name = f"ablation_{ablation}" if label == v else f"ablation_{label}_{ablation}"
             add(name, f"checkpoints/{run}", f"results/{name.removeprefix('eval_')}.jsonl",
                 f"{eps} episodes ({n_tasks} tasks x {nv} views x {n_eps}), <= {steps} "
                 f"steps, {renders} frames", both("physics", steps), both("render", renders),
                 both("reset", 2 * eps), (replans * infer[0], replans * infer[1]))  # fmt: skip
     add("report", "results/*.jsonl", f"{root}/report.md", "tables with intervals", (5.0, 5.0))
     workers = max(1, d.render.workers or 2)
-    return [dataclasses.replace(p, cpu_s=p.cpu_s / workers if p.name.startswith(
-        ("render", "probe", "eval", "ablation")) else p.cpu_s) for p in plans]  # fmt: skip
+    parallel = ("render", "probe", "tcp_probes", "eval", "ablation", "shift")
+    return [dataclasses.replace(p, cpu_s=p.cpu_s / workers if p.name.startswith(parallel)
+                                else p.cpu_s) for p in plans]  # fmt: skip
 
 
 def _fmt(s: float) -> str:

@@ -3,7 +3,8 @@
 One registry, each name once: ``tiny`` (CI), ``cpu`` (the quickstart), ``cpu-large``,
 ``gpu`` (the paper's scale of data; not runnable here), ``science`` (several seeds and
 camera settings: the benchmark of docs/science.md), ``science-camera`` (the same with
-the camera-estimate recipe), ``keypoints`` (perfect keypoints),
+the camera-estimate recipe), ``science-geometry`` (that, with icwm also read through its
+clips' geometry), ``keypoints`` (perfect keypoints),
 and the LIBERO and Qwen presets.
 """
 
@@ -376,5 +377,17 @@ PRESETS["science-camera"] = _rep(
         )
     ),
     preset="science-camera",
+)
+# science-camera, and every icwm checkpoint read a second time with its clips' geometry
+# ("icwm_geo", docs/science.md "The clips' geometry"): a TCP detector trained on the
+# run's own demo frames and probe clips (re-recorded with keypoints) finds the tool in the
+# clips, and the azimuth that explains its motion under the clips' commands replaces the
+# learned estimate's, which leans back into the trained range at new views. The trained
+# models are science-camera's own (the same stage hashes); mv, exp and exp_ray unchanged.
+PRESETS["science-geometry"] = _rep(
+    PRESETS["science-camera"],
+    out="runs/science-geometry",
+    train=PRESETS["science-camera"].train.replace(tcp_detector_steps=3000),
+    preset="science-geometry",
 )
 register("run", PRESETS)  # names unique across commands (icwm.registry)

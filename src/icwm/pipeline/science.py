@@ -14,7 +14,7 @@ from pathlib import Path
 from icwm.eval.results import EpisodeRecord, iter_records
 from icwm.eval.stats import Rate, rate
 from icwm.pipeline.config import PipelineConfig
-from icwm.pipeline.steps import Layout, runs
+from icwm.pipeline.steps import GEO_MODEL, Layout, models
 
 GAP_AZIMUTHS = (135.0, 225.0)  # the 120-240 gap: no training view within 45 degrees
 
@@ -34,10 +34,15 @@ def _rate(records: list[EpisodeRecord], split: str | None = None, azimuths=None)
 
 
 def _by_variant(cfg: PipelineConfig, paths_of) -> dict[str, dict[int, list[EpisodeRecord]]]:
+    """{model: {seed: records}}: the variants, then icwm_geo where the run has it."""
     out: dict[str, dict[int, list[EpisodeRecord]]] = {}
-    for v, seed, run in runs(cfg):
-        out.setdefault(v, {})[seed] = _records(paths_of(run))
+    for m, seed, name in models(cfg):
+        out.setdefault(m, {})[seed] = _records(paths_of(name))
     return out
+
+
+def _icwm_models(recs: dict) -> list[str]:
+    return [m for m in ("icwm", GEO_MODEL) if m in recs]
 
 
 def nominal_records(cfg: PipelineConfig, lay: Layout, ablation: str = "none"):
@@ -77,13 +82,16 @@ def seed_table(cfg: PipelineConfig, lay: Layout) -> list[str]:
             f"{_rate(pooled, azimuths=gap).pct_ci()} | {_spread(per_seed, split='unseen')} |"
         )
     for ablation in cfg.eval.ablations:
-        per_seed = nominal_records(cfg, lay, ablation).get("icwm", {})
-        pooled = _pooled(per_seed)
-        if pooled:
-            lines.append(
-                f"| icwm {ablation.replace('_', ' ')} | - | {_rate(pooled, 'unseen').pct_ci()} | "
-                f"{_rate(pooled, azimuths=gap).pct_ci()} | {_spread(per_seed, split='unseen')} |"
-            )
+        by_model = nominal_records(cfg, lay, ablation)
+        for m in _icwm_models(by_model):
+            per_seed = by_model[m]
+            pooled = _pooled(per_seed)
+            if pooled:
+                lines.append(
+                    f"| {m} {ablation.replace('_', ' ')} | - | "
+                    f"{_rate(pooled, 'unseen').pct_ci()} | {_rate(pooled, azimuths=gap).pct_ci()}"
+                    f" | {_spread(per_seed, split='unseen')} |"
+                )
     return lines
 
 
@@ -91,7 +99,8 @@ def shift_table(cfg: PipelineConfig, lay: Layout) -> list[str]:
     """Success at each configuration no training view had, on the shift azimuths."""
     if not cfg.eval.shifts:
         return []
-    variants = list(cfg.train.variants)
+    variants = list(dict.fromkeys(m for m, _, _ in models(cfg)))
+    diffs = [m for m in ("icwm", GEO_MODEL) if m in variants] if "mv" in variants else []
     offsets = cfg.data.azimuth_offsets or (0.0,) * len(cfg.camera_settings)
     settings = ", ".join(
         f"({e:g} deg, {d:g} m, {f:g} deg" + (f", azimuths {o:+g} deg)" if o else ")")
@@ -101,19 +110,17 @@ def shift_table(cfg: PipelineConfig, lay: Layout) -> list[str]:
         f"At the `{cfg.eval.shift_azimuths}` azimuths, {cfg.eval.shift_episodes} episodes per "
         f"view and seed. Training saw (elevation, distance, field of view): {settings}.",
         "",
-        "| camera | " + " | ".join(variants) + " | icwm - mv |",
-        "|---|" + "---|" * (len(variants) + 1),
+        "| camera | " + " | ".join(variants + [f"{m} - mv" for m in diffs]) + " |",
+        "|---|" + "---|" * (len(variants) + len(diffs)),
     ]
     for axis, value in cfg.eval.shifts:
         recs = shift_records(cfg, lay, axis, value)
         rates = {v: _rate(_pooled(recs.get(v, {}))) for v in variants}
-        diff = "-"
-        if {"icwm", "mv"} <= set(rates) and rates["icwm"].trials and rates["mv"].trials:
-            diff = f"{100 * (rates['icwm'].rate - rates['mv'].rate):+.1f}"
-        lines.append(
-            f"| {axis} = {value:g} | " + " | ".join(rates[v].pct_ci() for v in variants)
-            + f" | {diff} |"
-        )  # fmt: skip
+        cells = [rates[v].pct_ci() for v in variants]
+        for m in diffs:
+            ok = rates[m].trials and rates["mv"].trials
+            cells.append(f"{100 * (rates[m].rate - rates['mv'].rate):+.1f}" if ok else "-")
+        lines.append(f"| {axis} = {value:g} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -122,11 +129,23 @@ def _verdict(ok: bool) -> str:
 
 
 def target_lines(cfg: PipelineConfig, lay: Layout) -> list[str]:
-    """The science issue's targets, each with the measured numbers it was judged on."""
+    """The science issue's targets, each with the measured numbers it was judged on: for
+    icwm, and for icwm_geo (the same checkpoints read with their clips' geometry) under its
+    own heading where the run has it."""
     recs = {v: _pooled(s) for v, s in nominal_records(cfg, lay).items()}
-    if not {"icwm", "mv"} <= set(recs) or not recs["icwm"]:
+    chosen = [m for m in _icwm_models(recs) if recs[m]]
+    if "mv" not in recs or not chosen:
         return []
-    icwm_u, mv_u = _rate(recs["icwm"], "unseen"), _rate(recs["mv"], "unseen")
+    if chosen == ["icwm"]:
+        return _targets_for(cfg, lay, recs, "icwm")
+    out = []
+    for m in chosen:
+        out += [f"{m}:", "", *_targets_for(cfg, lay, recs, m), ""]
+    return out[:-1]
+
+
+def _targets_for(cfg: PipelineConfig, lay: Layout, recs: dict, model: str) -> list[str]:
+    icwm_u, mv_u = _rate(recs[model], "unseen"), _rate(recs["mv"], "unseen")
     out = []
     ok = icwm_u.rate >= mv_u.rate + 0.15 and icwm_u.low > mv_u.high
     line = f"- unseen azimuths, ICWM >= MV + 15 with disjoint intervals: {icwm_u.pct_ci()} vs "
@@ -139,21 +158,21 @@ def target_lines(cfg: PipelineConfig, lay: Layout) -> list[str]:
         )
     for axis, value in cfg.eval.shifts:
         s = {v: _pooled(r) for v, r in shift_records(cfg, lay, axis, value).items()}
-        if s.get("icwm") and s.get("mv"):
-            a, b = _rate(s["icwm"]), _rate(s["mv"])
+        if s.get(model) and s.get("mv"):
+            a, b = _rate(s[model]), _rate(s["mv"])
             out.append(
                 f"- {axis} = {value:g}, ICWM >= MV + 10: {a.pct()} vs {b.pct()}: "
                 f"{_verdict(a.rate >= b.rate + 0.10)}"
             )
-    g = _rate(recs["icwm"], azimuths=set(GAP_AZIMUTHS))
+    g = _rate(recs[model], azimuths=set(GAP_AZIMUTHS))
     out.append(f"- 135 + 225, ICWM > 30 %: {g.pct_ci()}: {_verdict(g.rate > 0.30)}")
-    seen = _rate(recs["icwm"], "seen")
+    seen = _rate(recs[model], "seen")
     drop = 100 * (seen.rate - icwm_u.rate)
     out.append(
         f"- ICWM seen-to-unseen drop <= 15 points: {seen.pct()} -> {icwm_u.pct()} "
         f"({drop:.1f}): {_verdict(drop <= 15)}"
     )
-    abl = {a: _pooled(nominal_records(cfg, lay, a).get("icwm", {})) for a in cfg.eval.ablations}
+    abl = {a: _pooled(nominal_records(cfg, lay, a).get(model, {})) for a in cfg.eval.ablations}
     if abl.get("false_context") and abl.get("no_context"):
         f, n = _rate(abl["false_context"], "unseen"), _rate(abl["no_context"], "unseen")
         out.append(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -42,6 +43,15 @@ class Layout:
     def qwen_tiny(self) -> Path:
         return self.root / "qwen-tiny"
 
+    @property
+    def tcp_probes(self) -> Path:
+        """The run's probe pools recorded again with keypoints (the TCP detector's data)."""
+        return self.root / "tcp_probes"
+
+    @property
+    def tcp_detector(self) -> Path:
+        return self.root / "tcp_detector"
+
     def run_dir(self, run: str) -> Path:
         """A training run by its name (``run_name``: the variant, or variant_s<seed>)."""
         return self.root / "checkpoints" / run
@@ -73,6 +83,18 @@ def run_name(cfg: PipelineConfig, variant: str, seed: int) -> str:
 def runs(cfg: PipelineConfig) -> list[tuple[str, int, str]]:
     """Every training run as (variant, seed, run name), seeds inner."""
     return [(v, s, run_name(cfg, v, s)) for v in cfg.train.variants for s in cfg.train.seeds]
+
+
+GEO_MODEL, GEO_SUFFIX = "icwm_geo", "_clips_geometry"
+
+
+def models(cfg: PipelineConfig) -> list[tuple[str, int, str]]:
+    """Every evaluated model as (name, seed, results name): the runs, then each icwm run
+    read with its clips' geometry ("icwm_geo", ``train.tcp_detector_steps``)."""
+    out = runs(cfg)
+    if cfg.train.tcp_detector_steps:
+        out += [(GEO_MODEL, s, run + GEO_SUFFIX) for v, s, run in runs(cfg) if v == "icwm"]
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,28 +269,34 @@ def _eval_hashed(e_cfg) -> dict[str, Any]:
 
 def eval_config(
     cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = "none",
-    run: str | None = None, shift: tuple[str, float] | None = None,
+    run: str | None = None, shift: tuple[str, float] | None = None, geometry: bool = False,
 ):  # fmt: skip
     """Evaluate run ``run`` (default: the variant's only run) as ``variant``: on the eval
     azimuths at the nominal camera, or with one ``shift`` (axis, value) of the camera on
-    the shift azimuths (a configuration no training view had)."""
+    the shift azimuths (a configuration no training view had). ``geometry``: an icwm run
+    read with its clips' geometry (ray_source clips_geometry), as model "icwm_geo"."""
     from icwm.envs.psi import CameraConfig
 
     e, r = cfg.eval, cfg.data.render
     run = run or variant
+    name = run + GEO_SUFFIX if geometry else run
     # elevation None: the checkpoint's, which is the nominal unless render moved it
     elevation = None if r.elevation_deg == CameraConfig.elevation_deg else r.elevation_deg
     camera = {"elevation_deg": elevation, "distance": r.distance, "fovy_deg": r.fovy_deg}
     if shift is None:
         azimuths = e.harness.azimuths if ablation == "none" else e.ablation_azimuths
-        episodes, out = e.harness.episodes, lay.results(run, ablation)
+        episodes, out = e.harness.episodes, lay.results(name, ablation)
     else:
         camera[shift[0]] = shift[1]
-        azimuths, episodes, out = e.shift_azimuths, e.shift_episodes, lay.shift_results(run, *shift)
+        azimuths, episodes = e.shift_azimuths, e.shift_episodes
+        out = lay.shift_results(name, *shift)
+    extra = {}
+    if geometry:
+        extra = {"ray_source": "clips_geometry", "tcp_detector": str(lay.tcp_detector)}
     return dataclasses.replace(
         e.harness, checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,
-        episodes=episodes, ablation=ablation, **camera, label=variant, out=str(out),
-        backend=eval_backend(cfg),
+        episodes=episodes, ablation=ablation, **camera, label=GEO_MODEL if geometry else variant,
+        out=str(out), backend=eval_backend(cfg), **extra,
     )  # fmt: skip
 
 
@@ -350,6 +378,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                 )
             )
 
+    h_views = h_data  # what the demo views and probe pools hold
     f_cfg = tokenizer_config(cfg, lay)
     h_tok = config_hash("tokenizer", h_collect, hashed_fields(f_cfg))
     stages.append(Stage("tokenizer", h_tok, lambda: fit(f_cfg), _rm(lay.tokenizer)))
@@ -370,6 +399,10 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                   _rm(lay.qwen_tiny))
         )  # fmt: skip
 
+    h_detector = None
+    if cfg.train.tcp_detector_steps:
+        h_detector = _tcp_detector_stages(cfg, lay, h_views, stages)
+
     # Each model is evaluated right after it is trained, so a long run shows its first
     # numbers early; the ablations (of icwm) come after its main evaluation, then the
     # configurations no training view had.
@@ -386,29 +419,86 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
         )
         evals = [("none", None)] + [(a, None) for a in cfg.eval.ablations if v == "icwm"]
         evals += [("none", shift) for shift in cfg.eval.shifts]
-        for ablation, shift in evals:
-            e_cfg = eval_config(cfg, lay, v, ablation, run, shift)
-            results = Path(e_cfg.out)
-            if shift is not None:
-                name = f"shift_{shift_label(run, *shift)}"
-            else:
-                name = f"eval_{run}" if ablation == "none" else f"ablation_{run}_{ablation}"
-                if run == v and ablation != "none":
-                    name = f"ablation_{ablation}"  # the one-seed quickstart's stage names
-            stages.append(
-                Stage(
-                    name,
-                    config_hash("eval", h_train, _eval_hashed(e_cfg)),
-                    lambda e_cfg=e_cfg: evaluate(e_cfg),
-                    _rm(results, results.parent / "gifs" / f"{v}_{ablation}_random"),
+        readings = [False] + ([True] if v == "icwm" and h_detector else [])
+        for geometry in readings:  # icwm_geo: the same checkpoint, after the plain one
+            for ablation, shift in evals:
+                e_cfg = eval_config(cfg, lay, v, ablation, run, shift, geometry)
+                results = Path(e_cfg.out)
+                label = run + GEO_SUFFIX if geometry else run
+                if shift is not None:
+                    name = f"shift_{shift_label(label, *shift)}"
+                else:
+                    name = f"eval_{label}" if ablation == "none" else f"ablation_{label}_{ablation}"
+                    if label == v and ablation != "none":
+                        name = f"ablation_{ablation}"  # the one-seed quickstart's stage names
+                parts = ("eval", h_train, h_detector) if geometry else ("eval", h_train)
+                stages.append(
+                    Stage(
+                        name,
+                        config_hash(*parts, _eval_hashed(e_cfg)),
+                        lambda e_cfg=e_cfg: evaluate(e_cfg),
+                        _rm(results, results.parent / "gifs" / f"{e_cfg.label}_{ablation}_random"),
+                    )
                 )
-            )
     return stages
+
+
+def _tcp_detector_stages(cfg: PipelineConfig, lay: Layout, h_views: str, stages: list) -> str:
+    """Append the keypoint re-probe of every probe stage and the TCP detector's training;
+    returns the detector's digest."""
+    from icwm.data.rendering import probe
+    from icwm.train.tcp_detector import TcpDetectorConfig, train_tcp_detector
+
+    settings = cfg.camera_settings
+    h = h_views
+    for k in range(len(settings)):
+        suffix = "" if len(settings) == 1 else f"_{k}"
+        keys = None if len(settings) == 1 else setting_keys(cfg, k)
+        job = dataclasses.replace(
+            probe_config(cfg, lay, k), path=str(lay.tcp_probes), modes="both",
+            scene_from=str(lay.dataset),
+        )  # fmt: skip
+        h = config_hash("tcp_probes", h, hashed_fields(job))
+
+        def work(job=job) -> None:
+            side_dataset(lay.dataset, lay.tcp_probes)
+            probe(job)
+
+        stages.append(Stage(f"tcp_probes{suffix}", h, work, _clear_pools(lay.tcp_probes, keys)))
+    d_cfg = TcpDetectorConfig(
+        dataset=str(lay.dataset), out=str(lay.tcp_detector), probe_datasets=(str(lay.tcp_probes),),
+        image_size=cfg.data.render.image_size, steps=cfg.train.tcp_detector_steps,
+        threads=cfg.train.threads, seed=cfg.train.shared_seed,
+    )  # fmt: skip
+    h = config_hash("tcp_detector", h, hashed_fields(d_cfg))
+    stages.append(
+        Stage("tcp_detector", h, lambda: train_tcp_detector(d_cfg), _rm(lay.tcp_detector))
+    )
+    return h
+
+
+def side_dataset(dataset: Path, side: Path) -> None:
+    """Make ``side`` a dataset with ``dataset``'s collect and render settings and no probe
+    pools, so pools recorded there match the dataset's scenes (a no-op once it exists)."""
+    from icwm.data.store import MANIFEST
+    from icwm.io import write_json_atomic
+
+    if (side / MANIFEST).is_file():
+        return
+    manifest = json.loads((dataset / MANIFEST).read_text())
+    manifest["settings"] = {
+        k: v for k, v in manifest.get("settings", {}).items() if not k.startswith("probe/")
+    }
+    side.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(side / MANIFEST, manifest)
 
 
 def result_files(cfg: PipelineConfig, lay: Layout) -> list[Path]:
     """The results files the report reads (nominal camera), main runs first."""
-    files = [lay.results(run) for _, _, run in runs(cfg)]
+    files = [lay.results(name) for _, _, name in models(cfg)]
     return files + [
-        lay.results(run, a) for v, _, run in runs(cfg) if v == "icwm" for a in cfg.eval.ablations
+        lay.results(name, a)
+        for m, _, name in models(cfg)
+        if m in ("icwm", GEO_MODEL)
+        for a in cfg.eval.ablations
     ]

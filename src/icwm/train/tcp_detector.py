@@ -10,9 +10,12 @@ never an input, the rendered point a training target only, as for the encoder.
 
     icwm train tcp-detector --dataset runs/x/dataset --out runs/x/tcp_detector
 
-Measured 2026-12-24 (2 cores, 3000 steps, 5.8 min): 0.33 px training L1; on fresh probe
-clips at 135 / 225 degrees (no training camera within 8 degrees) the point is 1.0 / 0.9
-px off and its motion 0.9 / 0.8 px, and 5 clips give the azimuth to 7.7 / 5.9 degrees.
+Measured 2026-12-24 (`icwm train tcp-detector --dataset runs/sci-nc/dataset
+--probe-datasets runs/geotr/dataset --threads 2`, 3000 steps, 6.1 min on 2 busy cores;
+runs/geotr holds 1000 keypoint probe clips at each nominal training azimuth): 0.24 px
+held out. On fresh clips at 135 / 225 degrees (``benchmarks/clips_geometry_error.py``)
+the point is 0.92 / 0.85 px off and its motion 0.89 / 0.61 px, and 5 clips give the
+azimuth to 5.6 / 5.2 degrees (the true points: 2.5 / 2.4).
 """
 
 from __future__ import annotations

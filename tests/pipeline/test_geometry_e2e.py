@@ -1,0 +1,97 @@
+"""``train.tcp_detector_steps`` (the science-geometry preset's addition) end to end on the
+tiny preset's sizes: the run's probe pools are recorded again with keypoints (the same
+clips), a TCP detector trains on them, every icwm checkpoint is evaluated a second time
+as icwm_geo through its clips' geometry, and the report shows it beside icwm. Asserts
+structure, not success."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from icwm.data.store import EpisodeStore
+from icwm.errors import UserError
+from icwm.pipeline import PRESETS, run_pipeline
+from icwm.pipeline.science import nominal_records
+from icwm.pipeline.steps import GEO_MODEL, Layout, plan
+
+
+def _tiny(out, **train):
+    tiny = PRESETS["tiny"]
+    model = tiny.train.model.with_small(
+        ray_estimate=True, ray_estimate_form="camera", ray_policy_input="noisy_camera"
+    )
+    return dataclasses.replace(
+        tiny,
+        out=str(out),
+        train=tiny.train.replace(variants=("mv", "icwm"), model=model, **train),
+        eval=dataclasses.replace(
+            tiny.eval,
+            ablations=("no_context",),
+            shifts=(("elevation_deg", 50.0),),
+            shift_azimuths="30",
+            shift_episodes=1,
+        ),  # fmt: skip
+        preset="geometry-tiny",
+    )
+
+
+@pytest.fixture(scope="module")
+def geometry_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("geometry") / "run"
+    cfg = _tiny(out, tcp_detector_steps=3)
+    return cfg, Layout(out), run_pipeline(cfg)
+
+
+def test_the_detector_reads_the_runs_own_clips_with_their_keypoints(geometry_run):
+    _, lay, _ = geometry_run
+    own, again = EpisodeStore(lay.dataset), EpisodeStore(lay.tcp_probes)
+    keys = own.probe_keys("random")
+    assert keys and again.probe_keys("random") == keys
+    for key in keys:
+        a, b = own.read_probes("random", key, "rgb"), again.read_probes("random", key, "rgb")
+        assert np.array_equal(a.actions, b.actions) and np.array_equal(a.start_obs, b.start_obs)
+        assert again.read_probes("random", key, "keypoints").start_obs.shape[-1] == 2
+    meta = json.loads((lay.tcp_detector / "tcp_detector.json").read_text())
+    assert meta["probe_frames"] == 2 * sum(len(own.read_probes("random", k).actions) for k in keys)
+
+
+def test_icwm_is_evaluated_again_through_its_clips_geometry(geometry_run):
+    cfg, lay, _ = geometry_run
+    plain = [json.loads(x) for x in lay.results("icwm").read_text().splitlines()]
+    geo = [json.loads(x) for x in lay.results("icwm_clips_geometry").read_text().splitlines()]
+    assert {r["model"] for r in geo} == {GEO_MODEL} and {r["model"] for r in plain} == {"icwm"}
+    assert len(geo) == len(plain)
+    assert lay.results("icwm_clips_geometry", "no_context").exists()
+    assert lay.shift_results("icwm_clips_geometry", "elevation_deg", 50.0).exists()
+    assert set(nominal_records(cfg, lay)) == {"mv", "icwm", GEO_MODEL}
+    text = (lay.root / "analysis_quickstart.md").read_text()
+    assert f"| {GEO_MODEL} |" in text and f"| {GEO_MODEL} no context |" in text
+    assert f"{GEO_MODEL}:" in text  # its own targets, beside icwm's
+
+
+def test_the_plain_stages_keep_their_hashes(tmp_path):
+    with_geo = plan(_tiny(tmp_path, tcp_detector_steps=3), Layout(tmp_path))
+    without = {s.name: s.digest for s in plan(_tiny(tmp_path), Layout(tmp_path))}
+    extra = [s.name for s in with_geo if s.name not in without]
+    assert all(s.digest == without[s.name] for s in with_geo if s.name in without)
+    assert extra[0] == "tcp_probes" and "tcp_detector" in extra
+    assert "eval_icwm_clips_geometry" in extra
+    assert "ablation_icwm_clips_geometry_no_context" in extra
+
+
+@pytest.mark.parametrize(
+    "change, missing",
+    [
+        ({"variants": ("mv",)}, "icwm in train.variants"),
+        ({"model": PRESETS["tiny"].train.model}, "ray_estimate_form camera"),
+    ],
+)
+def test_the_geometry_needs_an_icwm_camera_estimate(tmp_path, change, missing):
+    cfg = _tiny(tmp_path)
+    with pytest.raises(UserError, match=f"missing: .*{missing}"):
+        dataclasses.replace(cfg, train=cfg.train.replace(tcp_detector_steps=3, **change),
+                            eval=dataclasses.replace(cfg.eval, ablations=()))  # fmt: skip
