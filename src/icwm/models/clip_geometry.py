@@ -18,8 +18,9 @@ simulator's true TCP points this reads 135 and 225 degrees to 2.5 and 2.4 degree
 clips, unbiased (2026-12-24, ``benchmarks/clips_geometry_error.py``, docs/science.md).
 
 What it needs from the image is where the TCP is, to a fraction of a pixel: the clips move
-it ~3.3 px (64 px images), so the policy's frozen 16-keypoint encoder (~2 px off on probe
-frames) is too coarse. ``TcpDetector`` is a separate small network trained to regress the
+it ~3.3 px (64 px images), so the policy's frozen 16-keypoint encoder is too coarse (a head
+on its keypoints, trained on demo and probe frames, is 1.3 px off and its motion 1.7 px;
+2026-12-24). ``TcpDetector`` is a separate small network trained to regress the
 rendered TCP point (``icwm train tcp-detector``); it reads only images, never the camera.
 """
 

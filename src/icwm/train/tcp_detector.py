@@ -8,14 +8,15 @@ the training views and, where the dataset's probe pools were recorded with keypo
 (``icwm data probe --modes both``), of their start and end frames as well: the camera is
 never an input, the rendered point a training target only, as for the encoder.
 
-    icwm train tcp-detector --dataset runs/x/dataset --out runs/x/tcp_detector
+    icwm train tcp-detector --dataset runs/x/dataset --probe-datasets runs/x/tcp_probes \
+        --out runs/x/tcp_detector
 
-Measured 2026-12-24 (`icwm train tcp-detector --dataset runs/sci-nc/dataset
---probe-datasets runs/geotr/dataset --threads 2`, 3000 steps, 6.1 min on 2 busy cores;
-runs/geotr holds 1000 keypoint probe clips at each nominal training azimuth): 0.24 px
-held out. On fresh clips at 135 / 225 degrees (``benchmarks/clips_geometry_error.py``)
-the point is 0.92 / 0.85 px off and its motion 0.89 / 0.61 px, and 5 clips give the
-azimuth to 5.6 / 5.2 degrees (the true points: 2.5 / 2.4).
+Measured 2026-12-24 (the science-geometry preset's stage: 3000 steps on 8448 demo frames
+and the run's 40 000 probe clips, 320 s on 2 threads, load 2): 0.28 px held out. On fresh
+clips at 135 / 225 degrees, where no training camera was within 8 degrees
+(``benchmarks/clips_geometry_error.py``), the point is 0.36 / 0.31 px off and its motion
+0.51 / 0.46 px, and 5 clips give the azimuth to 3.9 / 3.7 degrees (the simulator's true
+points: 2.5 / 2.4; the learned estimate: 13.4 / 11.9, leaning back into the trained range).
 """
 
 from __future__ import annotations

@@ -1,0 +1,79 @@
+"""How well do the clips' geometry and a TCP detector name the camera azimuth? (issue 17)
+
+For every probe pool of a dataset recorded with keypoints (``icwm data probe --modes
+both``), draws N clips at random (100 draws) and prints the azimuth error of
+``orbit_view_from_clips`` read from the simulator's true TCP points and, with
+``--tcp-detector``, from the detector's, beside the detector's point and motion errors in
+pixels. The pools' views need not be training views: that is the point.
+
+    icwm data probe --path runs/geo/dataset --azimuths 90,120,135,225 --n-probes 200 \\
+        --probes-per-scene 5 --image-size 64 --modes both --task reach_red_block
+    python benchmarks/clips_geometry_error.py --data runs/geo/dataset \\
+        --tcp-detector runs/sci-nc/tcp_detector --n-context 5 16
+
+(A fresh dataset needs its `icwm_dataset.json`: copy the run's and drop its
+`probe/random` settings.) Measured 2026-12-24 in docs/science.md ("The clips' geometry").
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--tcp-detector", type=Path, default=None)
+    ap.add_argument("--n-context", type=int, nargs="+", default=[5])
+    ap.add_argument("--draws", type=int, default=100)
+    ap.add_argument("--strategy", default="random")
+    args = ap.parse_args()
+
+    from icwm.data.store import EpisodeStore
+    from icwm.models.clip_geometry import TcpDetector, orbit_view_from_clips
+
+    torch.set_num_threads(1)
+    store = EpisodeStore(args.data)
+    detector = TcpDetector.load(args.tcp_detector) if args.tcp_detector else None
+    rng = np.random.default_rng(0)
+    for key in store.probe_keys(args.strategy):
+        kp = store.read_probes(args.strategy, key, "keypoints")
+        cam = kp.psi["camera"]
+        fovy = torch.full((args.draws,), math.radians(cam["fovy_deg"]))
+        moves = np.asarray(kp.actions)[:, :, :3].sum(1)
+        sources = {"true": (np.asarray(kp.start_obs)[:, 0], np.asarray(kp.end_obs)[:, 0])}
+        line = key[:24]
+        if detector is not None:
+            rgb = store.read_probes(args.strategy, key, "rgb")
+            as_t = lambda im: torch.from_numpy(np.ascontiguousarray(np.moveaxis(im, -1, 1)))  # noqa: E731
+            s = detector.points(as_t(rgb.start_obs)).numpy()
+            e = detector.points(as_t(rgb.end_obs)).numpy()
+            ts, te = sources["true"]
+            px = np.abs(s - ts).mean() * 32
+            motion = np.abs((e - s) - (te - ts)).mean() * 32
+            line += f"  detector: point {px:.2f} px, motion {motion:.2f} px"
+            line += f" (true motion {np.abs(te - ts).mean() * 32:.2f} px)"
+            sources["detector"] = (s, e)
+        print(line, flush=True)
+        for n in args.n_context:
+            for name, (s, e) in sources.items():
+                pick = np.stack([rng.choice(len(s), n, replace=False) for _ in range(args.draws)])
+                t = lambda a: torch.from_numpy(a[pick]).float()  # noqa: E731, B023
+                az, _ = orbit_view_from_clips(
+                    t(s), t(e - s), t(moves), torch.ones(args.draws, n, dtype=torch.bool), fovy
+                )
+                err = (np.degrees(az.numpy()) - cam["azimuth_deg"] + 180) % 360 - 180
+                print(
+                    f"  N={n:2d} {name:8s} azimuth error {np.abs(err).mean():5.1f} deg "
+                    f"(median signed {np.median(err):+5.1f})",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()
