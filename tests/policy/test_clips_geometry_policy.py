@@ -49,6 +49,20 @@ def test_without_clips_the_estimate_keeps_its_own_azimuth():
     assert math.isnan(float(policy._clips_azimuth()))
 
 
+def test_each_step_row_carries_the_clips_azimuth_for_the_server_to_batch():
+    from support.synthetic_models import ENV
+
+    model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="camera")
+    policy = ModelPolicy(model, TOKENIZER, ray_source="clips_geometry", tcp_detector=_detector(),
+                         ablation="no_context")  # fmt: skip
+    obs = {"keypoints": np.zeros((ENV.n_keypoints, 2), np.float32)}
+    row, _ = policy.step_inputs(obs, "reach the red block")
+    assert row["camera_azimuth"].shape == (1,) and math.isnan(float(row["camera_azimuth"]))
+    assert policy.predict_action(obs, "reach the red block").shape[1] == 7
+    plain, _ = ModelPolicy(model, TOKENIZER, ablation="no_context").step_inputs(obs, "reach")
+    assert "camera_azimuth" not in plain
+
+
 def test_evaluation_needs_the_source_and_the_detector_together():
     with pytest.raises(UserError, match="go together"):
         EvalConfig(checkpoint="x", ray_source="clips_geometry")

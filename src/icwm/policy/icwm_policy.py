@@ -258,13 +258,20 @@ class ModelPolicy(Policy):
 
     def predict_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         """obs (env layout) -> actions [T, 7] in [-1, 1]."""
+        batch, cache = self.step_inputs(obs, instruction)
+        self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
+        ids = self.model.generate(batch, context_cache=cache)[0]
+        return self._decode(ids)
+
+    def step_inputs(self, obs: dict[str, np.ndarray], instruction: str):
+        """(the model's batch-1 row, its context cache or None) for one step: the query
+        (``query_batch``), this step's clips drawn with this policy's RNG, and with
+        ray_source "clips_geometry" the azimuth they give. The server batches these rows."""
         batch = self.query_batch(obs, instruction)
         cache = self._context(batch)
         if self.ray_source == "clips_geometry":
             batch["camera_azimuth"] = self._clips_azimuth()
-        self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
-        ids = self.model.generate(batch, context_cache=cache)[0]
-        return self._decode(ids)
+        return batch, cache
 
     def query_batch(self, obs: dict[str, np.ndarray], instruction: str) -> dict[str, Any]:
         """The model's batch-1 query row, without the context (``predict_action`` and the

@@ -64,11 +64,10 @@ def _model_row(policy: Any, obs: dict[str, np.ndarray], instruction: str):
 
     if type(policy) is not ModelPolicy or not isinstance(policy.model, SmallICWM):
         return None
-    try:
-        row = policy.query_batch(obs, instruction)
+    try:  # the query is checked (ValueError) before any clips are drawn
+        return policy.step_inputs(obs, instruction)
     except ValueError:
         return None  # predict_action names the problem
-    return row, policy._context(row)
 
 
 def _cat_caches(caches: list[Any]):
