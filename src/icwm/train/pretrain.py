@@ -47,7 +47,7 @@ class EncoderPretrainConfig:
     seed: int = 0
 
 
-def _frames(cfg: EncoderPretrainConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def keypoint_frames(cfg: EncoderPretrainConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """images uint8 [M, 3, H, W], keypoints [M, K*2], episode index [M]."""
     from icwm.data.dataset import resolve_views, stored_psis
     from icwm.data.store import DatasetError, EpisodeStore
@@ -88,7 +88,7 @@ def pretrain_encoder(cfg: EncoderPretrainConfig) -> Path:
     from icwm.io import write_json_atomic
 
     torch.manual_seed(cfg.seed)
-    x, y, ep = _frames(cfg)
+    x, y, ep = keypoint_frames(cfg)
     held = ep % 10 == 0
     if bool(held.all()):  # under 2 episodes in every 10 (a tiny dataset): hold out the last
         held = ep == ep.max() if ep.max() > ep.min() else torch.zeros_like(held)

@@ -77,7 +77,7 @@ def train_tcp_detector(cfg: TcpDetectorConfig) -> Path:
     reports their error in pixels. Returns ``out``."""
     from tqdm.auto import tqdm
 
-    from icwm.train.pretrain import EncoderPretrainConfig, _frames
+    from icwm.train.pretrain import EncoderPretrainConfig, keypoint_frames
 
     torch.manual_seed(cfg.seed)
     if cfg.threads:
@@ -86,7 +86,7 @@ def train_tcp_detector(cfg: TcpDetectorConfig) -> Path:
         dataset=cfg.dataset, out=cfg.out, views=cfg.views, image_size=cfg.image_size,
         max_frames=cfg.max_frames,
     )  # fmt: skip
-    x, y, ep = _frames(demo)
+    x, y, ep = keypoint_frames(demo)
     images, points, held = [x], [y[:, 2 * TCP : 2 * TCP + 2]], [ep % 10 == 0]
     for path in (cfg.dataset, *cfg.probe_datasets):
         more_x, more_y = _probe_frames(path)
