@@ -132,14 +132,28 @@ class RayEstimator(nn.Module):
         motion: torch.Tensor | None = None,
         moves: torch.Tensor | None = None,
         valid: torch.Tensor | None = None,
+        azimuth: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """query features [B, F] (the first 2K: the keypoints' (x, y)); the clips' tensors,
-        or None for a model without clips."""
+        or None for a model without clips. ``azimuth`` [B] (radians; NaN rows keep the
+        estimate's): a "camera" estimate with its azimuth replaced (clips_geometry)."""
         out = self.raw(query, motion, moves, valid)
-        if self.form == "camera":
-            points = query[:, : 2 * self.n_points].reshape(len(query), self.n_points, 2)
-            return orbit_rays(decode_camera(out), points, self.image_size, self.align_corners)
-        return out.view(len(query), self.n_points, RAY_CHANNELS)
+        if self.form != "camera":
+            if azimuth is not None:
+                raise ValueError(
+                    "an azimuth for the estimate (ray_source='clips_geometry') needs a model "
+                    "trained with ray_estimate_form='camera'"
+                )
+            return out.view(len(query), self.n_points, RAY_CHANNELS)
+        camera = decode_camera(out)
+        if azimuth is not None:
+            azimuth = azimuth.to(camera["azimuth"].dtype)
+            camera["azimuth"] = torch.where(azimuth.isnan(), camera["azimuth"], azimuth)
+        return orbit_rays(camera, self.points(query), self.image_size, self.align_corners)
+
+    def points(self, query: torch.Tensor) -> torch.Tensor:
+        """The query's keypoints [B, K, 2] from its features [B, F]."""
+        return query[:, : 2 * self.n_points].float().reshape(len(query), self.n_points, 2)
 
     def raw(self, query, motion=None, moves=None, valid=None) -> torch.Tensor:
         """The head's output: [B, 6K] rays, or [B, 5] camera (``decode_camera``)."""
@@ -148,3 +162,24 @@ class RayEstimator(nn.Module):
         else:
             summary = self.pool_clips(motion.to(query.dtype), moves.to(query.dtype), valid)
         return self.head(torch.cat([query, summary], dim=-1))
+
+
+def noisy_camera_rays(
+    camera_params: torch.Tensor | None, noise: tuple[float, ...], points: torch.Tensor,
+    size: int, align_corners: bool,
+) -> torch.Tensor:  # fmt: skip
+    """Rays [B, K, 6] at ``points`` [B, K, 2] of the true cameras ``camera_params`` [B, 4]
+    (azimuth, elevation, distance, fovy; radians and metres) moved by Gaussian noise of
+    std ``noise`` (degrees, degrees, metres, degrees): what an estimate's error looks like
+    (``ray_policy_input="noisy_camera"``)."""
+    if camera_params is None:
+        raise ValueError(
+            "ray_policy_input='noisy_camera' needs batch['camera_params'] [B, 4] "
+            "(icwm.train.batches.RayMapCollate adds it)"
+        )
+    az, el, dist, fov = noise
+    p = torch.as_tensor(camera_params, device=points.device).float()
+    std = p.new_tensor([math.radians(az), math.radians(el), dist, math.radians(fov)])
+    p = p + std * torch.randn_like(p)
+    camera = {"azimuth": p[:, 0], "elevation": p[:, 1], "distance": p[:, 2], "fovy": p[:, 3]}
+    return orbit_rays(camera, points, size, align_corners)

@@ -18,7 +18,6 @@ predict those rays (``icwm.models.ray_estimate``) and read the prediction there 
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import torch
@@ -30,7 +29,8 @@ from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration, clip_motion, context_jacobian
 from icwm.models.config import ModelConfig
 from icwm.models.encoders import ActionEmbedding, FusedClipEncoder, ObsEncoder
-from icwm.models.ray_estimate import RayEstimator, decode_camera, orbit_rays
+from icwm.models.ray_estimate import RayEstimator
+from icwm.models.small_rays import RayInputs
 from icwm.models.text import InstructionEmbedding, WordTokenizer, camera_text
 from icwm.models.transformer import KV, Decoder, concat_kv
 
@@ -38,7 +38,7 @@ from icwm.models.transformer import KV, Decoder, concat_kv
 CLIP, CLIP_START, CLIP_ACTION, CLIP_END, QUERY, INSTRUCTION, PROPRIO, ACTION = range(8)
 
 
-class SmallICWM(ActionModel):
+class SmallICWM(RayInputs, ActionModel):
     reads_context_pool = True  # encode_context accepts a shared pool + context_index
 
     def __init__(self, cfg: ModelConfig, tokenizer: Any):
@@ -229,36 +229,7 @@ class SmallICWM(ActionModel):
             self.obs_encoder.check(query, "query_obs")
             features = self.obs_encoder.encode(query)
         b = len(query)
-        ray_map = batch.get("ray_map")
-        point_rays = None
-        if self.variant == "exp_ray":  # the camera, as a ray map only (no camera words)
-            if ray_map is None:
-                raise ValueError(
-                    "an exp_ray model needs batch['ray_map'] [B, 6, H, W]: the Plücker ray "
-                    "map of each query's camera (icwm.envs.raymap.ray_map)"
-                )
-            point_rays = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
-        elif self.ray_estimator is not None and batch.get("true_ray_map") is not None:
-            # ModelPolicy(ray_source="truth"): the true rays in the estimate's place, the
-            # success a perfect estimate would buy (a diagnostic; it reveals psi)
-            true_map = as_tensor(batch["true_ray_map"], device)
-            point_rays = self.obs_encoder.rays_at_points(features, true_map)
-        elif self.ray_estimator is not None:
-            azimuth = batch.get("camera_azimuth")  # [B] rad (NaN: none), clips_geometry's
-            point_rays = self.estimate_rays(
-                features.float(), context, None if azimuth is None else as_tensor(azimuth, device)
-            )
-            if extras is not None and ray_map is not None:  # training: the true map, a target
-                true = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
-                true = true.to(point_rays.dtype)
-                extras["ray_loss"] = F.mse_loss(point_rays, true)
-                teacher = cfg.small.ray_policy_input
-                if teacher == "noisy_camera":  # a moved camera's rays: an estimate's error
-                    true = self.moved_camera_rays(features, batch).to(point_rays.dtype)
-                if teacher != "estimate":  # teacher input; the estimate (trained by
-                    # ray_loss alone) takes its place at evaluation
-                    noise = cfg.small.ray_truth_noise * torch.randn_like(true)
-                    point_rays = true + noise
+        point_rays = self._point_rays(features, batch, context, extras)
         obs = self.obs_encoder.tokens(features, point_rays, self.context_jacobian(context))
         obs = obs + self.type_embedding.weight[QUERY]
         ids, values = self.words.encode(
@@ -290,50 +261,6 @@ class SmallICWM(ActionModel):
         valid.append(torch.ones(b, 1, dtype=torch.bool, device=device))
         x = torch.cat(parts, dim=1)
         return x + self.tail_position.weight[: x.shape[1]], torch.cat(valid, dim=1)
-
-    def moved_camera_rays(self, features: torch.Tensor, batch: dict) -> torch.Tensor:
-        """Rays [B, K, 6] at the query's keypoints of its true camera (``camera_params``
-        [B, 4] from ``RayMapCollate``) moved by Gaussian noise of std ``ray_camera_noise``."""
-        if batch.get("camera_params") is None:
-            raise ValueError(
-                "ray_policy_input='noisy_camera' needs batch['camera_params'] [B, 4] "
-                "(icwm.train.batches.RayMapCollate adds it)"
-            )
-        params = as_tensor(batch["camera_params"], self.device).float()
-        az, el, dist, fov = self.cfg.small.ray_camera_noise
-        std = params.new_tensor([math.radians(az), math.radians(el), dist, math.radians(fov)])
-        p = params + std * torch.randn_like(params)
-        camera = {"azimuth": p[:, 0], "elevation": p[:, 1], "distance": p[:, 2], "fovy": p[:, 3]}
-        k = self.obs_encoder.n_points
-        points = features[:, : 2 * k].float().reshape(len(features), k, 2)
-        return orbit_rays(camera, points, self.cfg.image_size, self.cfg.obs_mode == "rgb")
-
-    def estimate_rays(
-        self,
-        features: torch.Tensor,
-        context: ContextCache | None,
-        azimuth: torch.Tensor | None = None,
-    ):
-        """Query features [B, F] -> estimated rays [B, K, 6], from the clips where the
-        model has them (``ray_estimate``). ``azimuth`` [B] (radians; NaN rows keep the
-        estimate's): a "camera" estimate with its azimuth replaced by this one."""
-        clips = () if context is None or context.clip_motion is None else (
-            context.clip_motion, context.clip_moves, context.clip_valid
-        )  # fmt: skip
-        if azimuth is None:
-            return self.ray_estimator(features, *clips)
-        if self.cfg.small.ray_estimate_form != "camera":
-            raise ValueError(
-                "an azimuth for the estimate (ray_source='clips_geometry') needs a model "
-                "trained with ray_estimate_form='camera'"
-            )
-        camera = decode_camera(self.ray_estimator.raw(features, *clips))
-        azimuth = azimuth.to(camera["azimuth"].dtype)
-        camera["azimuth"] = torch.where(azimuth.isnan(), camera["azimuth"], azimuth)
-        k = self.obs_encoder.n_points
-        points = features[:, : 2 * k].reshape(len(features), k, 2)
-        est = self.ray_estimator
-        return orbit_rays(camera, points, est.image_size, est.align_corners)
 
     def context_jacobian(self, context: ContextCache | None) -> torch.Tensor | None:
         """[B, K, 6] per-keypoint Jacobians fit on the context's clips (``context_jacobian``
