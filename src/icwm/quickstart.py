@@ -8,7 +8,8 @@ icwm quickstart --eval.episodes 10     # any stage setting can be overridden
 
 from __future__ import annotations
 
-from icwm.pipeline.config import RENAMED_FLAGS, PipelineConfig
+from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.owned_fields import RENAMED_FLAGS
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.run import run_pipeline
 

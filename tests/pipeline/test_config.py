@@ -7,7 +7,8 @@ import pytest
 import tyro
 
 from icwm import cli
-from icwm.pipeline.config import RENAMED_FLAGS, DataStage, EvalStage, PipelineConfig
+from icwm.pipeline.config import DataStage, EvalStage, PipelineConfig
+from icwm.pipeline.owned_fields import RENAMED_FLAGS
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.steps import Layout, eval_config, plan, probe_config
 from icwm.registry import rename_flags

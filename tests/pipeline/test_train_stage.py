@@ -10,7 +10,8 @@ import pytest
 import tyro
 
 from icwm.data.dataset import DatasetConfig
-from icwm.pipeline.config import RENAMED_FLAGS, PipelineConfig
+from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.owned_fields import RENAMED_FLAGS
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.steps import Layout, plan, run_name, runs, train_config
 from icwm.registry import rename_flags

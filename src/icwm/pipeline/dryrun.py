@@ -15,7 +15,7 @@ import dataclasses
 
 from icwm.envs.psi import resolve_azimuths
 from icwm.pipeline.config import PipelineConfig
-from icwm.pipeline.steps import GEO_SUFFIX, runs, shift_label
+from icwm.pipeline.layout import GEO_SUFFIX, eval_stage_name, runs
 
 # Seconds per unit: (this CPU, one GPU). Render: one frame at <= 256 px; physics: one
 # control step; reset: one episode reset with its settle steps; build: one scene.
@@ -124,14 +124,18 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
             f"({cfg.setting_azimuth_spec(k)}) at ({el:g} deg, {dist:g} m, {fov:g} deg), "
             f"{d.render.image_size} px",
             f"{frames} frames", both("render", frames), both("build", n_tasks))  # fmt: skip
-    if t.context_source == "probes":
+
+    def add_probes(name: str, inputs: str, outputs: str) -> None:  # one per camera setting
         scenes = -(-d.probe.n_probes // d.probe.probes_per_scene)
         renders = 2 * d.probe.n_probes * views
         for sfx in suffixes:
-            add(f"probe{sfx}", "the dataset's first task", f"probes/random x {views} pools "
-                f"of {d.probe.n_probes} clips", f"{scenes} scenes, {renders} frames",
+            add(f"{name}{sfx}", inputs, outputs, f"{scenes} scenes, {renders} frames",
                 both("render", renders), both("reset", scenes),
                 both("physics", d.probe.n_probes * t.model.clip_steps))  # fmt: skip
+
+    if t.context_source == "probes":
+        add_probes("probe", "the dataset's first task",
+                   f"probes/random x {views} pools of {d.probe.n_probes} clips")  # fmt: skip
     add("tokenizer", "demo actions", f"{root}/tokenizer ({cfg.tokenizer.kind}, vocab "
         f"{cfg.tokenizer.vocab_size})", f"{demo_steps} actions", (10.0, 10.0))  # fmt: skip
     if t.encoder_pretrain_steps:
@@ -142,13 +146,8 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
         add("qwen_tiny", "icwm.models.qwen.tiny", f"{root}/qwen-tiny", "a random tiny "
             "Qwen2.5-VL", (5.0, 5.0))  # fmt: skip
     if t.tcp_detector_steps:  # the pools again with keypoints, then the TCP detector
-        scenes = -(-d.probe.n_probes // d.probe.probes_per_scene)
-        renders = 2 * d.probe.n_probes * views
-        for sfx in suffixes:
-            add(f"tcp_probes{sfx}", "the probe stage's seeds", f"{root}/tcp_probes x {views} "
-                "pools with keypoints", f"{scenes} scenes, {renders} frames",
-                both("render", renders), both("reset", scenes),
-                both("physics", d.probe.n_probes * t.model.clip_steps))  # fmt: skip
+        add_probes("tcp_probes", "the probe stage's seeds",
+                   f"{root}/tcp_probes x {views} pools with keypoints")  # fmt: skip
         n = t.tcp_detector_steps * 64
         add("tcp_detector", "demo frames + tcp_probes", f"{root}/tcp_detector",
             f"{t.tcp_detector_steps} steps", (n * 2e-3, n * 4e-5))  # fmt: skip
@@ -168,24 +167,18 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
         labels = [run] + ([run + GEO_SUFFIX] if v == "icwm" and t.tcp_detector_steps else [])
         evals = []
         for label in labels:  # icwm_geo's after the plain icwm's, as plan() orders them
-            evals += [("none", eval_views, e.harness.episodes, label)]
-            evals += [(a, abl_views, e.harness.episodes, label) for a in e.ablations
+            evals += [("none", None, eval_views, e.harness.episodes, label)]
+            evals += [(a, None, abl_views, e.harness.episodes, label) for a in e.ablations
                       if v == "icwm"]  # fmt: skip
-            evals += [(f"shift {shift_label(label, a, x)}", shift_views, e.shift_episodes,
-                       label) for a, x in e.shifts]  # fmt: skip
-        for ablation, nv, n_eps, label in evals:
+            evals += [("none", s, shift_views, e.shift_episodes, label) for s in e.shifts]
+        for ablation, shift, nv, n_eps, label in evals:
             eps, per_task = n_tasks * nv * n_eps, nv * n_eps
             probing = v == "icwm" and ablation != "no_context"
             probe_steps = e.harness.n_probes * t.model.clip_steps if probing else 0
             steps = per_task * sum(lim + probe_steps for lim in limits)
             replans = per_task * sum(-(-lim // chunk) for lim in limits)
             renders = replans + eps * (2 * e.harness.n_probes if probing else 0)
-            if ablation.startswith("shift "):
-                name = f"shift_{ablation.removeprefix('shift ')}"
-            elif ablation == "none":
-                name = f"eval_{label}"
-            else:  # the one-seed quickstart's names, as plan() gives them
-                name = f"ablation_{ablation}" if label == v else f"ablation_{label}_{ablation}"
+            name = eval_stage_name(label, v, ablation, shift)
             add(name, f"checkpoints/{run}", f"results/{name.removeprefix('eval_')}.jsonl",
                 f"{eps} episodes ({n_tasks} tasks x {nv} views x {n_eps}), <= {steps} "
                 f"steps, {renders} frames", both("physics", steps), both("render", renders),

@@ -14,7 +14,7 @@ from pathlib import Path
 from icwm.eval.results import EpisodeRecord, iter_records
 from icwm.eval.stats import Rate, rate
 from icwm.pipeline.config import PipelineConfig
-from icwm.pipeline.steps import GEO_MODEL, Layout, models
+from icwm.pipeline.layout import GEO_MODEL, Layout, models
 
 GAP_AZIMUTHS = (135.0, 225.0)  # the 120-240 gap: no training view within 45 degrees
 

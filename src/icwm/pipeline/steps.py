@@ -2,8 +2,9 @@
 point (no subprocesses): data collect / render / probe, tokenizer fit, run_training,
 run_evaluation, build_report.
 
-``Layout`` says where every stage writes under the output folder; ``plan`` turns a
-PipelineConfig into the ordered list of (name, hash, work, clear) stages.
+``Layout`` (``icwm.pipeline.layout``) says where every stage writes under the output
+folder; ``plan`` turns a PipelineConfig into the ordered list of (name, hash, work,
+clear) stages.
 """
 
 from __future__ import annotations
@@ -18,83 +19,16 @@ from typing import Any
 
 from icwm.hashing import hashed_fields
 from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.layout import (
+    GEO_MODEL,
+    GEO_SUFFIX,
+    Layout,
+    eval_stage_name,
+    models,
+    run_name,
+    runs,
+)
 from icwm.pipeline.stages import config_hash
-
-
-@dataclasses.dataclass(frozen=True)
-class Layout:
-    """Paths under the output folder."""
-
-    root: Path
-
-    @property
-    def dataset(self) -> Path:
-        return self.root / "dataset"
-
-    @property
-    def tokenizer(self) -> Path:
-        return self.root / "tokenizer"
-
-    @property
-    def encoder(self) -> Path:
-        return self.root / "encoder"
-
-    @property
-    def qwen_tiny(self) -> Path:
-        return self.root / "qwen-tiny"
-
-    @property
-    def tcp_probes(self) -> Path:
-        """The run's probe pools recorded again with keypoints (the TCP detector's data)."""
-        return self.root / "tcp_probes"
-
-    @property
-    def tcp_detector(self) -> Path:
-        return self.root / "tcp_detector"
-
-    def run_dir(self, run: str) -> Path:
-        """A training run by its name (``run_name``: the variant, or variant_s<seed>)."""
-        return self.root / "checkpoints" / run
-
-    def results(self, run: str, ablation: str = "none") -> Path:
-        name = run if ablation == "none" else f"{run}_{ablation}"
-        return self.root / "results" / f"{name}.jsonl"
-
-    def shift_results(self, run: str, axis: str, value: float) -> Path:
-        """Results at a configuration no training view had (``EvalStage.shifts``)."""
-        return self.root / "results" / "shifts" / f"{shift_label(run, axis, value)}.jsonl"
-
-
-# How the shift axes are spelt in stage and file names: distance was camera_distance
-# when the first science runs stored their results, and those names stay valid.
-_STORED_AXIS = {"distance": "camera_distance"}
-
-
-def shift_label(run: str, axis: str, value: float) -> str:
-    """``run@axis=value``, the name of a shift's stage (after ``shift_``) and results."""
-    return f"{run}@{_STORED_AXIS.get(axis, axis)}={value:g}"
-
-
-def run_name(cfg: PipelineConfig, variant: str, seed: int) -> str:
-    """``variant`` for a one-seed preset (the quickstart's layout), else variant_s<seed>."""
-    return variant if len(cfg.train.seeds) == 1 else f"{variant}_s{seed}"
-
-
-def runs(cfg: PipelineConfig) -> list[tuple[str, int, str]]:
-    """Every training run as (variant, seed, run name), seeds inner."""
-    return [(v, s, run_name(cfg, v, s)) for v in cfg.train.variants for s in cfg.train.seeds]
-
-
-GEO_MODEL, GEO_SUFFIX = "icwm_geo", "_clips_geometry"
-
-
-def models(cfg: PipelineConfig) -> list[tuple[str, int, str]]:
-    """Every evaluated model as (name, seed, results name): the runs, then each icwm run
-    read with its clips' geometry ("icwm_geo", ``train.tcp_detector_steps``)."""
-    out = runs(cfg)
-    if cfg.train.tcp_detector_steps:
-        out += [(GEO_MODEL, s, run + GEO_SUFFIX) for v, s, run in runs(cfg) if v == "icwm"]
-    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -417,29 +351,24 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                 _rm(lay.run_dir(run)),
             )
         )
-        evals = [("none", None)] + [(a, None) for a in cfg.eval.ablations if v == "icwm"]
-        evals += [("none", shift) for shift in cfg.eval.shifts]
-        readings = [False] + ([True] if v == "icwm" and h_detector else [])
-        for geometry in readings:  # icwm_geo: the same checkpoint, after the plain one
-            for ablation, shift in evals:
-                e_cfg = eval_config(cfg, lay, v, ablation, run, shift, geometry)
-                results = Path(e_cfg.out)
-                label = run + GEO_SUFFIX if geometry else run
-                if shift is not None:
-                    name = f"shift_{shift_label(label, *shift)}"
-                else:
-                    name = f"eval_{label}" if ablation == "none" else f"ablation_{label}_{ablation}"
-                    if label == v and ablation != "none":
-                        name = f"ablation_{ablation}"  # the one-seed quickstart's stage names
-                parts = ("eval", h_train, h_detector) if geometry else ("eval", h_train)
-                stages.append(
-                    Stage(
-                        name,
-                        config_hash(*parts, _eval_hashed(e_cfg)),
-                        lambda e_cfg=e_cfg: evaluate(e_cfg),
-                        _rm(results, results.parent / "gifs" / f"{e_cfg.label}_{ablation}_random"),
-                    )
+        evals = [("none", None, False)]
+        evals += [(a, None, False) for a in cfg.eval.ablations if v == "icwm"]
+        evals += [("none", shift, False) for shift in cfg.eval.shifts]
+        if v == "icwm" and h_detector:  # icwm_geo: the same checkpoint, after the plain one
+            evals += [(a, shift, True) for a, shift, _ in evals]
+        for ablation, shift, geometry in evals:
+            e_cfg = eval_config(cfg, lay, v, ablation, run, shift, geometry)
+            results = Path(e_cfg.out)
+            name = eval_stage_name(run + GEO_SUFFIX if geometry else run, v, ablation, shift)
+            parts = ("eval", h_train, h_detector) if geometry else ("eval", h_train)
+            stages.append(
+                Stage(
+                    name,
+                    config_hash(*parts, _eval_hashed(e_cfg)),
+                    lambda e_cfg=e_cfg: evaluate(e_cfg),
+                    _rm(results, results.parent / "gifs" / f"{e_cfg.label}_{ablation}_random"),
                 )
+            )
     return stages
 
 
