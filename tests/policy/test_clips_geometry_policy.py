@@ -45,8 +45,8 @@ def test_without_clips_the_estimate_keeps_its_own_azimuth():
     model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="camera")
     policy = ModelPolicy(model, TOKENIZER, ray_source="clips_geometry", tcp_detector=_detector(),
                          ablation="no_context")  # fmt: skip
-    policy._context({})
-    assert math.isnan(float(policy._clips_azimuth()))
+    _, index = policy._drawn_context({})
+    assert math.isnan(float(policy._clips_azimuth(index)))
 
 
 def test_each_step_row_carries_the_clips_azimuth_for_the_server_to_batch():

@@ -25,7 +25,8 @@ from icwm.envs.psi import SystemConfig
 from icwm.errors import UserError
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
-from icwm.models.clip_geometry import TcpDetector
+from icwm.models.clip_geometry import TcpDetector, orbit_view_from_clips
+from icwm.models.ray_estimate import NOMINAL_FOVY_DEG
 from icwm.policy.base import (
     ABLATION_MODES,
     CONTEXT_SAMPLINGS,
@@ -134,7 +135,6 @@ class ModelPolicy(Policy):
         self.tcp_detector = tcp_detector
         # per pool clip: TCP start [M, 2], its motion [M, 2], the commanded move [M, 3]
         self._clip_tcp: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-        self._index: torch.Tensor | None = None  # the clips drawn for this step
         self.ray_source: RaySource = ray_source
         self.ray_truth_azimuth_error_deg = float(ray_truth_azimuth_error_deg)
         n = self.cfg.n_context if n_context is None else int(n_context)
@@ -196,7 +196,7 @@ class ModelPolicy(Policy):
         """A copy for another session: shared weights, own pool, cache and counters."""
         other = copy.copy(self)
         other.pool, other._pool_batch, other._pool_cache, other._held = None, None, None, None
-        other._clip_tcp, other._index = None, None
+        other._clip_tcp = None
         other.rng = np.random.default_rng(self.rng.integers(2**63))
         other.decode_failures = 0
         return other
@@ -268,9 +268,9 @@ class ModelPolicy(Policy):
         (``query_batch``), this step's clips drawn with this policy's RNG, and with
         ray_source "clips_geometry" the azimuth they give. The server batches these rows."""
         batch = self.query_batch(obs, instruction)
-        cache = self._context(batch)
+        cache, index = self._drawn_context(batch)
         if self.ray_source == "clips_geometry":
-            batch["camera_azimuth"] = self._clips_azimuth()
+            batch["camera_azimuth"] = self._clips_azimuth(index)
         return batch, cache
 
     def query_batch(self, obs: dict[str, np.ndarray], instruction: str) -> dict[str, Any]:
@@ -325,13 +325,16 @@ class ModelPolicy(Policy):
 
     def _context(self, batch: dict[str, Any]):
         """Adds the step's clips to ``batch`` or returns their cache (None for mv / exp)."""
-        self._index = None
+        return self._drawn_context(batch)[0]
+
+    def _drawn_context(self, batch: dict[str, Any]):
+        """``_context``'s (cache or None, the drawn clips' pool indices [N] or None)."""
         if not self.uses_context:
-            return None
+            return None, None
         if self.ablation == "no_context" or self.n_context == 0:
             empty = self._empty_context()
             batch.update(empty)
-            return None
+            return None, None
         if self.pool is None:
             raise RuntimeError(
                 "this icwm policy has no probe pool: call set_context(policy.probe(env)) first"
@@ -343,25 +346,20 @@ class ModelPolicy(Policy):
         else:
             index = self._draw()
         index_t = torch.as_tensor(index, dtype=torch.long)
-        self._index = index_t
         if self._pool_cache is not None:
-            return self._pool_cache.select(index_t)
+            return self._pool_cache.select(index_t), index_t
         batch.update({k: v[:, index_t] for k, v in self._pool_batch.items()})
-        return None
+        return None, index_t
 
-    def _clips_azimuth(self) -> torch.Tensor:
-        """[1] radians: the azimuth the step's clips' TCP motion gives; NaN (the estimate's
-        own) without clips (no_context, no_images)."""
-        from icwm.models.clip_geometry import orbit_view_from_clips
-        from icwm.models.ray_estimate import NOMINAL_FOVY_DEG
-
-        if self._clip_tcp is None or self._index is None or len(self._index) == 0:
+    def _clips_azimuth(self, index: torch.Tensor | None) -> torch.Tensor:
+        """[1] radians: the azimuth the clips ``index`` [N] of the pool give by their TCP
+        motion; NaN (the estimate's own) without clips, or without their images or
+        commands (no_context, no_images, no_actions: nothing to fit)."""
+        nothing = self._clip_tcp is None or index is None or len(index) == 0
+        if nothing or self.ablation == "no_actions":
             return torch.full((1,), math.nan)
-        start, motion, moves = (t[self._index][None] for t in self._clip_tcp)
-        valid = torch.ones(1, len(self._index), dtype=torch.bool)
-        if self.ablation == "no_actions":
-            moves = torch.zeros_like(moves)  # as the model sees them: no commands, no fit
-            valid = torch.zeros_like(valid)
+        start, motion, moves = (t[index][None] for t in self._clip_tcp)
+        valid = torch.ones(1, len(index), dtype=torch.bool)
         # the fov enters only the perspective correction: the nominal one, the estimate's prior
         fovy = torch.full((1,), math.radians(NOMINAL_FOVY_DEG))
         azimuth, _ = orbit_view_from_clips(start, motion, moves, valid, fovy)
