@@ -20,6 +20,9 @@ log = logging.getLogger("icwm.serve")
 class ServeConfig:
     checkpoint: str | None = None  # a training run directory (icwm train's output)
     policy: Literal["checkpoint", "echo"] = "checkpoint"  # echo: smoke-test a robot setup
+    # an icwm checkpoint read through its clips' geometry (icwm_geo): the TCP detector
+    # (`icwm train tcp-detector`; ray_source clips_geometry). None: the learned estimate.
+    tcp_detector: str | None = None
     host: str = "127.0.0.1"  # 0.0.0.0 to accept robots from the network
     port: int = 8000
     # The key clients must send (X-API-Key / Bearer / openpi's Api-Key). Prefer
@@ -68,6 +71,10 @@ def build_policy(cfg: ServeConfig):
         raise SystemExit(f"icwm serve: checkpoint directory {cfg.checkpoint!r} does not exist")
     from icwm.policy.loading import load_policy  # torch is imported only here
 
+    if cfg.tcp_detector:
+        return load_policy(
+            cfg.checkpoint, ray_source="clips_geometry", tcp_detector=cfg.tcp_detector
+        )
     return load_policy(cfg.checkpoint)
 
 
