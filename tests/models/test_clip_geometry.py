@@ -12,7 +12,13 @@ import torch
 
 from icwm.envs.camera import project
 from icwm.envs.psi import CameraConfig
-from icwm.models.clip_geometry import TcpDetector, orbit_view_from_clips
+from icwm.models.clip_geometry import (
+    DistanceCalibration,
+    OrbitView,
+    TcpDetector,
+    fit_distance_calibration,
+    orbit_view_from_clips,
+)
 from icwm.models.ray_estimate import decode_camera, orbit_rays
 from support.synthetic_models import tiny_model
 
@@ -35,7 +41,7 @@ def _clips(camera: CameraConfig, n: int, rng: np.random.Generator, noise_px: flo
 def test_the_clips_name_the_camera_where_no_training_camera_was(azimuth, elevation):
     camera = CameraConfig(azimuth_deg=azimuth, elevation_deg=elevation)
     start, motion, moves = _clips(camera, 5, np.random.default_rng(int(azimuth + elevation)))
-    az, el = orbit_view_from_clips(
+    az, el, _ = orbit_view_from_clips(
         start, motion, moves, torch.ones(1, 5, dtype=torch.bool),
         torch.full((1,), math.radians(camera.fovy_deg)),
     )  # fmt: skip
@@ -54,7 +60,7 @@ def test_noisy_points_give_an_unbiased_estimate():
     errs = []
     for _ in range(60):
         start, motion, moves = _clips(camera, 5, rng, noise_px=0.5)
-        az, _ = orbit_view_from_clips(
+        az, _, _ = orbit_view_from_clips(
             start, motion, moves, torch.ones(1, 5, dtype=torch.bool),
             torch.full((1,), math.radians(45.0)),
         )  # fmt: skip
@@ -68,9 +74,43 @@ def test_a_row_without_clips_gets_nan_and_the_others_their_own():
     rows = [_clips(CameraConfig(azimuth_deg=a), 4, rng) for a in (60.0, 240.0)]
     start, motion, moves = (torch.cat(parts) for parts in zip(*rows, strict=True))
     valid = torch.tensor([[True] * 4, [False] * 4])
-    az, el = orbit_view_from_clips(start, motion, moves, valid, torch.full((2,), 0.785))
+    az, el, _ = orbit_view_from_clips(start, motion, moves, valid, torch.full((2,), 0.785))
     assert abs(math.degrees(float(az[0])) - 60.0) <= 4.0
     assert math.isnan(float(az[1])) and math.isnan(float(el[1]))
+
+
+def _read(cameras: list[CameraConfig], rng: np.random.Generator, n: int = 20) -> OrbitView:
+    rows = [_clips(c, n, rng) for c in cameras]
+    start, motion, moves = (torch.cat(parts) for parts in zip(*rows, strict=True))
+    fovy = torch.tensor([math.radians(c.fovy_deg) for c in cameras])
+    return orbit_view_from_clips(
+        start, motion, moves, torch.ones(len(cameras), n, dtype=bool), fovy
+    )
+
+
+def test_the_distance_calibration_names_distances_outside_the_trained_range():
+    """Fit on the benchmark's training settings (1.18-1.42 m, fov 41-49, elevation 28-42),
+    read at 1.0 and 1.6 m: the motion scale extrapolates where a regressor would not."""
+    rng = np.random.default_rng(0)
+    settings = [(35, 1.30, 45), (28, 1.18, 41), (42, 1.42, 49), (28, 1.42, 45), (42, 1.18, 45)]
+    train = [
+        CameraConfig(azimuth_deg=a, elevation_deg=e, distance=d, fovy_deg=f)
+        for a in (30.0, 120.0, 240.0, 300.0) for e, d, f in settings for _ in range(3)
+    ]  # fmt: skip
+    fovy = torch.tensor([math.radians(c.fovy_deg) for c in train])
+    cal = fit_distance_calibration(
+        _read(train, rng), fovy, torch.tensor([c.distance for c in train])
+    )
+    assert cal.gain > 0
+    for distance in (1.0, 1.6):
+        test = [CameraConfig(azimuth_deg=a, distance=distance) for a in (60.0, 135.0, 225.0)]
+        view = _read(test, rng)
+        reach, offset = cal.terms(view)
+        read = reach / math.tan(math.radians(45.0) / 2) + offset
+        assert (read - distance).abs().max() < 0.08, (distance, read)
+    with pytest.raises(ValueError, match="at least 2"):
+        nothing = OrbitView(*(torch.full((3,), math.nan) for _ in range(3)))
+        fit_distance_calibration(nothing, fovy[:3], torch.ones(3))
 
 
 def test_the_detector_saves_and_loads_the_same_function(tmp_path):
@@ -80,29 +120,44 @@ def test_the_detector_saves_and_loads_the_same_function(tmp_path):
     detector.save(tmp_path / "det", {"note": "test"})
     loaded = TcpDetector.load(tmp_path / "det")
     torch.testing.assert_close(loaded.points(images), detector.eval().points(images))
+    assert loaded.distance_calibration is None  # saved without one
+    detector.distance_calibration = DistanceCalibration(gain=0.04, height=0.3)
+    detector.save(tmp_path / "det", {"note": "test"})
+    assert TcpDetector.load(tmp_path / "det").distance_calibration == DistanceCalibration(0.04, 0.3)
     with pytest.raises(FileNotFoundError, match="icwm train tcp-detector"):
         TcpDetector.load(tmp_path / "nothing")
 
 
-def test_the_azimuth_replaces_only_the_estimates_azimuth():
+def test_the_clips_camera_replaces_only_the_parts_it_carries():
+    """Row 0 carries azimuth, elevation and the distance terms, row 1 only NaN: row 0's rays
+    are an orbit camera's with those parts (the distance through the estimate's own fovy),
+    row 1 keeps the estimate."""
     model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="camera")
     k = model.obs_encoder.n_points
     features = torch.rand(2, model.obs_encoder.feature_dim) * 2 - 1
     plain = model.estimate_rays(features, None)
-    given = torch.tensor([math.radians(135.0), math.nan])
+    given = torch.tensor([[math.radians(135.0), math.radians(50.0), 0.5, 0.2], [math.nan] * 4])
     moved = model.estimate_rays(features, None, given)
     torch.testing.assert_close(moved[1], plain[1])  # NaN: the estimate's own
     camera = decode_camera(model.ray_estimator.raw(features))
-    camera["azimuth"] = given[:1].expand(2).clone()
+    camera["azimuth"] = given[:, 0].nan_to_num(0.0)
+    camera["elevation"] = given[:, 1].nan_to_num(0.0)
+    camera["distance"] = 0.5 / torch.tan(camera["fovy"] / 2) + 0.2
     points = features[:, : 2 * k].reshape(2, k, 2)
     est = model.ray_estimator
     want = orbit_rays(camera, points, est.image_size, est.align_corners)
     torch.testing.assert_close(moved[0], want[0])
     assert not torch.allclose(moved[0], plain[0])
+    azimuth_only = given.clone()
+    azimuth_only[0, 1:] = math.nan
+    camera = decode_camera(model.ray_estimator.raw(features))
+    camera["azimuth"] = given[:, 0].nan_to_num(0.0)
+    want = orbit_rays(camera, points, est.image_size, est.align_corners)
+    torch.testing.assert_close(model.estimate_rays(features, None, azimuth_only)[0], want[0])
 
 
-def test_a_rays_form_estimate_refuses_an_azimuth():
+def test_a_rays_form_estimate_refuses_a_clips_camera():
     model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="rays")
     features = torch.rand(1, model.obs_encoder.feature_dim)
     with pytest.raises(ValueError, match="ray_estimate_form='camera'"):
-        model.estimate_rays(features, None, torch.zeros(1))
+        model.estimate_rays(features, None, torch.zeros(1, 4))

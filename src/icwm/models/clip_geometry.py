@@ -1,4 +1,4 @@
-"""The camera's azimuth and elevation from the clips' geometry: a world model in closed form.
+"""The camera from the clips' geometry: a world model in closed form.
 
 The learned camera estimate (``icwm.models.ray_estimate``) halves MV's error at views no
 training camera had, but it leans back into the trained range: at 135 and 225 degrees it
@@ -16,6 +16,9 @@ down: ``orbit_view_from_clips`` searches a grid of (a, e) for the direction patt
 explains the clips' motions best, with s solved in closed form per candidate. With the
 simulator's true TCP points this reads 135 and 225 degrees to 2.5 and 2.4 degrees from 5
 clips, unbiased (2026-12-24, ``benchmarks/clips_geometry_error.py``, docs/science.md).
+The scale s gives the distance once the controller's gain is known: the
+``DistanceCalibration`` fit on the training cameras' pools reads 1.0 and 1.6 m, outside
+the trained 1.18-1.42, without bias.
 
 What it needs from the image is where the TCP is, to a fraction of a pixel: the clips move
 it ~3.3 px (64 px images), so the policy's frozen 16-keypoint encoder is too coarse (a head
@@ -26,9 +29,11 @@ rendered TCP point (``icwm train tcp-detector``); it reads only images, never th
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -40,6 +45,52 @@ from icwm.models.small_config import SmallBackboneConfig
 WEIGHTS, META = "tcp_detector.safetensors", "tcp_detector.json"
 AZIMUTH_STEP_DEG = 1.0
 ELEVATION_GRID_DEG = (10.0, 66.0, 2.0)  # start, stop (exclusive), step: past every trained one
+
+
+class OrbitView(NamedTuple):
+    """``orbit_view_from_clips``' answer, each [B]: azimuth and elevation (radians) and the
+    motion scale s (image motion, in [-1, 1] units, per commanded metre along the
+    direction pattern: the controller's gain over the depth times tan(fovy / 2))."""
+
+    azimuth: torch.Tensor
+    elevation: torch.Tensor
+    scale: torch.Tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class DistanceCalibration:
+    """The camera distance from the clips' motion scale: distance = reach / tan(fovy / 2)
+    + offset, with reach = gain / s and offset = height * sin(elevation).
+
+    s is the controller's gain over the TCP's depth (in tan(fovy / 2) units), so the depth
+    is gain / (s tan(fovy / 2)); the TCP sits about ``height`` above the look-at point, so
+    the camera distance is the depth plus height * sin(elevation). ``gain`` and ``height``
+    are fit once, by least squares, on probe pools of the training cameras
+    (``fit_distance_calibration``: the camera a training-time target, as for the
+    detector). The fovy is the learned estimate's: the motion scale alone cannot tell a
+    zoom from a dolly."""
+
+    gain: float
+    height: float
+
+    def terms(self, view: OrbitView) -> tuple[torch.Tensor, torch.Tensor]:
+        """(reach, offset) [B] each for ``view``: distance = reach / tan(fovy / 2) + offset."""
+        reach = self.gain / view.scale.clamp(min=1e-6)
+        return torch.where(view.scale > 0, reach, math.nan), self.height * view.elevation.sin()
+
+
+def fit_distance_calibration(
+    views: OrbitView, fovy: torch.Tensor, distance: torch.Tensor
+) -> DistanceCalibration:
+    """Least squares of distance = gain / (s tan(fovy / 2)) + height sin(elevation) over
+    read clips ``views`` [P] of cameras with known ``fovy`` and ``distance`` [P]."""
+    depth = 1.0 / (views.scale.double() * torch.tan(fovy.double() / 2))
+    design = torch.stack([depth, views.elevation.double().sin()], -1)  # [P, 2]
+    ok = torch.isfinite(design).all(-1) & (views.scale > 0)
+    if int(ok.sum()) < 2:
+        raise ValueError("fit_distance_calibration needs at least 2 read views with motion")
+    coef = torch.linalg.lstsq(design[ok], distance.double()[ok, None]).solution[:, 0]
+    return DistanceCalibration(gain=float(coef[0]), height=float(coef[1]))
 
 
 class TcpDetector(nn.Module):
@@ -68,6 +119,8 @@ class TcpDetector(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(self.encoder.out_dim, hidden), nn.GELU(), nn.Linear(hidden, 2)
         )
+        # set by ``icwm train tcp-detector`` (None in detectors saved before 2026-12-24)
+        self.distance_calibration: DistanceCalibration | None = None
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.head(self.encoder(images))
@@ -90,6 +143,8 @@ class TcpDetector(nn.Module):
         tmp = out / (WEIGHTS + ".tmp")
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
         tmp.replace(out / WEIGHTS)
+        if self.distance_calibration is not None:
+            meta = {**meta, "distance_calibration": dataclasses.asdict(self.distance_calibration)}
         write_json_atomic(out / META, {"arch": self.arch, **meta})
         return out
 
@@ -103,7 +158,8 @@ class TcpDetector(nn.Module):
                 f"{path} is not a TCP detector (needs {WEIGHTS} and {META}); train one with "
                 "`icwm train tcp-detector`"
             )
-        arch = json.loads((path / META).read_text())["arch"]
+        meta = json.loads((path / META).read_text())
+        arch = meta["arch"]
         detector = cls(
             image_size=arch["image_size"],
             conv_channels=tuple(arch["conv_channels"]),
@@ -111,6 +167,8 @@ class TcpDetector(nn.Module):
             hidden=arch["hidden"],
         )
         detector.load_state_dict(load_file(str(path / WEIGHTS)))
+        if "distance_calibration" in meta:
+            detector.distance_calibration = DistanceCalibration(**meta["distance_calibration"])
         return detector.eval()
 
 
@@ -126,9 +184,9 @@ def orbit_view_from_clips(
     moves: torch.Tensor,
     valid: torch.Tensor,
     fovy: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The orbit camera's (azimuth, elevation) [B] each, radians, that best explains each
-    batch row's clips.
+) -> OrbitView:
+    """The orbit camera's azimuth and elevation [B] each, radians, that best explain each
+    batch row's clips, and the motion scale there.
 
     start [B, N, 2]: the TCP point at each clip's start ((x, y) in [-1, 1]); motion
     [B, N, 2]: its image motion over the clip; moves [B, N, 3]: the clip's summed commanded
@@ -158,6 +216,7 @@ def orbit_view_from_clips(
     residual = observed - 2 * scale * cross + scale**2 * power  # [B, A, E]
     best = residual.flatten(1).argmin(1)  # [B]
     azimuth, elevation = az.flatten()[best], el.flatten()[best]
+    scale = scale.flatten(1).gather(1, best[:, None])[:, 0]
     none = ~valid.any(1)
     nan = torch.full_like(azimuth, math.nan)
-    return torch.where(none, nan, azimuth), torch.where(none, nan, elevation)
+    return OrbitView(*(torch.where(none, nan, t) for t in (azimuth, elevation, scale)))

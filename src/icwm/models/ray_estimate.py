@@ -132,23 +132,29 @@ class RayEstimator(nn.Module):
         motion: torch.Tensor | None = None,
         moves: torch.Tensor | None = None,
         valid: torch.Tensor | None = None,
-        azimuth: torch.Tensor | None = None,
+        clips_camera: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """query features [B, F] (the first 2K: the keypoints' (x, y)); the clips' tensors,
-        or None for a model without clips. ``azimuth`` [B] (radians; NaN rows keep the
-        estimate's): a "camera" estimate with its azimuth replaced (clips_geometry)."""
+        or None for a model without clips. ``clips_camera`` [B, 4] (NaN entries keep the
+        estimate's): a "camera" estimate's azimuth and elevation (radians) replaced, and
+        its distance by ``reach / tan(fovy / 2) + offset`` (columns 2 and 3, with the
+        estimate's own fovy): what the clips' geometry read (clips_geometry)."""
         out = self.raw(query, motion, moves, valid)
         if self.form != "camera":
-            if azimuth is not None:
+            if clips_camera is not None:
                 raise ValueError(
-                    "an azimuth for the estimate (ray_source='clips_geometry') needs a model "
+                    "a camera from the clips (ray_source='clips_geometry') needs a model "
                     "trained with ray_estimate_form='camera'"
                 )
             return out.view(len(query), self.n_points, RAY_CHANNELS)
         camera = decode_camera(out)
-        if azimuth is not None:
-            azimuth = azimuth.to(camera["azimuth"].dtype)
-            camera["azimuth"] = torch.where(azimuth.isnan(), camera["azimuth"], azimuth)
+        if clips_camera is not None:
+            given = clips_camera.to(camera["azimuth"].dtype)
+            distance = given[:, 2] / torch.tan(camera["fovy"] / 2) + given[:, 3]
+            for name, value in (
+                ("azimuth", given[:, 0]), ("elevation", given[:, 1]), ("distance", distance)
+            ):  # fmt: skip
+                camera[name] = torch.where(value.isnan(), camera[name], value)
         return orbit_rays(camera, self.points(query), self.image_size, self.align_corners)
 
     def points(self, query: torch.Tensor) -> torch.Tensor:

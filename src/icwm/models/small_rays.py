@@ -2,8 +2,8 @@
 
 The observation MLP reads one ray [6] per image keypoint, or none. exp_ray reads the true
 camera's ray map; a ``ray_estimate`` model reads its ``RayEstimator``'s estimate (with the
-clips' geometric azimuth in place of the estimate's where the batch carries
-``camera_azimuth``: ``ray_source="clips_geometry"``), or the true rays under the
+camera its clips' geometry read in place of the estimate's where the batch carries
+``clips_camera``: ``ray_source="clips_geometry"``), or the true rays under the
 ``ray_source="truth"`` diagnostic. In training the estimate is fit to the true rays
 (``ray_loss``) and the policy may read a teacher input instead (``ray_policy_input``).
 A mixin so that these stay methods of the model (tests and the policy call them there)
@@ -27,7 +27,7 @@ class RayInputs:
     def _point_rays(self, features, batch, context, extras) -> torch.Tensor | None:
         """The per-keypoint rays [B, K, 6] the observation MLP reads (None: it reads none):
         exp_ray's true map; ray_source="truth"'s; the estimate, with clips_geometry's
-        azimuth where the batch has one; in training, the teacher input and ``ray_loss``."""
+        camera where the batch has one; in training, the teacher input and ``ray_loss``."""
         cfg, device = self.cfg, self.device
         ray_map = batch.get("ray_map")
         point_rays = None
@@ -44,9 +44,9 @@ class RayInputs:
             true_map = as_tensor(batch["true_ray_map"], device)
             point_rays = self.obs_encoder.rays_at_points(features, true_map)
         elif self.ray_estimator is not None:
-            azimuth = batch.get("camera_azimuth")  # [B] rad (NaN: none), clips_geometry's
+            given = batch.get("clips_camera")  # [B, 4] (NaN: the estimate's), clips_geometry's
             point_rays = self.estimate_rays(
-                features.float(), context, None if azimuth is None else as_tensor(azimuth, device)
+                features.float(), context, None if given is None else as_tensor(given, device)
             )
             if extras is not None and ray_map is not None:  # training: the true map, a target
                 true = self.obs_encoder.rays_at_points(features, as_tensor(ray_map, device))
@@ -73,13 +73,13 @@ class RayInputs:
         self,
         features: torch.Tensor,
         context: ContextCache | None,
-        azimuth: torch.Tensor | None = None,
+        clips_camera: torch.Tensor | None = None,
     ):
         """Query features [B, F] -> estimated rays [B, K, 6], from the clips where the
-        model has them (``ray_estimate``); ``azimuth`` [B] replaces a "camera" estimate's
-        (``RayEstimator.forward``)."""
+        model has them (``ray_estimate``); ``clips_camera`` [B, 4] replaces parts of a
+        "camera" estimate (``RayEstimator.forward``)."""
         if context is None or context.clip_motion is None:
-            return self.ray_estimator(features, azimuth=azimuth)
+            return self.ray_estimator(features, clips_camera=clips_camera)
         return self.ray_estimator(
-            features, context.clip_motion, context.clip_moves, context.clip_valid, azimuth
+            features, context.clip_motion, context.clip_moves, context.clip_valid, clips_camera
         )

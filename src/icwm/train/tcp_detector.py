@@ -28,7 +28,12 @@ import numpy as np
 import torch
 
 from icwm.hashing import not_hashed
-from icwm.models.clip_geometry import TcpDetector
+from icwm.models.clip_geometry import (
+    DistanceCalibration,
+    TcpDetector,
+    fit_distance_calibration,
+    orbit_view_from_clips,
+)
 
 TCP = 0  # the TCP is keypoint 0 of every view and pool (icwm.envs.tabletop.keypoint_world)
 
@@ -50,26 +55,77 @@ class TcpDetectorConfig:
     max_frames: int = 20_000  # demo frames held in RAM (evenly spaced)
     threads: int = not_hashed(0)  # torch threads; 0: torch's default
     seed: int = 0
+    # the distance calibration's reads: clips per read (an eval's probe pool: 20), reads
+    # per probe pool
+    calibration_clips: int = 20
+    calibration_reads: int = 10
+
+
+def _keypoint_pools(path: str):
+    """(rgb, keypoints) probe pools of every pool in ``path`` recorded with keypoints."""
+    from icwm.data.store import EpisodeStore, read_json
+
+    store = EpisodeStore(path)
+    for strategy in store.probe_strategies():
+        for key in store.probe_keys(strategy):
+            modes = read_json(store.probe_dir(strategy, key) / "meta.json").get("modes", [])
+            if "keypoints" in modes and "rgb" in modes:
+                yield (
+                    store.read_probes(strategy, key, "rgb"),
+                    store.read_probes(strategy, key, "keypoints"),
+                )
 
 
 def _probe_frames(path: str) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """Start and end frames [M, 3, H, W] with their TCP points [M, 2] of every probe pool
     in ``path`` that was recorded with keypoints."""
-    from icwm.data.store import EpisodeStore, read_json
-
-    store = EpisodeStore(path)
     images, points = [], []
-    for strategy in store.probe_strategies():
-        for key in store.probe_keys(strategy):
-            modes = read_json(store.probe_dir(strategy, key) / "meta.json").get("modes", [])
-            if "keypoints" not in modes or "rgb" not in modes:
-                continue
-            rgb = store.read_probes(strategy, key, "rgb")
-            kp = store.read_probes(strategy, key, "keypoints")
-            for im, pt in ((rgb.start_obs, kp.start_obs), (rgb.end_obs, kp.end_obs)):
-                images.append(torch.from_numpy(np.ascontiguousarray(np.moveaxis(im, -1, 1))))
-                points.append(torch.from_numpy(np.asarray(pt)[:, TCP].astype(np.float32)))
+    for rgb, kp in _keypoint_pools(path):
+        for im, pt in ((rgb.start_obs, kp.start_obs), (rgb.end_obs, kp.end_obs)):
+            images.append(_chw(im))
+            points.append(torch.from_numpy(np.asarray(pt)[:, TCP].astype(np.float32)))
     return images, points
+
+
+def _chw(images: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(images, -1, 1)))
+
+
+def calibrate_distance(
+    detector: TcpDetector, paths: tuple[str, ...], clips: int = 20, reads: int = 10
+) -> DistanceCalibration | None:
+    """Fit the detector's ``DistanceCalibration`` on the keypoint probe pools in ``paths``
+    (the training cameras): the first ``reads`` x ``clips`` clips of each pool cut into
+    reads of ``clips`` clips (a smaller pool is one read), each read's motion scale (from
+    the detector's points, as at test) against its pool's known camera. None without such
+    pools or without motion in them."""
+    views, fovy, distance = [], [], []
+    for rgb, kp in (pool for path in paths for pool in _keypoint_pools(path)):
+        size = min(clips, len(kp.actions))
+        n = min(len(kp.actions) // size, reads) * size if size else 0
+        if n == 0:
+            continue
+        clips_here = size
+        start = detector.points(_chw(rgb.start_obs[:n]))
+        motion = detector.points(_chw(rgb.end_obs[:n])) - start
+        moves = torch.from_numpy(np.asarray(kp.actions[:n], np.float32)[:, :, :3].sum(1))
+        cam = kp.psi["camera"]
+        m = n // clips_here
+        view = orbit_view_from_clips(
+            start.view(m, clips_here, 2), motion.view(m, clips_here, 2),
+            moves.view(m, clips_here, 3), torch.ones(m, clips_here, dtype=torch.bool),
+            torch.full((m,), np.radians(cam["fovy_deg"])),
+        )  # fmt: skip
+        views.append(view)
+        fovy.append(torch.full((m,), np.radians(cam["fovy_deg"])))
+        distance.append(torch.full((m,), float(cam["distance"])))
+    if not views:
+        return None
+    joined = type(views[0])(*(torch.cat(t) for t in zip(*views, strict=True)))
+    try:
+        return fit_distance_calibration(joined, torch.cat(fovy), torch.cat(distance))
+    except ValueError:  # no read had motion (e.g. pools of zero commands)
+        return None
 
 
 def train_tcp_detector(cfg: TcpDetectorConfig) -> Path:
@@ -114,6 +170,13 @@ def train_tcp_detector(cfg: TcpDetectorConfig) -> Path:
     print(
         f"tcp detector: held-out error {err:.2f} px over {len(test)} frames "
         f"({len(ep)} demo frames, {n_probe} probe frames in all)"
+    )
+    detector.distance_calibration = calibrate_distance(
+        detector, (cfg.dataset, *cfg.probe_datasets), cfg.calibration_clips, cfg.calibration_reads
+    )
+    print(
+        f"tcp detector: distance calibration {detector.distance_calibration}"
+        + ("" if detector.distance_calibration else " (no keypoint probe pools with motion)")
     )
     meta = {
         "config": dataclasses.asdict(cfg),
