@@ -46,7 +46,7 @@ def test_without_clips_the_estimate_keeps_its_own_azimuth():
     policy = ModelPolicy(model, TOKENIZER, ray_source="clips_geometry", tcp_detector=_detector(),
                          ablation="no_context")  # fmt: skip
     _, index = policy._drawn_context({})
-    assert math.isnan(float(policy._clips_azimuth(index)))
+    assert policy._clips_camera(index).isnan().all()
 
 
 def test_each_step_row_carries_the_clips_azimuth_for_the_server_to_batch():
@@ -57,10 +57,10 @@ def test_each_step_row_carries_the_clips_azimuth_for_the_server_to_batch():
                          ablation="no_context")  # fmt: skip
     obs = {"keypoints": np.zeros((ENV.n_keypoints, 2), np.float32)}
     row, _ = policy.step_inputs(obs, "reach the red block")
-    assert row["camera_azimuth"].shape == (1,) and math.isnan(float(row["camera_azimuth"]))
+    assert row["clips_camera"].shape == (1, 4) and row["clips_camera"].isnan().all()
     assert policy.predict_action(obs, "reach the red block").shape[1] == 7
     plain, _ = ModelPolicy(model, TOKENIZER, ablation="no_context").step_inputs(obs, "reach")
-    assert "camera_azimuth" not in plain
+    assert "clips_camera" not in plain
 
 
 def test_evaluation_needs_the_source_and_the_detector_together():
@@ -109,3 +109,69 @@ def test_the_detector_trains_on_demo_and_probe_frames(tmp_path):
     assert (meta["demo_frames"], meta["probe_frames"]) == (12, 20)
     points = TcpDetector.load(out).points(torch.from_numpy(np.moveaxis(s_img, -1, 1).copy()))
     assert points.shape == (10, 2) and torch.isfinite(points).all()
+
+
+def _geometry_policy(reads: str, clips: str, calibrated: bool = True) -> ModelPolicy:
+    """A policy whose pool holds 12 clips of a TCP seen by a camera at azimuth 135,
+    elevation 50, 1.0 m (set as the detector's points would be, without images)."""
+
+    from icwm.envs.camera import project
+    from icwm.envs.psi import CameraConfig
+    from icwm.models.clip_geometry import DistanceCalibration
+
+    detector = _detector()
+    if calibrated:
+        detector.distance_calibration = DistanceCalibration(gain=1.0, height=0.0)
+    model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="camera")
+    policy = ModelPolicy(model, TOKENIZER, ray_source="clips_geometry", tcp_detector=detector,
+                         geometry_reads=reads, geometry_clips=clips)  # fmt: skip
+    rng = np.random.default_rng(0)
+    camera = CameraConfig(azimuth_deg=135.0, elevation_deg=50.0, distance=1.0)
+    assert math.isclose(camera.fovy_deg, 45.0)  # the nominal fov the policy assumes
+    p0 = rng.uniform([-0.1, -0.1, 0.1], [0.1, 0.1, 0.2], (12, 3))
+    u = rng.uniform(-0.05, 0.05, (12, 3))
+    start, end = project(camera, p0), project(camera, p0 + u)
+    as_t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    policy._clip_tcp = (as_t(start), as_t(end - start), as_t(u))
+    return policy
+
+
+@pytest.mark.parametrize(
+    "reads, filled", [("azimuth", [0]), ("view", [0, 1]), ("camera", [0, 1, 2, 3])]
+)
+def test_the_clips_camera_carries_what_geometry_reads_names(reads, filled):
+    row = _geometry_policy(reads, "pool")._clips_camera(torch.arange(3))[0]
+    assert [i for i in range(4) if not row[i].isnan()] == filled
+    assert abs(float(torch.rad2deg(row[0])) - 135.0) <= 3.0
+    if reads != "azimuth":
+        assert abs(float(torch.rad2deg(row[1])) - 50.0) <= 6.0
+    if reads == "camera":  # gain 1 (commands in metres), height 0: the TCP's own depth
+        depth = float(row[2]) / math.tan(math.radians(22.5)) + float(row[3])
+        assert 0.8 < depth < 1.1, depth  # the camera 1.0 m from the look-at, TCP above it
+
+
+def test_pool_reads_every_clip_and_drawn_only_the_steps_clips():
+    from icwm.models.clip_geometry import orbit_view_from_clips
+
+    drawn, pool = _geometry_policy("view", "drawn"), _geometry_policy("view", "pool")
+    index = torch.tensor([0, 1])
+    start, motion, moves = (t[None] for t in pool._clip_tcp)
+    every = orbit_view_from_clips(
+        start, motion, moves, torch.ones(1, 12, dtype=torch.bool), torch.full((1,), 0.785)
+    )
+    two = orbit_view_from_clips(
+        start[:, index], motion[:, index], moves[:, index], torch.ones(1, 2, dtype=torch.bool),
+        torch.full((1,), 0.785),
+    )  # fmt: skip
+    torch.testing.assert_close(pool._clips_camera(index)[0, :2], torch.stack(every[:2])[:, 0])
+    torch.testing.assert_close(drawn._clips_camera(index)[0, :2], torch.stack(two[:2])[:, 0])
+    assert pool._clips_camera(None).isnan().all()  # no clips drawn (no_context): nothing
+
+
+def test_reading_the_distance_needs_a_calibrated_detector():
+    with pytest.raises(UserError, match="distance calibration"):
+        _geometry_policy("camera", "pool", calibrated=False)
+    with pytest.raises(ValueError, match="geometry_reads"):
+        _geometry_policy("everything", "pool")
+    with pytest.raises(UserError, match="need ray_source='clips_geometry'"):
+        EvalConfig(checkpoint="x", geometry_clips="pool")

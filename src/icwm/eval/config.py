@@ -13,7 +13,16 @@ from icwm.errors import UserError, check_choice, check_min
 from icwm.eval.backend import TabletopBackend
 from icwm.eval.backend_choice import BackendConfig, normalize_backend
 from icwm.hashing import hashed_as, hashed_if_set, not_hashed
-from icwm.policy.base import RAY_SOURCES, AblationMode, ContextSampling, RaySource
+from icwm.policy.base import (
+    GEOMETRY_CLIPS,
+    GEOMETRY_READS,
+    RAY_SOURCES,
+    AblationMode,
+    ContextSampling,
+    GeometryClips,
+    GeometryReads,
+    RaySource,
+)
 from icwm.types import ABLATIONS, OBS_MODES, Ablation, ObsMode
 
 STRATEGIES = PROBE_STRATEGIES  # (the one list: icwm.envs.probe_targets)
@@ -61,6 +70,11 @@ class EvalConfig:
     # ray_source="clips_geometry" only: the TCP detector (`icwm train tcp-detector`) whose
     # points in the clips give the azimuth (icwm.models.clip_geometry)
     tcp_detector: str = hashed_if_set("")
+    # ray_source="clips_geometry" only: what the clips' geometry replaces in the estimate
+    # (azimuth; view: and elevation; camera: and distance) and from which clips (the step's
+    # drawn N, or the episode's whole pool)
+    geometry_reads: GeometryReads = hashed_if_set("azimuth")
+    geometry_clips: GeometryClips = hashed_if_set("drawn")
     obs_mode: Literal["", ObsMode] = ""  # "": the checkpoint's (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
@@ -127,6 +141,14 @@ class EvalConfig:
             raise UserError(
                 "EvalConfig: ray_source='clips_geometry' and tcp_detector go together (got "
                 f"ray_source={self.ray_source!r}, tcp_detector={self.tcp_detector!r})"
+            )
+        check_choice("EvalConfig", "geometry_reads", self.geometry_reads, GEOMETRY_READS)
+        check_choice("EvalConfig", "geometry_clips", self.geometry_clips, GEOMETRY_CLIPS)
+        non_default = (self.geometry_reads, self.geometry_clips) != ("azimuth", "drawn")
+        if non_default and self.ray_source != "clips_geometry":
+            raise UserError(
+                "EvalConfig: geometry_reads / geometry_clips need ray_source='clips_geometry' "
+                f"(got ray_source={self.ray_source!r})"
             )
         if self.ray_truth_azimuth_error_deg and self.ray_source != "truth":
             raise UserError(

@@ -52,6 +52,8 @@ def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
         ray_source=cfg.ray_source,
         ray_truth_azimuth_error_deg=cfg.ray_truth_azimuth_error_deg,
         tcp_detector=cfg.tcp_detector or None,
+        geometry_reads=cfg.geometry_reads,
+        geometry_clips=cfg.geometry_clips,
     )
 
 
@@ -77,6 +79,10 @@ def run_info(cfg: EvalConfig, policy) -> RunInfo:
         default_label = f"{variant}_true_rays" + (f"_az{err:+g}" if err else "")
     elif cfg.ray_source == "clips_geometry":
         default_label = f"{variant}_clips_geometry"
+        if cfg.geometry_reads != "azimuth":
+            default_label += f"_{cfg.geometry_reads}"
+        if cfg.geometry_clips != "drawn":
+            default_label += f"_{cfg.geometry_clips}"
     return RunInfo(
         model=cfg.label or default_label,
         variant=variant,

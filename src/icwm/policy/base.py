@@ -41,9 +41,17 @@ AblationMode = Literal["auto", "omit", "zero"]
 # only, with a TCP detector; icwm.models.clip_geometry), or the true camera's (a
 # diagnostic: the success a perfect estimate buys).
 RaySource = Literal["estimate", "clips_geometry", "truth"]
+# What clips_geometry reads off the clips in place of the estimate's: the azimuth; the
+# azimuth and elevation ("view"); or those and the distance ("camera": the detector's
+# distance calibration). The fov stays the estimate's.
+GeometryReads = Literal["azimuth", "view", "camera"]
+# Which clips it reads: the step's N drawn clips, or the episode's whole probe pool.
+GeometryClips = Literal["drawn", "pool"]
 CONTEXT_SAMPLINGS: tuple[str, ...] = get_args(ContextSampling)
 ABLATION_MODES: tuple[str, ...] = get_args(AblationMode)
 RAY_SOURCES: tuple[str, ...] = get_args(RaySource)
+GEOMETRY_READS: tuple[str, ...] = get_args(GeometryReads)
+GEOMETRY_CLIPS: tuple[str, ...] = get_args(GeometryClips)
 
 
 class Policy(abc.ABC):

@@ -30,9 +30,13 @@ from icwm.models.ray_estimate import NOMINAL_FOVY_DEG
 from icwm.policy.base import (
     ABLATION_MODES,
     CONTEXT_SAMPLINGS,
+    GEOMETRY_CLIPS,
+    GEOMETRY_READS,
     RAY_SOURCES,
     AblationMode,
     ContextSampling,
+    GeometryClips,
+    GeometryReads,
     Policy,
     RaySource,
 )
@@ -75,9 +79,11 @@ class ModelPolicy(Policy):
     ray_truth_azimuth_error_deg: with ray_source "truth", the rays of the true camera
       turned by this azimuth: what an identification error of that size costs.
     tcp_detector: with ray_source "clips_geometry" (icwm, a "camera" estimate), the
-      ``TcpDetector`` that finds the TCP in the clips' frames; every step the drawn
-      clips' TCP motion gives the azimuth (``icwm.models.clip_geometry``) that replaces
-      the estimate's. It reads the clips only, never psi.
+      ``TcpDetector`` that finds the TCP in the clips' frames; every step the clips' TCP
+      motion gives the camera (``icwm.models.clip_geometry``) whose parts
+      ``geometry_reads`` names replace the estimate's. It reads the clips only, never psi.
+    geometry_reads: "azimuth", "view" (and elevation) or "camera" (and distance).
+    geometry_clips: read the step's drawn clips ("drawn") or the whole pool ("pool").
     """
 
     def __init__(
@@ -93,6 +99,8 @@ class ModelPolicy(Policy):
         ray_source: RaySource = "estimate",
         ray_truth_azimuth_error_deg: float = 0.0,
         tcp_detector: TcpDetector | None = None,
+        geometry_reads: GeometryReads = "azimuth",
+        geometry_clips: GeometryClips = "drawn",
     ) -> None:
         if ablation not in POLICY_ABLATIONS:
             raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(POLICY_ABLATIONS)}")
@@ -132,7 +140,23 @@ class ModelPolicy(Policy):
                 )
         if tcp_detector is not None and ray_source != "clips_geometry":
             raise ValueError("a tcp_detector is read only with ray_source='clips_geometry'")
+        if geometry_reads not in GEOMETRY_READS:
+            raise ValueError(
+                f"unknown geometry_reads {geometry_reads!r}; valid: {', '.join(GEOMETRY_READS)}"
+            )
+        if geometry_clips not in GEOMETRY_CLIPS:
+            raise ValueError(
+                f"unknown geometry_clips {geometry_clips!r}; valid: {', '.join(GEOMETRY_CLIPS)}"
+            )
+        no_calibration = tcp_detector is not None and tcp_detector.distance_calibration is None
+        if geometry_reads == "camera" and no_calibration:
+            raise UserError(
+                "geometry_reads='camera' reads the distance through the detector's distance "
+                "calibration, and this detector has none: train it again with `icwm train "
+                "tcp-detector` (or read 'azimuth' / 'view')"
+            )
         self.tcp_detector = tcp_detector
+        self.geometry_reads, self.geometry_clips = geometry_reads, geometry_clips
         # per pool clip: TCP start [M, 2], its motion [M, 2], the commanded move [M, 3]
         self._clip_tcp: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.ray_source: RaySource = ray_source
@@ -266,11 +290,11 @@ class ModelPolicy(Policy):
     def step_inputs(self, obs: dict[str, np.ndarray], instruction: str):
         """(the model's batch-1 row, its context cache or None) for one step: the query
         (``query_batch``), this step's clips drawn with this policy's RNG, and with
-        ray_source "clips_geometry" the azimuth they give. The server batches these rows."""
+        ray_source "clips_geometry" the camera they give. The server batches these rows."""
         batch = self.query_batch(obs, instruction)
         cache, index = self._drawn_context(batch)
         if self.ray_source == "clips_geometry":
-            batch["camera_azimuth"] = self._clips_azimuth(index)
+            batch["clips_camera"] = self._clips_camera(index)
         return batch, cache
 
     def query_batch(self, obs: dict[str, np.ndarray], instruction: str) -> dict[str, Any]:
@@ -316,6 +340,7 @@ class ModelPolicy(Policy):
             "ablation": self.ablation, "ablation_mode": self.ablation_mode,
             "use_proprio": cfg.use_proprio, "ray_source": self.ray_source,
             "ray_truth_azimuth_error_deg": self.ray_truth_azimuth_error_deg,
+            "geometry_reads": self.geometry_reads, "geometry_clips": self.geometry_clips,
         }  # fmt: skip
 
     # ---- internals ------------------------------------------------------------------------
@@ -351,19 +376,30 @@ class ModelPolicy(Policy):
         batch.update({k: v[:, index_t] for k, v in self._pool_batch.items()})
         return None, index_t
 
-    def _clips_azimuth(self, index: torch.Tensor | None) -> torch.Tensor:
-        """[1] radians: the azimuth the clips ``index`` [N] of the pool give by their TCP
-        motion; NaN (the estimate's own) without clips, or without their images or
-        commands (no_context, no_images, no_actions: nothing to fit)."""
+    def _clips_camera(self, index: torch.Tensor | None) -> torch.Tensor:
+        """[1, 4]: what the clips ``index`` [N] of the pool (or the whole pool, with
+        geometry_clips "pool") give by their TCP motion, as ``RayEstimator.forward`` reads
+        it: azimuth, elevation (radians), and the distance's reach and offset. NaN where
+        ``geometry_reads`` leaves the estimate its own, and everywhere without clips, or
+        without their images or commands (no_context, no_images, no_actions)."""
+        out = torch.full((1, 4), math.nan)
         nothing = self._clip_tcp is None or index is None or len(index) == 0
         if nothing or self.ablation == "no_actions":
-            return torch.full((1,), math.nan)
+            return out
+        if self.geometry_clips == "pool":
+            index = torch.arange(len(self._clip_tcp[0]))
         start, motion, moves = (t[index][None] for t in self._clip_tcp)
         valid = torch.ones(1, len(index), dtype=torch.bool)
         # the fov enters only the perspective correction: the nominal one, the estimate's prior
         fovy = torch.full((1,), math.radians(NOMINAL_FOVY_DEG))
-        azimuth, _ = orbit_view_from_clips(start, motion, moves, valid, fovy)
-        return azimuth
+        view = orbit_view_from_clips(start, motion, moves, valid, fovy)
+        out[:, 0] = view.azimuth
+        if self.geometry_reads in ("view", "camera"):
+            out[:, 1] = view.elevation
+        if self.geometry_reads == "camera":
+            reach, offset = self.tcp_detector.distance_calibration.terms(view)
+            out[:, 2], out[:, 3] = reach, offset
+        return out
 
     def _empty_context(self) -> dict[str, torch.Tensor]:
         cfg = self.cfg

@@ -5,7 +5,13 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from icwm.policy.base import AblationMode, ContextSampling, RaySource
+from icwm.policy.base import (
+    AblationMode,
+    ContextSampling,
+    GeometryClips,
+    GeometryReads,
+    RaySource,
+)
 from icwm.policy.icwm_policy import ModelPolicy
 from icwm.types import Ablation
 
@@ -22,6 +28,8 @@ def load_policy(
     ray_source: RaySource = "estimate",
     ray_truth_azimuth_error_deg: float = 0.0,
     tcp_detector: str | os.PathLike | None = None,
+    geometry_reads: GeometryReads = "azimuth",
+    geometry_clips: GeometryClips = "drawn",
     **unknown: Any,
 ) -> ModelPolicy:
     """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint
@@ -30,7 +38,7 @@ def load_policy(
         raise TypeError(
             f"load_policy got unknown options {sorted(unknown)}; valid: n_context, "
             "context_sampling, ablation, use_cache, seed, device, ablation_mode, ray_source, "
-            "ray_truth_azimuth_error_deg, tcp_detector"
+            "ray_truth_azimuth_error_deg, tcp_detector, geometry_reads, geometry_clips"
         )
     from icwm.train.checkpoint import load_model
 
@@ -44,5 +52,5 @@ def load_policy(
         model, tokenizer, n_context=n_context, context_sampling=context_sampling,
         ablation=ablation, use_cache=use_cache, seed=seed, ablation_mode=ablation_mode,
         ray_source=ray_source, ray_truth_azimuth_error_deg=ray_truth_azimuth_error_deg,
-        tcp_detector=detector,
+        tcp_detector=detector, geometry_reads=geometry_reads, geometry_clips=geometry_clips,
     )  # fmt: skip

@@ -10,6 +10,7 @@ import os
 from typing import Literal
 
 from icwm.errors import UserError, check_choice, check_min, check_range
+from icwm.policy.base import GeometryClips, GeometryReads
 from icwm.serve.server import PolicyServer, ServerOptions
 from icwm.types import ObsMode
 
@@ -23,6 +24,9 @@ class ServeConfig:
     # an icwm checkpoint read through its clips' geometry (icwm_geo): the TCP detector
     # (`icwm train tcp-detector`; ray_source clips_geometry). None: the learned estimate.
     tcp_detector: str | None = None
+    # with --tcp-detector: what the clips' geometry reads, from which clips (ModelPolicy)
+    geometry_reads: GeometryReads = "azimuth"
+    geometry_clips: GeometryClips = "drawn"
     host: str = "127.0.0.1"  # 0.0.0.0 to accept robots from the network
     port: int = 8000
     # The key clients must send (X-API-Key / Bearer / openpi's Api-Key). Prefer
@@ -73,8 +77,9 @@ def build_policy(cfg: ServeConfig):
 
     if cfg.tcp_detector:
         return load_policy(
-            cfg.checkpoint, ray_source="clips_geometry", tcp_detector=cfg.tcp_detector
-        )
+            cfg.checkpoint, ray_source="clips_geometry", tcp_detector=cfg.tcp_detector,
+            geometry_reads=cfg.geometry_reads, geometry_clips=cfg.geometry_clips,
+        )  # fmt: skip
     return load_policy(cfg.checkpoint)
 
 
