@@ -95,3 +95,22 @@ def test_the_geometry_needs_an_icwm_camera_estimate(tmp_path, change, missing):
     with pytest.raises(UserError, match=f"missing: .*{missing}"):
         dataclasses.replace(cfg, train=cfg.train.replace(tcp_detector_steps=3, **change),
                             eval=dataclasses.replace(cfg.eval, ablations=()))  # fmt: skip
+
+
+def test_how_icwm_geo_reads_its_clips_reaches_only_its_own_stages(tmp_path):
+    from icwm.pipeline.steps import eval_config
+
+    base = _tiny(tmp_path, tcp_detector_steps=3)
+    cfg = dataclasses.replace(
+        base, eval=dataclasses.replace(base.eval, icwm_geo_reads="camera", icwm_geo_clips="pool")
+    )
+    lay = Layout(tmp_path)
+    geo = eval_config(cfg, lay, "icwm", run="icwm", geometry=True)
+    assert (geo.geometry_reads, geo.geometry_clips) == ("camera", "pool")
+    assert eval_config(cfg, lay, "icwm", run="icwm").ray_source == "estimate"
+    before = {s.name: s.digest for s in plan(base, lay)}
+    after = {s.name: s.digest for s in plan(cfg, lay)}
+    changed = {name for name in after if after[name] != before[name]}
+    assert changed and all("clips_geometry" in name for name in changed)
+    with pytest.raises(UserError, match="train.tcp_detector_steps"):
+        dataclasses.replace(_tiny(tmp_path), eval=cfg.eval)

@@ -27,6 +27,7 @@ from icwm.errors import UserError, check_min
 from icwm.eval.config import EvalConfig
 from icwm.models.config import VARIANTS, ModelConfig, SmallBackboneConfig, Variant
 from icwm.pipeline.owned_fields import check_set_by_pipeline
+from icwm.policy.base import GeometryClips, GeometryReads
 from icwm.registry import deprecated
 from icwm.tokenizers.commands import FitConfig
 from icwm.train.config import TrainConfig
@@ -222,6 +223,11 @@ class EvalStage:
     shifts: tuple[tuple[ShiftAxis, float], ...] = ()
     shift_azimuths: str = "train"
     shift_episodes: int = 5
+    # icwm_geo (train.tcp_detector_steps): what its clips' geometry reads in place of the
+    # estimate (azimuth; view: and elevation; camera: and distance) and from which clips
+    # (the step's drawn N, or the episode's whole probe pool)
+    icwm_geo_reads: GeometryReads = "azimuth"
+    icwm_geo_clips: GeometryClips = "drawn"
 
     def __post_init__(self) -> None:
         if any(axis == "camera_distance" for axis, _ in self.shifts):
@@ -289,6 +295,12 @@ class PipelineConfig:
                     "train.tcp_detector_steps evaluates icwm with its clips' geometry; it "
                     f"needs {', '.join(need)} (missing: {', '.join(missing)})"
                 )
+        geometry = (self.eval.icwm_geo_reads, self.eval.icwm_geo_clips)
+        if geometry != ("azimuth", "drawn") and not self.train.tcp_detector_steps:
+            raise UserError(
+                "eval.icwm_geo_reads / eval.icwm_geo_clips say how icwm_geo reads its clips; "
+                "they need train.tcp_detector_steps > 0 (the preset science-geometry)"
+            )
         if self.train.qwen_tiny and self.train.model.backbone != "qwen":
             raise ValueError("train.qwen_tiny writes a Qwen checkpoint: model.backbone='qwen'")
         if self.train.model.use_proprio:

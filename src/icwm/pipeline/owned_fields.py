@@ -48,6 +48,7 @@ SET_BY_PIPELINE: dict[str, dict[str, str]] = {
         "ablation": "eval.ablations", "label": "train.variants", "out": "--out",
         "elevation_deg": "data.render", "distance": "data.render", "fovy_deg": "data.render",
         "backend": "data.collect.layout / data.env",
+        "geometry_reads": "eval.icwm_geo_reads", "geometry_clips": "eval.icwm_geo_clips",
     },
 }  # fmt: skip
 

@@ -381,13 +381,16 @@ PRESETS["science-camera"] = _rep(
 # science-camera, and every icwm checkpoint read a second time with its clips' geometry
 # ("icwm_geo", docs/science.md "The clips' geometry"): a TCP detector trained on the
 # run's own demo frames and probe clips (re-recorded with keypoints) finds the tool in the
-# clips, and the azimuth that explains its motion under the clips' commands replaces the
-# learned estimate's, which leans back into the trained range at new views. The trained
-# models are science-camera's own (the same stage hashes); mv, exp and exp_ray unchanged.
+# clips, and the camera that explains its motion under the commands of the episode's whole
+# probe pool (azimuth, elevation, and the distance through the detector's calibration)
+# replaces the learned estimate's, which leans back into the trained range at new views.
+# The trained models are science-camera's own (the same stage hashes); mv, exp and
+# exp_ray unchanged.
 PRESETS["science-geometry"] = _rep(
     PRESETS["science-camera"],
     out="runs/science-geometry",
     train=PRESETS["science-camera"].train.replace(tcp_detector_steps=3000),
+    eval=_rep(PRESETS["science-camera"].eval, icwm_geo_reads="camera", icwm_geo_clips="pool"),
     preset="science-geometry",
 )
 register("run", PRESETS)  # names unique across commands (icwm.registry)

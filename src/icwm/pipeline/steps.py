@@ -226,7 +226,10 @@ def eval_config(
         out = lay.shift_results(name, *shift)
     extra = {}
     if geometry:
-        extra = {"ray_source": "clips_geometry", "tcp_detector": str(lay.tcp_detector)}
+        extra = {
+            "ray_source": "clips_geometry", "tcp_detector": str(lay.tcp_detector),
+            "geometry_reads": e.icwm_geo_reads, "geometry_clips": e.icwm_geo_clips,
+        }  # fmt: skip
     return dataclasses.replace(
         e.harness, checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,
         episodes=episodes, ablation=ablation, **camera, label=GEO_MODEL if geometry else variant,
