@@ -1,18 +1,26 @@
-"""How well do the clips' geometry and a TCP detector name the camera azimuth? (issue 17)
+"""How well do the clips' geometry and a TCP detector name the camera? (issue 17)
 
 For every probe pool of a dataset recorded with keypoints (``icwm data probe --modes
-both``), draws N clips at random (100 draws) and prints the azimuth error of
-``orbit_view_from_clips`` read from the simulator's true TCP points and, with
+both``), draws N clips at random (100 draws) and prints the azimuth and elevation errors
+of ``orbit_view_from_clips`` read from the simulator's true TCP points and, with
 ``--tcp-detector``, from the detector's, beside the detector's point and motion errors in
-pixels. The pools' views need not be training views: that is the point.
+pixels; with a detector that has a distance calibration, the distance error too (the
+fovy taken as the nominal 45 degrees, as the learned estimate reads it at these views).
+The pools' views need not be training views: that is the point.
 
     icwm data probe --path runs/geo/dataset --azimuths 90,120,135,225 --n-probes 200 \\
         --probes-per-scene 5 --image-size 64 --modes both --task reach_red_block
     python benchmarks/clips_geometry_error.py --data runs/geo/dataset \\
         --tcp-detector runs/sci-nc/tcp_detector --n-context 5 16
+    # the shifted cameras of the benchmark, at two training azimuths
+    for s in "--elevation-deg 20" "--elevation-deg 50" "--distance 1.0" "--distance 1.6"; do
+        icwm data probe --path runs/shiftgeo/dataset --azimuths 60,240 --n-probes 200 \
+            --probes-per-scene 5 --image-size 64 --modes both --task reach_red_block $s
+    done
 
 (A fresh dataset needs its `icwm_dataset.json`: copy the run's and drop its
-`probe/random` settings.) Measured 2026-12-24 in docs/science.md ("The clips' geometry").
+`probe/random` settings.) Measured 2026-12-24 in docs/science.md ("The clips' geometry"
+and "The whole probe pool, and the elevation and distance too", with --n-context 5 20).
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ def main() -> None:
 
     from icwm.data.store import EpisodeStore
     from icwm.models.clip_geometry import TcpDetector, orbit_view_from_clips
+    from icwm.models.ray_estimate import NOMINAL_FOVY_DEG
 
     torch.set_num_threads(1)
     store = EpisodeStore(args.data)
@@ -64,15 +73,23 @@ def main() -> None:
             for name, (s, e) in sources.items():
                 pick = np.stack([rng.choice(len(s), n, replace=False) for _ in range(args.draws)])
                 t = lambda a: torch.from_numpy(a[pick]).float()  # noqa: E731, B023
-                az, _ = orbit_view_from_clips(
+                view = orbit_view_from_clips(
                     t(s), t(e - s), t(moves), torch.ones(args.draws, n, dtype=torch.bool), fovy
                 )
-                err = (np.degrees(az.numpy()) - cam["azimuth_deg"] + 180) % 360 - 180
-                print(
+                err = (np.degrees(view.azimuth.numpy()) - cam["azimuth_deg"] + 180) % 360 - 180
+                el_err = np.degrees(view.elevation.numpy()) - cam["elevation_deg"]
+                line = (
                     f"  N={n:2d} {name:8s} azimuth error {np.abs(err).mean():5.1f} deg "
-                    f"(median signed {np.median(err):+5.1f})",
-                    flush=True,
+                    f"(median signed {np.median(err):+5.1f}), elevation "
+                    f"{np.abs(el_err).mean():4.1f} deg ({np.median(el_err):+5.1f})"
                 )
+                calibration = detector.distance_calibration if detector is not None else None
+                if name == "detector" and calibration is not None:
+                    reach, offset = calibration.terms(view)
+                    read = reach.numpy() / math.tan(math.radians(NOMINAL_FOVY_DEG) / 2)
+                    d_err = read + offset.numpy() - cam["distance"]
+                    line += f", distance {np.abs(d_err).mean():.3f} m ({np.median(d_err):+.3f})"
+                print(line, flush=True)
 
 
 if __name__ == "__main__":

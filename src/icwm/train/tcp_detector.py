@@ -17,6 +17,10 @@ clips at 135 / 225 degrees, where no training camera was within 8 degrees
 (``benchmarks/clips_geometry_error.py``), the point is 0.36 / 0.31 px off and its motion
 0.51 / 0.46 px, and 5 clips give the azimuth to 3.9 / 3.7 degrees (the simulator's true
 points: 2.5 / 2.4; the learned estimate: 13.4 / 11.9, leaning back into the trained range).
+
+After training it fits the ``DistanceCalibration`` (``calibrate_distance``) on the same
+probe pools: the clips' motion scale against each training camera's distance. Read from
+a 20-clip pool it names 1.0 and 1.6 m (trained 1.18-1.42) to about 0.05 m, unbiased.
 """
 
 from __future__ import annotations
