@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 import tyro
@@ -44,6 +45,35 @@ def test_done_stage_is_skipped_and_changed_hash_clears_then_reruns(tmp_path):
     forced = StageRunner(tmp_path, force=True, log=lambda _: None)
     forced.run("a", "h2", rec.work("a"), rec.clear("a"))
     assert rec.calls[-2:] == ["clear a", "work a"]
+
+
+def test_a_stage_done_under_its_legacy_hash_is_kept_and_takes_the_new_one(tmp_path):
+    rec, logs = Recorder(), []
+    runner = StageRunner(tmp_path, log=logs.append)
+    runner.run("a", "old", rec.work("a"), rec.clear("a"))
+    runner.run("a", "new", rec.work("a"), rec.clear("a"), legacy_digest="old")
+    assert rec.calls == ["work a"] and "kept" in logs[-2]
+    assert json.loads((tmp_path / "stages" / "a.json").read_text())["hash"] == "new"
+    runner.run("a", "newer", rec.work("a"), rec.clear("a"), legacy_digest="other")
+    assert rec.calls == ["work a", "clear a", "work a"]  # a real change still reruns
+
+
+def test_the_plan_does_not_depend_on_how_the_run_folder_is_spelled(tmp_path, monkeypatch):
+    """The same run under a relative or an absolute --out (or moved) reuses its stages:
+    before 2026-12-24 the training and evaluation hashes held the folder's path, and a
+    rerun spelled otherwise cleared every checkpoint."""
+    monkeypatch.chdir(tmp_path)
+    cfg = PRESETS["science-geometry"]
+    spellings = ["runs/x", str(tmp_path / "runs" / "x")]
+    digests = [
+        {s.name: s.digest for s in plan(dataclasses.replace(cfg, out=out), Layout(Path(out)))}
+        for out in spellings
+    ]
+    assert digests[0] == digests[1]
+    moved = plan(dataclasses.replace(cfg, out="elsewhere/y"), Layout(Path("elsewhere/y")))
+    assert {s.name: s.digest for s in moved} == digests[0]
+    legacy = {s.name: s.legacy_digest for s in plan(cfg, Layout(Path(cfg.out)))}
+    assert legacy["train_mv_s0"] and legacy["train_mv_s0"] != digests[0]["train_mv_s0"]
 
 
 def test_interrupted_stage_resumes_without_clearing(tmp_path):

@@ -55,8 +55,9 @@ def test_every_run_gets_the_train_config_the_mirrored_stage_gave(name):
 
 
 # The train stages' digests at main 4bac347 (before TrainStage nested TrainConfig), with
-# the preset's own --out as the root (the dataset path is hashed): run directories made
-# before must still be recognised as done.
+# the preset's own --out as the root (the dataset path was hashed then): run directories
+# made before must still be recognised as done, through the stages' legacy digests since
+# the hashes stopped naming the folder (2026-12-24).
 MAIN_DIGESTS = {
     "cpu": {"train_mv": "3d2ca6e6908fc404", "train_exp": "6992f8e6cd4f66ae",
             "train_icwm": "545839993d5bca9e"},
@@ -76,7 +77,7 @@ MAIN_DIGESTS = {
 @pytest.mark.parametrize("name", sorted(MAIN_DIGESTS))
 def test_train_stage_hashes_are_those_of_before_the_nesting(name):
     cfg = PRESETS[name]
-    digests = {s.name: s.digest for s in plan(cfg, Layout(Path(cfg.out)))}
+    digests = {s.name: s.legacy_digest for s in plan(cfg, Layout(Path(cfg.out)))}
     assert {k: digests[k] for k in MAIN_DIGESTS[name]} == MAIN_DIGESTS[name]
 
 

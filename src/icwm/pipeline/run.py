@@ -73,7 +73,9 @@ def run_pipeline(cfg: PipelineConfig) -> Path:
     stages = plan(cfg, lay)
     print(f"quickstart ({cfg.preset}): {len(stages) + 1} stages into {lay.root}")
     for stage in stages:
-        runner.run(stage.name, stage.digest, stage.work, stage.clear)
+        runner.run(
+            stage.name, stage.digest, stage.work, stage.clear, legacy_digest=stage.legacy_digest
+        )
 
     # The report is cheap and prints the final tables: it always runs.
     digest = config_hash("report", [s.digest for s in stages])

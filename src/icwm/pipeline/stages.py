@@ -86,10 +86,17 @@ class StageRunner:
         work: Callable[[], Any],
         clear: Callable[[], None] | None = None,
         cache: bool = True,
+        legacy_digest: str | None = None,
     ) -> StageTiming:
         """Run ``work`` unless stage ``name`` is done with hash ``digest`` (``cache=False``:
-        run it anyway, for cheap stages that must always happen, like the report)."""
+        run it anyway, for cheap stages that must always happen, like the report). Done
+        with ``legacy_digest`` (the same settings under an older hash scheme) counts as
+        done too, and the marker takes the new hash."""
         state = self.state(name)
+        if cache and not self.force and legacy_digest and self.is_done(name, legacy_digest):
+            write_json_atomic(self.marker(name), {**state, "hash": digest})
+            self.log(f"[{name}] done earlier (its hash from before {digest}), kept")
+            state = self.state(name)
         if cache and not self.force and self.is_done(name, digest):
             timing = StageTiming(name, state["wall_s"], state["cpu_s"], state["load_avg"], True)
             self.log(

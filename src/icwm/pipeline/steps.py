@@ -37,6 +37,31 @@ class Stage:
     digest: str
     work: Callable[[], Any]
     clear: Callable[[], None]
+    # the digest this stage had before its hash stopped naming the run folder (2026-12-24):
+    # a marker with it still counts as done, so folders made earlier keep their stages
+    legacy_digest: str | None = None
+
+
+def path_free(fields: Any, lay: Layout) -> Any:
+    """``fields`` (hashed config fields) with the run folder spelled ``<out>``: a stage's
+    hash names what it does, not where its folder is, so the same run under another
+    spelling of ``--out`` (relative or absolute) or a moved folder reuses its stages
+    instead of clearing them."""
+    roots = {str(lay.root), str(lay.root.resolve())}
+
+    def free(value: Any) -> Any:
+        if isinstance(value, str):
+            for root in roots:
+                if value == root or value.startswith(root + "/"):
+                    return "<out>" + value[len(root) :]
+            return value
+        if isinstance(value, dict):
+            return {k: free(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [free(v) for v in value]
+        return value
+
+    return free(fields)
 
 
 def _rm(*paths: Path) -> Callable[[], None]:
@@ -345,13 +370,16 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     # configurations no training view had.
     for v, seed, run in runs(cfg):
         t_cfg = train_config(cfg, lay, v, seed)
-        h_train = config_hash("train", h_data, h_tok, hashed_fields(t_cfg))
+        t_fields = hashed_fields(t_cfg)
+        h_train = config_hash("train", h_data, h_tok, path_free(t_fields, lay))
+        h_train_legacy = config_hash("train", h_data, h_tok, t_fields)  # held the folder's path
         stages.append(
             Stage(
                 f"train_{run}",
                 h_train,
                 lambda t_cfg=t_cfg: train(t_cfg, cfg.train.threads),
                 _rm(lay.run_dir(run)),
+                h_train_legacy,
             )
         )
         evals = [("none", None, False)]
@@ -364,12 +392,15 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             results = Path(e_cfg.out)
             name = eval_stage_name(run + GEO_SUFFIX if geometry else run, v, ablation, shift)
             parts = ("eval", h_train, h_detector) if geometry else ("eval", h_train)
+            legacy = ("eval", h_train_legacy, h_detector) if geometry else ("eval", h_train_legacy)
+            e_fields = _eval_hashed(e_cfg)
             stages.append(
                 Stage(
                     name,
-                    config_hash(*parts, _eval_hashed(e_cfg)),
+                    config_hash(*parts, path_free(e_fields, lay)),
                     lambda e_cfg=e_cfg: evaluate(e_cfg),
                     _rm(results, results.parent / "gifs" / f"{e_cfg.label}_{ablation}_random"),
+                    config_hash(*legacy, e_fields),
                 )
             )
     return stages
