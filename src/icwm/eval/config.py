@@ -68,7 +68,7 @@ class EvalConfig:
     # many degrees of azimuth, to measure what an identification error of that size costs
     ray_truth_azimuth_error_deg: float = hashed_if_set(0.0)
     # ray_source="clips_geometry" only: the TCP detector (`icwm train tcp-detector`) whose
-    # points in the clips give the azimuth (icwm.models.clip_geometry)
+    # points in the clips give the camera (icwm.models.clip_geometry)
     tcp_detector: str = hashed_if_set("")
     # ray_source="clips_geometry" only: what the clips' geometry replaces in the estimate
     # (azimuth; view: and elevation; camera: and distance) and from which clips (the step's

@@ -37,9 +37,9 @@ ContextSampling = Literal["per_step", "per_episode"]
 # where the model can and zeroes otherwise. no_context always removes the clips (N = 0).
 AblationMode = Literal["auto", "omit", "zero"]
 # Where a ray_estimate model's per-keypoint rays come from at test time: its own estimate
-# (the policy), the same with the azimuth its clips' geometry gives (clips_geometry: icwm
-# only, with a TCP detector; icwm.models.clip_geometry), or the true camera's (a
-# diagnostic: the success a perfect estimate buys).
+# (the policy), the same with parts of the camera its clips' geometry gives
+# (clips_geometry: icwm only, with a TCP detector; icwm.models.clip_geometry), or the true
+# camera's (a diagnostic: the success a perfect estimate buys).
 RaySource = Literal["estimate", "clips_geometry", "truth"]
 # What clips_geometry reads off the clips in place of the estimate's: the azimuth; the
 # azimuth and elevation ("view"); or those and the distance ("camera": the detector's
