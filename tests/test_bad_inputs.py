@@ -108,6 +108,12 @@ CASES: list[tuple[str, tuple[str, ...]]] = [
     ("serve --log-level LOUD", ("'LOUD'", "DEBUG, INFO")),
     ("serve --policy robot", ("'robot'", "checkpoint, echo")),
     ("serve --checkpoint {N}/nowhere", ("{N}/nowhere", "does not exist")),
+    ("serve --policy echo --geometry-clips pool", ("--geometry-clips", "--tcp-detector")),
+    ("serve --geometry-reads all", ("'all'", "azimuth, view, camera")),
+    (
+        "eval --policy expert --geometry-reads camera --out {N}/r.jsonl",
+        ("geometry_reads", "ray_source='clips_geometry'"),
+    ),
     ("serve --policy echo --host no-such-host.invalid --port 18765", ("no-such-host.invalid",)),
     ("serve --policy echo --port {P}", ("{P}", "cannot listen")),
     # pipeline, analyses, bench, the CLI itself

@@ -57,6 +57,12 @@ class ServeConfig:
         check_choice("ServeConfig", "log_level", self.log_level.upper(), LOG_LEVELS)
         if not self.host.strip():
             raise UserError("ServeConfig.host must not be empty (127.0.0.1, 0.0.0.0, a name)")
+        geometry = (self.geometry_reads, self.geometry_clips) != ("azimuth", "drawn")
+        if geometry and not self.tcp_detector:
+            raise UserError(
+                "ServeConfig: --geometry-reads / --geometry-clips say how the clips' geometry "
+                "is read; they need --tcp-detector DIR"
+            )
 
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
