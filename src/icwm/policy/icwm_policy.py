@@ -159,6 +159,7 @@ class ModelPolicy(Policy):
         self.geometry_reads, self.geometry_clips = geometry_reads, geometry_clips
         # per pool clip: TCP start [M, 2], its motion [M, 2], the commanded move [M, 3]
         self._clip_tcp: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._pool_camera: torch.Tensor | None = None  # geometry_clips "pool": the pool's row
         self.ray_source: RaySource = ray_source
         self.ray_truth_azimuth_error_deg = float(ray_truth_azimuth_error_deg)
         n = self.cfg.n_context if n_context is None else int(n_context)
@@ -220,7 +221,7 @@ class ModelPolicy(Policy):
         """A copy for another session: shared weights, own pool, cache and counters."""
         other = copy.copy(self)
         other.pool, other._pool_batch, other._pool_cache, other._held = None, None, None, None
-        other._clip_tcp = None
+        other._clip_tcp, other._pool_camera = None, None
         other.rng = np.random.default_rng(self.rng.integers(2**63))
         other.decode_failures = 0
         return other
@@ -249,7 +250,7 @@ class ModelPolicy(Policy):
     def set_context(self, pool: ClipPool | None) -> None:
         """Install the probe pool (None: no context). Encodes the whole pool once."""
         self.pool, self._pool_batch, self._pool_cache, self._held = pool, None, None, None
-        self._clip_tcp = None
+        self._clip_tcp, self._pool_camera = None, None
         if pool is None or not self.uses_context:
             return
         if len(pool) == 0:
@@ -382,12 +383,18 @@ class ModelPolicy(Policy):
         it: azimuth, elevation (radians), and the distance's reach and offset. NaN where
         ``geometry_reads`` leaves the estimate its own, and everywhere without clips, or
         without their images or commands (no_context, no_images, no_actions)."""
-        out = torch.full((1, 4), math.nan)
         nothing = self._clip_tcp is None or index is None or len(index) == 0
         if nothing or self.ablation == "no_actions":
-            return out
-        if self.geometry_clips == "pool":
-            index = torch.arange(len(self._clip_tcp[0]))
+            return torch.full((1, 4), math.nan)
+        if self.geometry_clips == "drawn":
+            return self._camera_of(index)
+        if self._pool_camera is None:  # the whole pool's: the same every step, read once
+            self._pool_camera = self._camera_of(torch.arange(len(self._clip_tcp[0])))
+        return self._pool_camera.clone()
+
+    def _camera_of(self, index: torch.Tensor) -> torch.Tensor:
+        """``_clips_camera``'s row [1, 4] from the pool clips ``index`` [N]."""
+        out = torch.full((1, 4), math.nan)
         start, motion, moves = (t[index][None] for t in self._clip_tcp)
         valid = torch.ones(1, len(index), dtype=torch.bool)
         # the fov enters only the perspective correction: the nominal one, the estimate's prior
