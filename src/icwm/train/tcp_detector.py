@@ -26,6 +26,7 @@ a 20-clip pool it names 1.0 and 1.6 m (trained 1.18-1.42) to about 0.05 m, unbia
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -105,23 +106,20 @@ def calibrate_distance(
     pools or without motion in them."""
     views, fovy, distance = [], [], []
     for rgb, kp in (pool for path in paths for pool in _keypoint_pools(path)):
-        size = min(clips, len(kp.actions))
-        n = min(len(kp.actions) // size, reads) * size if size else 0
-        if n == 0:
+        size = min(clips, len(kp.actions))  # clips per read
+        m = min(len(kp.actions) // size, reads) if size else 0  # reads of this pool
+        if m == 0:
             continue
-        clips_here = size
+        n, cam = m * size, kp.psi["camera"]
         start = detector.points(_chw(rgb.start_obs[:n]))
         motion = detector.points(_chw(rgb.end_obs[:n])) - start
         moves = torch.from_numpy(np.asarray(kp.actions[:n], np.float32)[:, :, :3].sum(1))
-        cam = kp.psi["camera"]
-        m = n // clips_here
-        view = orbit_view_from_clips(
-            start.view(m, clips_here, 2), motion.view(m, clips_here, 2),
-            moves.view(m, clips_here, 3), torch.ones(m, clips_here, dtype=torch.bool),
-            torch.full((m,), np.radians(cam["fovy_deg"])),
-        )  # fmt: skip
-        views.append(view)
-        fovy.append(torch.full((m,), np.radians(cam["fovy_deg"])))
+        fov = torch.full((m,), math.radians(cam["fovy_deg"]))
+        views.append(orbit_view_from_clips(
+            start.view(m, size, 2), motion.view(m, size, 2), moves.view(m, size, 3),
+            torch.ones(m, size, dtype=torch.bool), fov,
+        ))  # fmt: skip
+        fovy.append(fov)
         distance.append(torch.full((m,), float(cam["distance"])))
     if not views:
         return None
