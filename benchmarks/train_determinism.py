@@ -26,8 +26,10 @@ import tempfile
 from pathlib import Path
 
 from icwm.models.config import VARIANTS
+from icwm.pipeline.jobs import encoder_config, train_config
+from icwm.pipeline.layout import Layout
 from icwm.pipeline.presets import PRESETS
-from icwm.pipeline.steps import Layout, encoder_config, torch_threads, train, train_config
+from icwm.pipeline.steps import torch_threads, train
 from icwm.train.pretrain import pretrain_encoder
 
 

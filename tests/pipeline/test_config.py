@@ -8,9 +8,11 @@ import tyro
 
 from icwm import cli
 from icwm.pipeline.config import DataStage, EvalStage, PipelineConfig
+from icwm.pipeline.jobs import eval_config, probe_config
+from icwm.pipeline.layout import Layout
 from icwm.pipeline.owned_fields import RENAMED_FLAGS
 from icwm.pipeline.presets import PRESETS
-from icwm.pipeline.steps import Layout, eval_config, plan, probe_config
+from icwm.pipeline.steps import plan
 from icwm.registry import rename_flags
 
 

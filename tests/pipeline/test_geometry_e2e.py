@@ -15,8 +15,9 @@ import pytest
 from icwm.data.store import EpisodeStore
 from icwm.errors import UserError
 from icwm.pipeline import PRESETS, run_pipeline
+from icwm.pipeline.layout import GEO_MODEL, Layout
 from icwm.pipeline.science import nominal_records
-from icwm.pipeline.steps import GEO_MODEL, Layout, plan
+from icwm.pipeline.steps import plan
 
 
 def _tiny(out, **train):
@@ -98,7 +99,7 @@ def test_the_geometry_needs_an_icwm_camera_estimate(tmp_path, change, missing):
 
 
 def test_how_icwm_geo_reads_its_clips_reaches_only_its_own_stages(tmp_path):
-    from icwm.pipeline.steps import eval_config
+    from icwm.pipeline.jobs import eval_config
 
     base = _tiny(tmp_path, tcp_detector_steps=3)
     cfg = dataclasses.replace(

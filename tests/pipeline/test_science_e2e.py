@@ -12,8 +12,9 @@ import pytest
 
 from icwm.envs.psi import HELDOUT_AZIMUTHS, TRAIN_AZIMUTHS
 from icwm.pipeline import PRESETS, run_pipeline
+from icwm.pipeline.jobs import setting_keys
+from icwm.pipeline.layout import Layout, runs
 from icwm.pipeline.science import nominal_records, shift_records
-from icwm.pipeline.steps import Layout, runs, setting_keys
 
 SETTINGS = ((35.0, 1.3, 45.0), (30.0, 1.4, 45.0))
 OFFSETS = (0.0, 5.0)  # the second setting's rig turned 5 degrees (data.azimuth_offsets)
@@ -147,7 +148,8 @@ def test_bad_azimuth_offsets_are_refused(offsets, message):
 
 def test_unturned_settings_keep_their_stage_hashes(tmp_path):
     """Offsets of 0 render, probe and train exactly as before the option existed."""
-    from icwm.pipeline.steps import plan, probe_config, render_config, train_config
+    from icwm.pipeline.jobs import probe_config, render_config, train_config
+    from icwm.pipeline.steps import plan
 
     tiny = PRESETS["tiny"]
     plain = dataclasses.replace(tiny, data=dataclasses.replace(tiny.data, camera_settings=SETTINGS))

@@ -12,9 +12,11 @@ import tyro
 
 from icwm import cli
 from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.jobs import encoder_config
+from icwm.pipeline.layout import Layout
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.stages import StageRunner
-from icwm.pipeline.steps import Layout, encoder_config, plan
+from icwm.pipeline.steps import plan
 
 
 class Recorder:
@@ -133,7 +135,7 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
         "science-geometry",
     )  # they train the ray oracle
     variants = ("mv", "exp", "exp_ray", "icwm") if with_ray else ("mv", "exp", "icwm")
-    from icwm.pipeline.steps import runs
+    from icwm.pipeline.layout import runs
 
     assert [v for v, _, _ in runs(cfg)] == [v for v in variants for _ in cfg.train.seeds]
     assert [f"train_{run}" for _, _, run in runs(cfg)] == [n for n in names if "train" in n]
@@ -141,7 +143,7 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     assert not cfg.train.model.use_proprio
     # RGB except the keypoints check of the model issue; the data follow the model's mode.
     assert cfg.train.model.obs_mode == ("keypoints" if name == "keypoints" else "rgb")
-    from icwm.pipeline.steps import render_config, train_config
+    from icwm.pipeline.jobs import render_config, train_config
 
     modes = render_config(cfg, Layout(tmp_path)).modes
     assert modes == ("both" if cfg.train.encoder_pretrain_steps else cfg.train.model.obs_mode)
@@ -165,7 +167,7 @@ def test_presets_are_registered_and_quickstart_defaults_to_cpu():
 
 
 def test_random_crop_reaches_training_and_its_hash(tmp_path):
-    from icwm.pipeline.steps import train_config
+    from icwm.pipeline.jobs import train_config
 
     cfg = PRESETS["tiny"]
     crop = dataclasses.replace(cfg, train=cfg.train.replace(random_crop=3))
@@ -223,7 +225,7 @@ def test_cpu_tokenizer_ignores_the_rotation_noise_of_reach_demos(tmp_path):
 
 
 def test_encoder_pretraining_is_a_stage_the_trainings_depend_on(tmp_path):
-    from icwm.pipeline.steps import render_config, train_config
+    from icwm.pipeline.jobs import render_config, train_config
 
     on = PRESETS["tiny"]  # pretrains its encoder (5 steps)
     trained = dataclasses.replace(on.train.model, freeze_image_encoder=False)

@@ -11,9 +11,11 @@ import tyro
 
 from icwm.data.dataset import DatasetConfig
 from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.jobs import train_config
+from icwm.pipeline.layout import Layout, run_name, runs
 from icwm.pipeline.owned_fields import RENAMED_FLAGS
 from icwm.pipeline.presets import PRESETS
-from icwm.pipeline.steps import Layout, plan, run_name, runs, train_config
+from icwm.pipeline.steps import plan
 from icwm.registry import rename_flags
 from icwm.train.config import TrainConfig
 

@@ -13,8 +13,9 @@ from pathlib import Path
 
 from icwm.io import write_json_atomic
 from icwm.pipeline.config import PipelineConfig
+from icwm.pipeline.layout import Layout, runs
 from icwm.pipeline.stages import StageRunner, config_hash
-from icwm.pipeline.steps import Layout, plan, result_files, runs
+from icwm.pipeline.steps import plan, result_files
 
 
 def _final_tables(summary, suites: list[str]) -> str:
