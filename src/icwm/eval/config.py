@@ -14,6 +14,7 @@ from icwm.eval.backend import TabletopBackend
 from icwm.eval.backend_choice import BackendConfig, normalize_backend
 from icwm.hashing import hashed_as, hashed_if_set, not_hashed
 from icwm.policy.base import (
+    DEFAULT_GEOMETRY,
     GEOMETRY_CLIPS,
     GEOMETRY_READS,
     RAY_SOURCES,
@@ -144,7 +145,7 @@ class EvalConfig:
             )
         check_choice("EvalConfig", "geometry_reads", self.geometry_reads, GEOMETRY_READS)
         check_choice("EvalConfig", "geometry_clips", self.geometry_clips, GEOMETRY_CLIPS)
-        non_default = (self.geometry_reads, self.geometry_clips) != ("azimuth", "drawn")
+        non_default = (self.geometry_reads, self.geometry_clips) != DEFAULT_GEOMETRY
         if non_default and self.ray_source != "clips_geometry":
             raise UserError(
                 "EvalConfig: geometry_reads / geometry_clips need ray_source='clips_geometry' "

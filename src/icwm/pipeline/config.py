@@ -27,7 +27,7 @@ from icwm.errors import UserError, check_min
 from icwm.eval.config import EvalConfig
 from icwm.models.config import VARIANTS, ModelConfig, SmallBackboneConfig, Variant
 from icwm.pipeline.owned_fields import check_set_by_pipeline
-from icwm.policy.base import GeometryClips, GeometryReads
+from icwm.policy.base import DEFAULT_GEOMETRY, GeometryClips, GeometryReads
 from icwm.registry import deprecated
 from icwm.tokenizers.commands import FitConfig
 from icwm.train.config import TrainConfig
@@ -296,7 +296,7 @@ class PipelineConfig:
                     f"needs {', '.join(need)} (missing: {', '.join(missing)})"
                 )
         geometry = (self.eval.icwm_geo_reads, self.eval.icwm_geo_clips)
-        if geometry != ("azimuth", "drawn") and not self.train.tcp_detector_steps:
+        if geometry != DEFAULT_GEOMETRY and not self.train.tcp_detector_steps:
             raise UserError(
                 "eval.icwm_geo_reads / eval.icwm_geo_clips say how icwm_geo reads its clips; "
                 "they need train.tcp_detector_steps > 0 (the preset science-geometry)"

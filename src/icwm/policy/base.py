@@ -52,6 +52,9 @@ ABLATION_MODES: tuple[str, ...] = get_args(AblationMode)
 RAY_SOURCES: tuple[str, ...] = get_args(RaySource)
 GEOMETRY_READS: tuple[str, ...] = get_args(GeometryReads)
 GEOMETRY_CLIPS: tuple[str, ...] = get_args(GeometryClips)
+# (geometry_reads, geometry_clips) when nothing says otherwise: ModelPolicy's defaults, and
+# what eval, serve and the pipeline accept without clips_geometry
+DEFAULT_GEOMETRY: tuple[str, str] = ("azimuth", "drawn")
 
 
 class Policy(abc.ABC):

@@ -10,7 +10,7 @@ import os
 from typing import Literal
 
 from icwm.errors import UserError, check_choice, check_min, check_range
-from icwm.policy.base import GeometryClips, GeometryReads
+from icwm.policy.base import DEFAULT_GEOMETRY, GeometryClips, GeometryReads
 from icwm.serve.server import PolicyServer, ServerOptions
 from icwm.types import ObsMode
 
@@ -57,7 +57,7 @@ class ServeConfig:
         check_choice("ServeConfig", "log_level", self.log_level.upper(), LOG_LEVELS)
         if not self.host.strip():
             raise UserError("ServeConfig.host must not be empty (127.0.0.1, 0.0.0.0, a name)")
-        geometry = (self.geometry_reads, self.geometry_clips) != ("azimuth", "drawn")
+        geometry = (self.geometry_reads, self.geometry_clips) != DEFAULT_GEOMETRY
         if geometry and not self.tcp_detector:
             raise UserError(
                 "ServeConfig: --geometry-reads / --geometry-clips say how the clips' geometry "
