@@ -76,6 +76,25 @@ def test_seeded_items_repeat_and_leave_caller_rng_alone():
     assert np.array_equal(np.random.get_state()[1], before)  # noqa: NPY002
 
 
+def test_a_batch_of_seeded_items_is_its_items_one_by_one_and_leaves_caller_rng_alone():
+    """__getitems__ (what the DataLoader calls for a batch) keeps the RNG states once per
+    batch: each item is what self[key] gives, and the caller's states come back."""
+    import random
+
+    items = SeededItems(EpochRandomDataset())
+    keys = [(1, 123, 0), (2, 7, 0), (1, 123, 1), (3, 9, 2)]
+    np.random.seed(0)  # noqa: NPY002
+    random.seed(1)
+    torch.manual_seed(2)
+    before = (np.random.get_state()[1].copy(), random.getstate(), torch.get_rng_state())  # noqa: NPY002
+    batch = items.__getitems__(keys)
+    assert np.array_equal(np.random.get_state()[1], before[0])  # noqa: NPY002
+    assert random.getstate() == before[1] and torch.equal(torch.get_rng_state(), before[2])
+    assert batch == [items[k] for k in keys]
+    loader = torch.utils.data.DataLoader(items, batch_sampler=[keys], collate_fn=list)
+    assert next(iter(loader)) == batch  # the DataLoader takes the batch path
+
+
 def test_collate_adds_padded_action_tokens():
     chunk_long = np.full((5, 7), 0.9, np.float32)
     chunk_short = np.full((5, 7), -1.0, np.float32)  # all bins 0 -> trimmed to one token

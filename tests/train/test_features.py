@@ -222,3 +222,18 @@ def test_training_steps_on_indexed_features_match_the_checksum_path(probe_store)
             losses[name].append(loss.item())
     assert losses["index"] == losses["checksum"]
     assert losses["index"][0] != losses["index"][-1]  # it trained
+
+
+def test_probe_pools_are_encoded_once_per_dataset_and_encoder(probe_store):
+    """A second training on the same data and encoder (icwm's seeds in one process)
+    encodes neither the views nor the probe pools again, and gets the same features."""
+    cache, encode = FeatureCache("t", 2), CountingEncoder()
+    ds = _dataset(probe_store, n_context=3, context_source="probes")
+    first = FrozenFeatures.compute(ds, encode, ("ds", "a"), cache)
+    frames = encode.frames
+    assert frames == 2 * (10 + 12) + 2 * (6 + 6)  # the views; each pool's 6 starts and 6 ends
+    again = FrozenFeatures.compute(ds, encode, ("ds", "a"), cache)
+    assert encode.frames == frames
+    assert np.array_equal(first.features, again.features) and first.index == again.index
+    FrozenFeatures.compute(ds, encode, ("ds", "b"), cache)  # other encoder weights: anew
+    assert encode.frames == 2 * frames

@@ -95,23 +95,36 @@ class StepBatchSampler:
             yield [(int(i), int(s), int(e)) for i, s, e in keys]
 
 
-@contextlib.contextmanager
-def seeded_rngs(seed: int):
-    """Run a block with python/numpy/torch global RNGs seeded from ``seed``, then put the
-    caller's RNG states back (so dropout in the main process is not disturbed)."""
-    # The legacy global numpy RNG is exactly what is being managed here.
-    py, th = random.getstate(), torch.get_rng_state()
-    np_ = np.random.get_state()  # noqa: NPY002
+def _seed_all(seed: int) -> None:
+    """Seed python's, numpy's (legacy global) and torch's CPU RNGs from ``seed``."""
     random.seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002
     # Not torch.manual_seed: it also queues CUDA seeding and costs ~5 ms per call.
     torch.default_generator.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def kept_rng_states():
+    """Run a block, then put python's, numpy's and torch's global RNG states back as they
+    were (so dropout in the main process is not disturbed)."""
+    # The legacy global numpy RNG is exactly what is being managed here.
+    py, th = random.getstate(), torch.get_rng_state()
+    np_ = np.random.get_state()  # noqa: NPY002
     try:
         yield
     finally:
         random.setstate(py)
         np.random.set_state(np_)  # noqa: NPY002
         torch.set_rng_state(th)
+
+
+@contextlib.contextmanager
+def seeded_rngs(seed: int):
+    """Run a block with python/numpy/torch global RNGs seeded from ``seed``, then put the
+    caller's RNG states back."""
+    with kept_rng_states():
+        _seed_all(seed)
+        yield
 
 
 class SeededItems(torch.utils.data.Dataset):
@@ -132,6 +145,20 @@ class SeededItems(torch.utils.data.Dataset):
             self.dataset.set_epoch(epoch)
         with seeded_rngs(seed):
             return self.dataset[index]
+
+    def __getitems__(self, keys: list[tuple[int, int, int]]) -> list[dict[str, Any]]:
+        """A batch (the DataLoader's fetcher calls this when it exists): each item as
+        ``self[key]`` gives it, with the caller's RNG states saved and put back once per
+        batch instead of once per item (numpy's get/set_state alone was ~100 us an item,
+        12 s of a 1000-step training at batch 128)."""
+        out = []
+        with kept_rng_states():
+            for index, seed, epoch in keys:
+                if hasattr(self.dataset, "set_epoch"):
+                    self.dataset.set_epoch(epoch)
+                _seed_all(seed)
+                out.append(self.dataset[index])
+        return out
 
 
 def pad_token_ids(ids: Sequence[Sequence[int]], pad: int = IGNORE_INDEX) -> torch.Tensor:

@@ -121,7 +121,8 @@ class FrozenFeatures:
         """Encode the in-RAM frames of ``dataset`` (a DemoDataset with ``in_memory``) and its
         probe pools. ``encode(frames [L, H, W, 3] uint8) -> [L, F] float32``; one call over
         every view not yet in ``cache[cache_key]`` (so it can batch across views), one per
-        probe pool's start and end frames."""
+        probe pool's start and end frames not yet there (an icwm training's pools cost ~100
+        s to encode on one thread, 1.5x its 1000 steps: measured on runs/sci-nc)."""
         if not dataset.cfg.in_memory:
             raise ValueError("frozen features need DatasetConfig.in_memory=True (views in RAM)")
         if dataset.cfg.obs_mode != "rgb":
@@ -135,11 +136,13 @@ class FrozenFeatures:
             memo.update(zip(pairs, np.split(out, np.cumsum(lengths)[:-1]), strict=True))
         # (FrameRef group, its images [L, H, W, 3], their features [L, F])
         parts = [(p, frames[p], memo[p]) for p in frames]
+        strategy = getattr(dataset.cfg, "probe_strategy", None)
         for key, pool in dataset.probe_pools().items():
-            parts += [
-                (probe_group(key, "start"), pool.start_obs, encode(pool.start_obs)),
-                (probe_group(key, "end"), pool.end_obs, encode(pool.end_obs)),
-            ]
+            for end, images in (("start", pool.start_obs), ("end", pool.end_obs)):
+                slot = ("probe pool", strategy, key, end)  # never a (episode, view) pair
+                if slot not in memo:
+                    memo[slot] = encode(images)
+                parts.append((probe_group(key, end), images, memo[slot]))
         index: dict[int, int] = {}
         first: dict[int, tuple[np.ndarray, int]] = {}  # key -> (images, t) of its first frame
         rows: list[np.ndarray] = []
