@@ -132,14 +132,24 @@ def calibrate_distance(
 
 def train_tcp_detector(cfg: TcpDetectorConfig) -> Path:
     """Fit the detector; holds out every 10th demo episode and every 10th probe frame and
-    reports their error in pixels. Returns ``out``."""
+    reports their error in pixels. Returns ``out``. Runs on ``cfg.threads`` torch threads
+    and gives the caller its own thread count back (the pipeline runs other stages after
+    it in the same process)."""
+    before = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _fit_detector(cfg)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _fit_detector(cfg: TcpDetectorConfig) -> Path:
     from tqdm.auto import tqdm
 
     from icwm.train.pretrain import EncoderPretrainConfig, keypoint_frames
 
     torch.manual_seed(cfg.seed)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     demo = EncoderPretrainConfig(
         dataset=cfg.dataset, out=cfg.out, views=cfg.views, image_size=cfg.image_size,
         max_frames=cfg.max_frames,
