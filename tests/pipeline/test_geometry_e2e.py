@@ -115,3 +115,40 @@ def test_how_icwm_geo_reads_its_clips_reaches_only_its_own_stages(tmp_path):
     assert changed and all("clips_geometry" in name for name in changed)
     with pytest.raises(UserError, match="train.tcp_detector_steps"):
         dataclasses.replace(_tiny(tmp_path), eval=cfg.eval)
+
+
+def test_side_processes_give_the_run_one_process_gives(geometry_run, tmp_path):
+    """--train.jobs 2: the trainings and the detector in side processes, the same
+    checkpoints to the bit and the same episodes as the one-process run."""
+    cfg, lay, _ = geometry_run
+    side = dataclasses.replace(cfg, out=str(tmp_path / "side"), train=cfg.train.replace(jobs=2))
+    run_pipeline(side)
+    other = Layout(tmp_path / "side")
+
+    def episodes(path):
+        rows = [json.loads(x) for x in path.read_text().splitlines()]
+        return [{k: v for k, v in r.items() if k not in ("wall_s", "checkpoint")} for r in rows]
+
+    files = sorted(p.relative_to(lay.root) for p in (lay.root / "results").rglob("*.jsonl"))
+    assert len(files) >= 8
+    for rel in files:
+        assert episodes(lay.root / rel) == episodes(other.root / rel), rel
+    weights = sorted(p.relative_to(lay.root) for p in lay.root.rglob("*.safetensors"))
+    assert any("tcp_detector" in str(p) for p in weights) and len(weights) >= 4
+    for rel in weights:
+        assert (lay.root / rel).read_bytes() == (other.root / rel).read_bytes(), rel
+    times = (other.root / "analysis_quickstart.md").read_text()
+    assert "with --train.jobs 2 the trainings and the TCP detector ran in side processes" in times
+
+
+def test_plain_icwm_main_only_leaves_the_ablations_and_shifts_to_icwm_geo(tmp_path):
+    base = _tiny(tmp_path, tcp_detector_steps=3)
+    main = dataclasses.replace(base, eval=dataclasses.replace(base.eval, icwm_plain_evals="main"))
+    lay = Layout(tmp_path)
+    every = {s.name: s.digest for s in plan(base, lay)}
+    fewer = {s.name: s.digest for s in plan(main, lay)}
+    assert set(every) - set(fewer) == {"ablation_no_context", "shift_icwm@elevation_deg=50"}
+    assert all(every[name] == digest for name, digest in fewer.items())  # the same stages
+    assert "eval_icwm" in fewer and "ablation_icwm_clips_geometry_no_context" in fewer
+    with pytest.raises(UserError, match="icwm_plain_evals 'main'.*tcp_detector_steps"):
+        dataclasses.replace(_tiny(tmp_path), eval=main.eval)

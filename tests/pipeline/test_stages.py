@@ -127,13 +127,8 @@ def test_every_preset_builds_valid_stage_configs(name, tmp_path):
     settings = cfg.camera_settings
     renders = ["render"] if len(settings) == 1 else [f"render_{k}" for k in range(len(settings))]
     assert names[: 1 + len(renders)] == ["collect", *renders]
-    with_ray = name in (
-        "tiny",
-        "cpu",
-        "science",
-        "science-camera",
-        "science-geometry",
-    )  # they train the ray oracle
+    # they train the ray oracle (science-geometry leaves it out to finish in an hour)
+    with_ray = name in ("tiny", "cpu", "science", "science-camera")
     variants = ("mv", "exp", "exp_ray", "icwm") if with_ray else ("mv", "exp", "icwm")
     from icwm.pipeline.layout import runs
 

@@ -173,6 +173,11 @@ class TrainStage:
     # torch threads while training; 0: torch's default. 1 is ~3x faster on a 2-core
     # machine shared with other jobs (measured), the default is faster alone. (not hashed)
     threads: int = 0
+    # Side processes for the trainings and the TCP detector (icwm.pipeline.schedule): each
+    # starts once what it reads is done, while the main process evaluates the models
+    # trained so far; 0: every stage in the main process, in order. With threads 1, 2 keeps
+    # both cores of a 2-core machine busy. The same results either way. (not hashed)
+    jobs: int = 0
     # Write the tiny randomly initialised Qwen2.5-VL (icwm.models.qwen.tiny, no download)
     # under <out>/qwen-tiny and train model.backbone="qwen" on it (the qwen-tiny preset).
     qwen_tiny: bool = False
@@ -228,6 +233,10 @@ class EvalStage:
     # (the step's drawn N, or the episode's whole probe pool)
     icwm_geo_reads: GeometryReads = "azimuth"
     icwm_geo_clips: GeometryClips = "drawn"
+    # With icwm_geo, which evaluations read icwm the plain way too (its learned camera
+    # estimate): all (main, ablations, shifts), or the main one only, the ablations and
+    # shifts then going to icwm_geo alone (which the report's targets then judge).
+    icwm_plain_evals: Literal["all", "main"] = "all"
 
     def __post_init__(self) -> None:
         if any(axis == "camera_distance" for axis, _ in self.shifts):
@@ -265,6 +274,8 @@ class PipelineConfig:
             ("train", "steps", self.train.steps), ("train", "batch_size", self.train.batch_size),
         ):  # fmt: skip
             check_min(owner, name, value, 1)
+        check_min("train", "jobs", self.train.jobs, 0)
+        check_min("train", "threads", self.train.threads, 0)
         bad = [v for v in self.train.variants if v not in VARIANTS]
         if bad or not self.train.variants:
             raise ValueError(f"train.variants {self.train.variants}: choose from {VARIANTS}")
@@ -300,6 +311,12 @@ class PipelineConfig:
             raise UserError(
                 "eval.icwm_geo_reads / eval.icwm_geo_clips say how icwm_geo reads its clips; "
                 "they need train.tcp_detector_steps > 0 (the preset science-geometry)"
+            )
+        if self.eval.icwm_plain_evals != "all" and not self.train.tcp_detector_steps:
+            raise UserError(
+                f"eval.icwm_plain_evals {self.eval.icwm_plain_evals!r} leaves icwm's ablations "
+                "and shifts to icwm_geo: it needs train.tcp_detector_steps > 0 (the preset "
+                "science-geometry); without icwm_geo keep 'all'"
             )
         if self.train.qwen_tiny and self.train.model.backbone != "qwen":
             raise ValueError("train.qwen_tiny writes a Qwen checkpoint: model.backbone='qwen'")

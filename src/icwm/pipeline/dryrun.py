@@ -12,6 +12,7 @@ to within a factor of ~2; a busy machine is slower.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 from icwm.envs.psi import resolve_azimuths
 from icwm.pipeline.config import PipelineConfig
@@ -136,6 +137,9 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     if t.context_source == "probes":
         add_probes("probe", "the dataset's first task",
                    f"probes/random x {views} pools of {d.probe.n_probes} clips")  # fmt: skip
+    if t.tcp_detector_steps:  # the pools again with keypoints (before the encoder)
+        add_probes("tcp_probes", "the probe stage's seeds",
+                   f"{root}/tcp_probes x {views} pools with keypoints")  # fmt: skip
     add("tokenizer", "demo actions", f"{root}/tokenizer ({cfg.tokenizer.kind}, vocab "
         f"{cfg.tokenizer.vocab_size})", f"{demo_steps} actions", (10.0, 10.0))  # fmt: skip
     if t.encoder_pretrain_steps:
@@ -145,9 +149,7 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
     if t.qwen_tiny:
         add("qwen_tiny", "icwm.models.qwen.tiny", f"{root}/qwen-tiny", "a random tiny "
             "Qwen2.5-VL", (5.0, 5.0))  # fmt: skip
-    if t.tcp_detector_steps:  # the pools again with keypoints, then the TCP detector
-        add_probes("tcp_probes", "the probe stage's seeds",
-                   f"{root}/tcp_probes x {views} pools with keypoints")  # fmt: skip
+    if t.tcp_detector_steps:  # then the TCP detector, trained on them
         n = t.tcp_detector_steps * 64
         add("tcp_detector", "demo frames + tcp_probes", f"{root}/tcp_detector",
             f"{t.tcp_detector_steps} steps", (n * 2e-3, n * 4e-5))  # fmt: skip
@@ -168,6 +170,8 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
         evals = []
         for label in labels:  # icwm_geo's after the plain icwm's, as plan() orders them
             evals += [("none", None, eval_views, e.harness.episodes, label)]
+            if len(labels) > 1 and label == run and e.icwm_plain_evals == "main":
+                continue  # plain icwm: the main evaluation only
             evals += [(a, None, abl_views, e.harness.episodes, label) for a in e.ablations
                       if v == "icwm"]  # fmt: skip
             evals += [("none", s, shift_views, e.shift_episodes, label) for s in e.shifts]
@@ -212,4 +216,12 @@ def print_dry_run(cfg: PipelineConfig) -> list[StagePlan]:
         f"\ntotal: {_fmt(cpu)} here, {_fmt(gpu)} on one GPU (cost model: "
         "icwm.pipeline.dryrun.UNIT_COSTS; a busy machine is slower)"
     )
+    jobs = cfg.train.jobs
+    if jobs:  # the side stages share the cores among themselves, the rest as above
+        side = sum(p.cpu_s for p in plans if p.name.startswith(("train_", "tcp_detector")))
+        lanes = min(jobs, os.cpu_count() or 1)
+        print(
+            f"with --train.jobs {jobs}: the trainings and the detector in side processes, "
+            f"about {_fmt(cpu - side + side / lanes)} here"
+        )
     return plans

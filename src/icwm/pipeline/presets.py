@@ -15,6 +15,7 @@ import dataclasses
 from icwm.models.config import ModelConfig, SmallBackboneConfig
 from icwm.models.qwen.config import QwenConfig
 from icwm.pipeline.config import (
+    PAPER_VARIANTS,
     TOKENIZER,
     TRAIN,
     DataStage,
@@ -386,11 +387,23 @@ PRESETS["science-camera"] = _rep(
 # replaces the learned estimate's, which leans back into the trained range at new views.
 # The trained models are science-camera's own (the same stage hashes); mv, exp and
 # exp_ray unchanged.
+# To finish in an hour on 2 cores it trains mv, exp and icwm (add exp_ray, the ray-map
+# oracle, with --train.variants mv exp exp_ray icwm), evaluates plain icwm on the main
+# suite only (its ablations and shifts are icwm_geo's), and trains in two side processes
+# on one thread each beside the evaluations (--train.jobs 2 --train.threads 1: the
+# threads its checkpoints in docs/science.md were trained with).
 PRESETS["science-geometry"] = _rep(
     PRESETS["science-camera"],
     out="runs/science-geometry",
-    train=PRESETS["science-camera"].train.replace(tcp_detector_steps=3000),
-    eval=_rep(PRESETS["science-camera"].eval, icwm_geo_reads="camera", icwm_geo_clips="pool"),
+    train=PRESETS["science-camera"].train.replace(
+        tcp_detector_steps=3000, variants=PAPER_VARIANTS, jobs=2, threads=1
+    ),
+    eval=_rep(
+        PRESETS["science-camera"].eval,
+        icwm_geo_reads="camera",
+        icwm_geo_clips="pool",
+        icwm_plain_evals="main",
+    ),
     preset="science-geometry",
 )
 register("run", PRESETS)  # names unique across commands (icwm.registry)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 from icwm.io import write_json_atomic
 from icwm.pipeline.config import PipelineConfig
 from icwm.pipeline.layout import Layout, runs
+from icwm.pipeline.schedule import run_stages
 from icwm.pipeline.stages import StageRunner, config_hash
 from icwm.pipeline.steps import plan, result_files
 
@@ -29,10 +31,13 @@ def _final_tables(summary, suites: list[str]) -> str:
     return "\n".join(parts)
 
 
-def write_report(cfg: PipelineConfig, runner: StageRunner, lay: Layout, show: bool) -> Path:
+def write_report(
+    cfg: PipelineConfig, runner: StageRunner, lay: Layout, show: bool, elapsed_s: float
+) -> Path:
     """report.md (+ results.csv, figures/) in the output folder, with the quickstart's
-    section (preset, reading of the numbers, time per stage); ``show`` prints the final
-    tables to the terminal."""
+    section (preset, reading of the numbers, time per stage; ``elapsed_s``: this
+    invocation's wall time from its first stage); ``show`` prints the final tables to the
+    terminal."""
     from icwm.eval.aggregate import summarize
     from icwm.eval.report import build_report
     from icwm.eval.results import iter_records
@@ -44,8 +49,9 @@ def write_report(cfg: PipelineConfig, runner: StageRunner, lay: Layout, show: bo
     params = parameter_count(lay.run_dir(runs(cfg)[-1][2]))
     section = science_section(cfg, lay)
     write_section(
-        cfg, summary, runner.timings, lay.root / "analysis_quickstart.md", params, section
-    )
+        cfg, summary, runner.timings, lay.root / "analysis_quickstart.md", params, section,
+        elapsed_s,
+    )  # fmt: skip
     title = f"icwm quickstart ({cfg.preset} preset)"
     path = build_report([str(p) for p in files], lay.root, title=title)
     if show:
@@ -73,18 +79,19 @@ def run_pipeline(cfg: PipelineConfig) -> Path:
     runner = StageRunner(lay.root, force=cfg.force)
     stages = plan(cfg, lay)
     print(f"quickstart ({cfg.preset}): {len(stages) + 1} stages into {lay.root}")
-    for stage in stages:
-        runner.run(
-            stage.name, stage.digest, stage.work, stage.clear, legacy_digest=stage.legacy_digest
-        )
+    t0 = time.perf_counter()
+    run_stages(stages, runner, cfg.train.jobs)
 
     # The report is cheap and prints the final tables: it always runs.
     digest = config_hash("report", [s.digest for s in stages])
-    runner.run("report", digest, lambda: write_report(cfg, runner, lay, show=True), cache=False)
+    report = lambda: write_report(cfg, runner, lay, True, time.perf_counter() - t0)  # noqa: E731
+    runner.run("report", digest, report, cache=False)
     # Once more, quietly, so the time table in report.md has the report stage too.
-    report_path = write_report(cfg, runner, lay, show=False)
+    elapsed = time.perf_counter() - t0
+    report_path = write_report(cfg, runner, lay, show=False, elapsed_s=elapsed)
     times = {t.name: dataclasses.asdict(t) for t in runner.timings}
     write_json_atomic(lay.root / "stage_times.json", times)
     print("\n" + "\n".join(f"{t.name:>24}  {t.wall_s:8.1f} s" for t in runner.timings))
+    print(f"elapsed: {elapsed:.0f} s ({elapsed / 60:.1f} min), first stage to the report")
     print(f"report: {report_path}")
     return report_path

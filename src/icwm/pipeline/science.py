@@ -45,6 +45,14 @@ def _icwm_models(recs: dict) -> list[str]:
     return [m for m in ("icwm", GEO_MODEL) if m in recs]
 
 
+def _judged(cfg: PipelineConfig, names: list[str]) -> list[str]:
+    """``names`` less plain icwm where only its main evaluation ran (``eval.icwm_plain_evals``
+    main): its ablations and shifts are icwm_geo's alone."""
+    if cfg.eval.icwm_plain_evals == "main" and GEO_MODEL in names:
+        return [m for m in names if m != "icwm"]
+    return names
+
+
 def nominal_records(cfg: PipelineConfig, lay: Layout, ablation: str = "none"):
     """{variant: {seed: records}} at the nominal camera (the main evaluation)."""
     return _by_variant(cfg, lambda run: [lay.results(run, ablation)])
@@ -99,7 +107,7 @@ def shift_table(cfg: PipelineConfig, lay: Layout) -> list[str]:
     """Success at each configuration no training view had, on the shift azimuths."""
     if not cfg.eval.shifts:
         return []
-    variants = list(dict.fromkeys(m for m, _, _ in models(cfg)))
+    variants = _judged(cfg, list(dict.fromkeys(m for m, _, _ in models(cfg))))
     diffs = [m for m in ("icwm", GEO_MODEL) if m in variants] if "mv" in variants else []
     offsets = cfg.data.azimuth_offsets or (0.0,) * len(cfg.camera_settings)
     settings = ", ".join(
@@ -133,7 +141,7 @@ def target_lines(cfg: PipelineConfig, lay: Layout) -> list[str]:
     icwm, and for icwm_geo (the same checkpoints read with their clips' geometry) under its
     own heading where the run has it."""
     recs = {v: _pooled(s) for v, s in nominal_records(cfg, lay).items()}
-    chosen = [m for m in _icwm_models(recs) if recs[m]]
+    chosen = _judged(cfg, [m for m in _icwm_models(recs) if recs[m]])
     if "mv" not in recs or not chosen:
         return []
     if chosen == ["icwm"]:

@@ -79,6 +79,13 @@ class StageRunner:
         state = self.state(name)
         return bool(state and state.get("status") == "done" and state.get("hash") == digest)
 
+    def finished(self, name: str, digest: str, legacy_digest: str | None = None) -> bool:
+        """Would ``run`` skip this stage (done with its hash, or its legacy hash)?"""
+        if self.force:
+            return False
+        legacy = bool(legacy_digest) and self.is_done(name, legacy_digest)
+        return self.is_done(name, digest) or legacy
+
     def run(
         self,
         name: str,

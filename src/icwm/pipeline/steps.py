@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import shutil
 from collections.abc import Callable
@@ -42,6 +43,11 @@ class Stage:
     # the digest this stage had before its hash stopped naming the run folder (2026-12-24):
     # a marker with it still counts as done, so folders made earlier keep their stages
     legacy_digest: str | None = None
+    # May run in a side process beside the main sequence (``icwm.pipeline.schedule``,
+    # ``--train.jobs``) as soon as the stages named in ``needs`` are done; its ``work`` and
+    # ``clear`` are then picklable (module-level functions under functools.partial).
+    side: bool = False
+    needs: tuple[str, ...] = ()
 
 
 def path_free(fields: Any, lay: Layout) -> Any:
@@ -73,15 +79,17 @@ def _digests(chain: tuple, legacy_chain: tuple, fields: Any, lay: Layout) -> tup
     return config_hash(*chain, path_free(fields, lay)), config_hash(*legacy_chain, fields)
 
 
-def _rm(*paths: Path) -> Callable[[], None]:
-    def clear() -> None:
-        for p in paths:
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
+def _remove(paths: tuple[Path, ...]) -> None:
+    for p in paths:
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
 
-    return clear
+
+def _rm(*paths: Path) -> Callable[[], None]:
+    """A clear function removing ``paths`` (picklable, so side stages can carry it)."""
+    return functools.partial(_remove, paths)
 
 
 def _clear_views(
@@ -226,6 +234,11 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             )
 
     h_views = h_data  # what the demo views and probe pools hold
+    # The keypoint re-probes come before the encoder, so that with side processes
+    # (--train.jobs) the detector, which needs only them, trains while the encoder does.
+    h_probes = _tcp_probe_stages(cfg, lay, h_views, stages) if cfg.train.tcp_detector_steps else ""
+    detector_stages = {s.name for s in stages if s.name.startswith("tcp_probes")}
+    detector_stages.add("tcp_detector")
     f_cfg = tokenizer_config(cfg, lay)
     h_tok = config_hash("tokenizer", h_collect, hashed_fields(f_cfg))
     stages.append(Stage("tokenizer", h_tok, lambda: fit(f_cfg), _rm(lay.tokenizer)))
@@ -246,13 +259,15 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                   _rm(lay.qwen_tiny))
         )  # fmt: skip
 
-    h_detector = None
-    if cfg.train.tcp_detector_steps:
-        h_detector = _tcp_detector_stages(cfg, lay, h_views, stages)
-
     # Each model is evaluated right after it is trained, so a long run shows its first
     # numbers early; the ablations (of icwm) come after its main evaluation, then the
     # configurations no training view had.
+    h_detector = None
+    if cfg.train.tcp_detector_steps:
+        h_detector = _tcp_detector_stage(cfg, lay, h_probes, stages)
+
+    # what a training reads: the data, the tokenizer, the encoder (not the detector)
+    train_needs = tuple(s.name for s in stages if s.name not in detector_stages)
     for v, seed, run in runs(cfg):
         t_cfg = train_config(cfg, lay, v, seed)
         chain = ("train", h_data, h_tok)
@@ -261,16 +276,19 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
             Stage(
                 f"train_{run}",
                 h_train,
-                lambda t_cfg=t_cfg: train(t_cfg, cfg.train.threads),
+                functools.partial(train, t_cfg, cfg.train.threads),
                 _rm(lay.run_dir(run)),
                 h_train_legacy,
+                side=True,
+                needs=train_needs,
             )
         )
         evals = [("none", None, False)]
         evals += [(a, None, False) for a in cfg.eval.ablations if v == "icwm"]
         evals += [("none", shift, False) for shift in cfg.eval.shifts]
         if v == "icwm" and h_detector:  # icwm_geo: the same checkpoint, after the plain one
-            evals += [(a, shift, True) for a, shift, _ in evals]
+            geo = [(a, shift, True) for a, shift, _ in evals]
+            evals = (evals if cfg.eval.icwm_plain_evals == "all" else evals[:1]) + geo
         for ablation, shift, geometry in evals:
             e_cfg = eval_config(cfg, lay, v, ablation, run, shift, geometry)
             results = Path(e_cfg.out)
@@ -287,16 +305,15 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                     lambda e_cfg=e_cfg: evaluate(e_cfg),
                     _rm(results, results.parent / "gifs" / f"{e_cfg.label}_{ablation}_random"),
                     legacy,
+                    needs=(f"train_{run}", *(("tcp_detector",) if geometry else ())),
                 )
             )
     return stages
 
 
-def _tcp_detector_stages(cfg: PipelineConfig, lay: Layout, h_views: str, stages: list) -> str:
-    """Append the keypoint re-probe of every probe stage and the TCP detector's training;
-    returns the detector's digest."""
+def _tcp_probe_stages(cfg: PipelineConfig, lay: Layout, h_views: str, stages: list) -> str:
+    """Append the keypoint re-probe of every probe stage; returns the last one's digest."""
     from icwm.data.rendering import probe
-    from icwm.train.tcp_detector import TcpDetectorConfig, train_tcp_detector
 
     settings = cfg.camera_settings
     h = h_views
@@ -314,15 +331,22 @@ def _tcp_detector_stages(cfg: PipelineConfig, lay: Layout, h_views: str, stages:
             probe(job)
 
         stages.append(Stage(f"tcp_probes{suffix}", h, work, _clear_pools(lay.tcp_probes, keys)))
+    return h
+
+
+def _tcp_detector_stage(cfg: PipelineConfig, lay: Layout, h_probes: str, stages: list) -> str:
+    """Append the TCP detector's training (a side stage); returns its digest."""
+    from icwm.train.tcp_detector import TcpDetectorConfig, train_tcp_detector
+
     d_cfg = TcpDetectorConfig(
         dataset=str(lay.dataset), out=str(lay.tcp_detector), probe_datasets=(str(lay.tcp_probes),),
         image_size=cfg.data.render.image_size, steps=cfg.train.tcp_detector_steps,
         threads=cfg.train.threads, seed=cfg.train.shared_seed,
     )  # fmt: skip
-    h = config_hash("tcp_detector", h, hashed_fields(d_cfg))
-    stages.append(
-        Stage("tcp_detector", h, lambda: train_tcp_detector(d_cfg), _rm(lay.tcp_detector))
-    )
+    h = config_hash("tcp_detector", h_probes, hashed_fields(d_cfg))
+    probes = tuple(s.name for s in stages if s.name.startswith("tcp_probes"))
+    work = functools.partial(train_tcp_detector, d_cfg)
+    stages.append(Stage("tcp_detector", h, work, _rm(lay.tcp_detector), side=True, needs=probes))
     return h
 
 

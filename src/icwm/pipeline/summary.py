@@ -150,9 +150,10 @@ def write_section(
     path: Path,
     params: int | None,
     extra: list[str] | None = None,
+    elapsed_s: float | None = None,
 ) -> Path:
     """analysis_quickstart.md; ``extra``: more sections (the multi-seed tables) after the
-    reading of the numbers."""
+    reading of the numbers; ``elapsed_s``: the run's wall time, first stage to report."""
     lines = ["## Quickstart run", "", "### What this preset ran", ""]
     lines += preset_lines(cfg, params)
     lines += ["", "### Reading of the numbers", ""]
@@ -171,6 +172,18 @@ def write_section(
         "",
         timing_table(timings),
     ]
+    if elapsed_s is not None:
+        jobs = cfg.train.jobs
+        beside = (
+            f"; with --train.jobs {jobs} the trainings and the TCP detector ran in side "
+            "processes beside the main sequence, so the wall column adds up to more"
+            if jobs else ""
+        )  # fmt: skip
+        lines += [
+            "",
+            f"Elapsed in this invocation, first stage to the report: {elapsed_s:.0f} s "
+            f"({elapsed_s / 60:.1f} min){beside}.",
+        ]
     from icwm.io import write_text_atomic
 
     return write_text_atomic(path, "\n".join(lines) + "\n")
