@@ -43,7 +43,9 @@ def _tiny(out, **train):
 @pytest.fixture(scope="module")
 def geometry_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("geometry") / "run"
-    cfg = _tiny(out, tcp_detector_steps=3)
+    # one torch thread, not the test process's current count (which other tests may set):
+    # the side-process run below is compared with this one to the bit
+    cfg = _tiny(out, tcp_detector_steps=3, threads=1)
     return cfg, Layout(out), run_pipeline(cfg)
 
 

@@ -43,6 +43,9 @@ def test_side_stages_run_beside_the_main_sequence_after_what_they_need(tmp_path)
              ("data", "train_a", "eval_x", "eval_a", "train_b", "eval_b")}  # fmt: skip
     assert stamp["train_a"]["pid"] != os.getpid() != stamp["train_b"]["pid"]
     assert stamp["eval_x"]["pid"] == os.getpid()  # the main sequence stays here
+    # no progress bars from the side (two bars on one terminal garble each other)
+    assert stamp["train_a"]["tqdm_disable"] == "1" == stamp["train_b"]["tqdm_disable"]
+    assert stamp["eval_x"]["tqdm_disable"] == os.environ.get("TQDM_DISABLE")
     assert stamp["train_a"]["start"] >= stamp["data"]["end"]
     assert stamp["eval_a"]["start"] >= stamp["train_a"]["end"]
     assert stamp["eval_b"]["start"] >= stamp["train_b"]["end"]

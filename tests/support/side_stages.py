@@ -26,7 +26,14 @@ def record(dir: str, name: str, needs: tuple[str, ...] = (), wait_for: str = "")
                 raise TimeoutError(f"{name}: {wait_for} never started beside it")
             time.sleep(0.05)
     (root / f"{name}.json").write_text(
-        json.dumps({"pid": os.getpid(), "start": start, "end": time.time()})
+        json.dumps(
+            {
+                "pid": os.getpid(),
+                "start": start,
+                "end": time.time(),
+                "tqdm_disable": os.environ.get("TQDM_DISABLE"),
+            }
+        )  # fmt: skip
     )
 
 

@@ -30,8 +30,19 @@ from typing import Any
 from icwm.pipeline.stages import StageRunner, StageTiming
 
 
-def _quiet_worker() -> None:
-    os.environ["TQDM_DISABLE"] = "1"  # tqdm reads it for every bar it makes
+def _quiet_pool(jobs: int) -> Any:
+    """``jobs`` spawned processes whose tqdm bars are off: tqdm takes TQDM_DISABLE from the
+    environment when it is imported, which a spawned process does before any initializer
+    runs, so the variable is set here while they start (and put back)."""
+    before = os.environ.get("TQDM_DISABLE")
+    os.environ["TQDM_DISABLE"] = "1"
+    try:
+        return multiprocessing.get_context("spawn").Pool(jobs)
+    finally:
+        if before is None:
+            del os.environ["TQDM_DISABLE"]
+        else:
+            os.environ["TQDM_DISABLE"] = before
 
 
 def _run_side(root: str, force: bool, stage: Any) -> StageTiming:
@@ -77,8 +88,7 @@ def run_stages(stages: list[Any], runner: StageRunner, jobs: int) -> float:
     done: set[str] = set()  # every stage finished in this run (or found finished)
     pending: dict[str, Any] = {}  # side stage -> its AsyncResult
     side_timings: list[StageTiming] = []
-    ctx = multiprocessing.get_context("spawn")
-    pool = ctx.Pool(jobs, initializer=_quiet_worker)
+    pool = _quiet_pool(jobs)
 
     def submit_ready() -> None:
         for s in side:
@@ -116,5 +126,5 @@ def run_stages(stages: list[Any], runner: StageRunner, jobs: int) -> float:
     finally:
         pool.join()
     # the main runner timed its own stages; the side stages' timings join them
-    runner.timings = sorted(runner.timings + side_timings, key=lambda t: order[t.name])
+    runner.timings = sorted(runner.timings + side_timings, key=lambda t: order.get(t.name, -1))
     return time.perf_counter() - t0
