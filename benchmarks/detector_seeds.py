@@ -1,0 +1,95 @@
+"""How much does icwm_geo's result depend on the TCP detector it reads? (issue 17)
+
+Trains more TCP detectors on a finished pipeline run's own data (the preset's settings,
+another seed), then evaluates the run's icwm checkpoints through each one, with the
+pipeline's own eval configs (``icwm.pipeline.jobs.eval_config``; only ``tcp_detector``
+and ``out`` replaced), on the main suite and at one shifted camera. Prints one row per
+detector, the run's own first, then all of them pooled (Wilson 95 %).
+
+    icwm run --preset science-geometry --out /work/runs/sgeo-fresh
+    python benchmarks/detector_seeds.py --run /work/runs/sgeo-fresh --seeds 1 2 \\
+        --shift distance 1.0
+
+Detectors go to ``<out>/det_s<seed>_t<threads>``, results to ``<that>/results``; both
+resume (a finished detector or results file is kept). Measured 2026-12-24 in
+docs/science.md ("The preset in 48 minutes").
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+
+def _rate(records: list) -> str:
+    from icwm.eval.stats import rate
+
+    return rate(sum(bool(r.success) for r in records), len(records)).pct_ci()
+
+
+def _read(path: Path) -> list:
+    from icwm.eval.results import iter_records
+
+    return list(iter_records([path])) if path.exists() else []
+
+
+def main() -> None:
+    from icwm.pipeline.jobs import eval_config
+    from icwm.pipeline.layout import GEO_SUFFIX, Layout, runs
+    from icwm.pipeline.presets import PRESETS
+    from icwm.pipeline.steps import evaluate
+    from icwm.train.tcp_detector import TcpDetectorConfig, train_tcp_detector
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--run", required=True, help="a finished run folder of --preset")
+    p.add_argument("--preset", default="science-geometry", help="the preset it was run with")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="detector seeds")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the detectors")
+    p.add_argument("--shift", nargs=2, default=["distance", "1.0"], metavar=("AXIS", "VALUE"))
+    p.add_argument("--out", default="", help="default: <run>/detector_seeds")
+    p.add_argument("--report-only", action="store_true", help="print, train nothing")
+    a = p.parse_args()
+    root = Path(a.run)
+    cfg = dataclasses.replace(PRESETS[a.preset], out=str(root))
+    lay, out = Layout(root), Path(a.out or root / "detector_seeds")
+    shift = (a.shift[0], float(a.shift[1]))
+    icwm_runs = [run for v, _, run in runs(cfg) if v == "icwm"]
+    own = {"main": [lay.results(r + GEO_SUFFIX) for r in icwm_runs],
+           "shift": [lay.shift_results(r + GEO_SUFFIX, *shift) for r in icwm_runs]}  # fmt: skip
+    rows = {f"{lay.tcp_detector} (the run's)": own}
+    for seed in a.seeds:
+        det = out / f"det_s{seed}_t{a.threads}"
+        if not a.report_only and not (det / "tcp_detector.json").exists():
+            train_tcp_detector(
+                TcpDetectorConfig(
+                    dataset=str(lay.dataset), out=str(det), probe_datasets=(str(lay.tcp_probes),),
+                    image_size=cfg.data.render.image_size, steps=cfg.train.tcp_detector_steps,
+                    threads=a.threads, seed=seed,
+                )
+            )  # fmt: skip
+        files = {"main": [], "shift": []}
+        for run in icwm_runs:
+            for part, s in (("main", None), ("shift", shift)):
+                e = eval_config(cfg, lay, "icwm", "none", run, s, True)
+                path = det / "results" / f"{run}_{part}.jsonl"
+                files[part].append(path)
+                if not a.report_only and not path.exists():
+                    evaluate(dataclasses.replace(e, tcp_detector=str(det), out=str(path)))
+        rows[str(det)] = files
+    axis, value = shift
+    print(f"| detector | unseen | seen | {axis} = {value:g} |\n|---|---|---|---|")
+    pooled = {"unseen": [], "shift": []}
+    for name, files in rows.items():
+        main = [r for f in files["main"] for r in _read(f)]
+        unseen = [r for r in main if r.split == "unseen"]
+        moved = [r for f in files["shift"] for r in _read(f)]
+        pooled["unseen"] += unseen
+        pooled["shift"] += moved
+        seen = [r for r in main if r.split == "seen"]
+        print(f"| {name} | {_rate(unseen)} | {_rate(seen)} | {_rate(moved)} |")
+    print(f"| all | {_rate(pooled['unseen'])} | - | {_rate(pooled['shift'])} |")
+
+
+if __name__ == "__main__":
+    main()
