@@ -9,6 +9,9 @@ detector, the run's own first, then all of them pooled (Wilson 95 %).
     icwm run --preset science-geometry --out /work/runs/sgeo-fresh
     python benchmarks/detector_seeds.py --run /work/runs/sgeo-fresh --seeds 1 2 \\
         --shift distance 1.0
+    # and which part of the camera reading matters there (the preset reads "camera")
+    python benchmarks/detector_seeds.py --run /work/runs/sgeo-fresh --seeds 1 \\
+        --shift-reads azimuth view
 
 Detectors go to ``<out>/det_s<seed>_t<threads>``, results to ``<that>/results``; both
 resume (a finished detector or results file is kept). Measured 2026-12-24 in
@@ -47,6 +50,13 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="detector seeds")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the detectors")
     p.add_argument("--shift", nargs=2, default=["distance", "1.0"], metavar=("AXIS", "VALUE"))
+    p.add_argument(
+        "--shift-reads",
+        nargs="*",
+        default=[],
+        choices=("azimuth", "view", "camera"),
+        help="more readings of the pool at the shifted camera (a column each)",
+    )
     p.add_argument("--out", default="", help="default: <run>/detector_seeds")
     p.add_argument("--report-only", action="store_true", help="print, train nothing")
     a = p.parse_args()
@@ -58,6 +68,7 @@ def main() -> None:
     own = {"main": [lay.results(r + GEO_SUFFIX) for r in icwm_runs],
            "shift": [lay.shift_results(r + GEO_SUFFIX, *shift) for r in icwm_runs]}  # fmt: skip
     rows = {f"{lay.tcp_detector} (the run's)": own}
+    dets = {f"{lay.tcp_detector} (the run's)": (lay.tcp_detector, out / "own")}
     for seed in a.seeds:
         det = out / f"det_s{seed}_t{a.threads}"
         if not a.report_only and not (det / "tcp_detector.json").exists():
@@ -77,8 +88,22 @@ def main() -> None:
                 if not a.report_only and not path.exists():
                     evaluate(dataclasses.replace(e, tcp_detector=str(det), out=str(path)))
         rows[str(det)] = files
+        dets[str(det)] = (det, det)
+    for name, (det, where) in dets.items():  # the other readings at the shifted camera
+        for reads in a.shift_reads:
+            rows[name][reads] = []
+            for run in icwm_runs:
+                e = eval_config(cfg, lay, "icwm", "none", run, shift, True)
+                path = where / "results" / f"{run}_shift_{reads}.jsonl"
+                rows[name][reads].append(path)
+                if not a.report_only and not path.exists():
+                    e = dataclasses.replace(e, label=f"{e.label}_{reads}", geometry_reads=reads)
+                    evaluate(dataclasses.replace(e, tcp_detector=str(det), out=str(path)))
     axis, value = shift
-    print(f"| detector | unseen | seen | {axis} = {value:g} |\n|---|---|---|---|")
+    reading = cfg.eval.icwm_geo_reads
+    extra = "".join(f" {axis} = {value:g}, {r} |" for r in a.shift_reads)
+    print(f"| detector | unseen | seen | {axis} = {value:g} ({reading}) |{extra}")
+    print("|---|---|---|---|" + "---|" * len(a.shift_reads))
     pooled = {"unseen": [], "shift": []}
     for name, files in rows.items():
         main = [r for f in files["main"] for r in _read(f)]
@@ -87,7 +112,10 @@ def main() -> None:
         pooled["unseen"] += unseen
         pooled["shift"] += moved
         seen = [r for r in main if r.split == "seen"]
-        print(f"| {name} | {_rate(unseen)} | {_rate(seen)} | {_rate(moved)} |")
+        more = "".join(
+            f" {_rate([r for f in files[x] for r in _read(f)])} |" for x in a.shift_reads
+        )
+        print(f"| {name} | {_rate(unseen)} | {_rate(seen)} | {_rate(moved)} |{more}")
     print(f"| all | {_rate(pooled['unseen'])} | - | {_rate(pooled['shift'])} |")
 
 
