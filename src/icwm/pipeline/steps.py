@@ -259,14 +259,14 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
                   _rm(lay.qwen_tiny))
         )  # fmt: skip
 
-    # Each model is evaluated right after it is trained, so a long run shows its first
-    # numbers early; the ablations (of icwm) come after its main evaluation, then the
-    # configurations no training view had.
     h_detector = None
     if cfg.train.tcp_detector_steps:
         h_detector = _tcp_detector_stage(cfg, lay, h_probes, stages)
 
-    # what a training reads: the data, the tokenizer, the encoder (not the detector)
+    # Each model is evaluated right after it is trained, so a long run shows its first
+    # numbers early; the ablations (of icwm) come after its main evaluation, then the
+    # configurations no training view had. A training reads the data, the tokenizer and
+    # the encoder (not the detector).
     train_needs = tuple(s.name for s in stages if s.name not in detector_stages)
     for v, seed, run in runs(cfg):
         t_cfg = train_config(cfg, lay, v, seed)
