@@ -243,12 +243,15 @@ def fit(
 
     if trackers:  # TensorBoard writes <out>/tb (the tracker's run name), as before
         accelerator.init_trackers("tb", init_kwargs={"tensorboard": {"purge_step": start_step}})
+    # off on the other ranks; on the main one tqdm's default, which TQDM_DISABLE sets (the
+    # pipeline's side processes: icwm.pipeline.schedule)
+    quiet = {} if accelerator.is_main_process else {"disable": True}
     bar = tqdm(
         total=cfg.steps,
         initial=start_step,
-        disable=not accelerator.is_main_process,
         desc=f"train {getattr(unwrapped, 'variant', '')}".strip(),
         dynamic_ncols=True,
+        **quiet,
     )
     last_step = cfg.steps if stop_after is None else min(cfg.steps, start_step + stop_after)
     window_loss = torch.zeros((), device=accelerator.device)
