@@ -29,7 +29,8 @@ from icwm.models.config import VARIANTS
 from icwm.pipeline.jobs import encoder_config, train_config
 from icwm.pipeline.layout import Layout
 from icwm.pipeline.presets import PRESETS
-from icwm.pipeline.steps import torch_threads, train
+from icwm.pipeline.steps import train
+from icwm.threads import torch_threads
 from icwm.train.pretrain import pretrain_encoder
 
 

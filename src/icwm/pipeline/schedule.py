@@ -23,7 +23,6 @@ from __future__ import annotations
 import multiprocessing
 import os
 import pickle
-import time
 from pathlib import Path
 from typing import Any
 
@@ -45,12 +44,15 @@ def _quiet_pool(jobs: int) -> Any:
             os.environ["TQDM_DISABLE"] = before
 
 
-def _run_side(root: str, force: bool, stage: Any) -> StageTiming:
-    """One side stage in a side process, through a runner of its own."""
-    runner = StageRunner(Path(root), force=force)
+def _run(runner: StageRunner, stage: Any) -> StageTiming:
     return runner.run(
         stage.name, stage.digest, stage.work, stage.clear, legacy_digest=stage.legacy_digest
     )
+
+
+def _run_side(root: str, force: bool, stage: Any) -> StageTiming:
+    """One side stage in a side process, through a runner of its own."""
+    return _run(StageRunner(Path(root), force=force), stage)
 
 
 def check_needs(stages: list[Any]) -> None:
@@ -72,17 +74,16 @@ def check_needs(stages: list[Any]) -> None:
                 ) from None
 
 
-def run_stages(stages: list[Any], runner: StageRunner, jobs: int) -> float:
-    """Run ``stages`` (a plan: ``icwm.pipeline.steps.Stage``) with ``runner``; returns the
-    elapsed wall seconds. ``runner.timings`` ends up in plan order."""
+def run_stages(stages: list[Any], runner: StageRunner, jobs: int) -> None:
+    """Run ``stages`` (a plan: ``icwm.pipeline.steps.Stage``) with ``runner``;
+    ``runner.timings`` ends up in plan order."""
     check_needs(stages)
-    t0 = time.perf_counter()
     order = {s.name: i for i, s in enumerate(stages)}
     side = [s for s in stages if s.side and not runner.finished(s.name, s.digest, s.legacy_digest)]
     if jobs < 1 or not side:
         for s in stages:
-            runner.run(s.name, s.digest, s.work, s.clear, legacy_digest=s.legacy_digest)
-        return time.perf_counter() - t0
+            _run(runner, s)
+        return
 
     side_names = {s.name for s in side}
     done: set[str] = set()  # every stage finished in this run (or found finished)
@@ -113,7 +114,7 @@ def run_stages(stages: list[Any], runner: StageRunner, jobs: int) -> float:
                 continue
             for name in s.needs:
                 wait_for(name)
-            runner.run(s.name, s.digest, s.work, s.clear, legacy_digest=s.legacy_digest)
+            _run(runner, s)
             done.add(s.name)
             submit_ready()
         for s in side:
@@ -127,4 +128,3 @@ def run_stages(stages: list[Any], runner: StageRunner, jobs: int) -> float:
         pool.join()
     # the main runner timed its own stages; the side stages' timings join them
     runner.timings = sorted(runner.timings + side_timings, key=lambda t: order.get(t.name, -1))
-    return time.perf_counter() - t0

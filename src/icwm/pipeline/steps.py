@@ -9,7 +9,6 @@ PipelineConfig into the ordered list of (name, hash, work, clear) stages.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import json
@@ -32,6 +31,7 @@ from icwm.pipeline.jobs import (
 )
 from icwm.pipeline.layout import GEO_MODEL, GEO_SUFFIX, Layout, eval_stage_name, models, runs
 from icwm.pipeline.stages import config_hash
+from icwm.threads import torch_threads
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,20 +155,6 @@ def _eval_hashed(e_cfg) -> dict[str, Any]:
     return {**hashed_fields(e_cfg), "backend": backend_key(e_cfg.backend)}
 
 
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """Run a block with ``n`` torch threads (0: leave torch's default), then restore."""
-    import torch
-
-    before = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def evaluate(e_cfg: Any) -> Path:
     """run_evaluation with torch limited to ``threads_per_worker`` threads here too (the
     harness sets it only in its worker processes): the small model's many tiny ops run
@@ -237,8 +223,6 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     # The keypoint re-probes come before the encoder, so that with side processes
     # (--train.jobs) the detector, which needs only them, trains while the encoder does.
     h_probes = _tcp_probe_stages(cfg, lay, h_views, stages) if cfg.train.tcp_detector_steps else ""
-    detector_stages = {s.name for s in stages if s.name.startswith("tcp_probes")}
-    detector_stages.add("tcp_detector")
     f_cfg = tokenizer_config(cfg, lay)
     h_tok = config_hash("tokenizer", h_collect, hashed_fields(f_cfg))
     stages.append(Stage("tokenizer", h_tok, lambda: fit(f_cfg), _rm(lay.tokenizer)))
@@ -267,7 +251,7 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
     # numbers early; the ablations (of icwm) come after its main evaluation, then the
     # configurations no training view had. A training reads the data, the tokenizer and
     # the encoder (not the detector).
-    train_needs = tuple(s.name for s in stages if s.name not in detector_stages)
+    train_needs = tuple(s.name for s in stages if not s.name.startswith("tcp_"))
     for v, seed, run in runs(cfg):
         t_cfg = train_config(cfg, lay, v, seed)
         chain = ("train", h_data, h_tok)

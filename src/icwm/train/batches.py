@@ -118,15 +118,6 @@ def kept_rng_states():
         torch.set_rng_state(th)
 
 
-@contextlib.contextmanager
-def seeded_rngs(seed: int):
-    """Run a block with python/numpy/torch global RNGs seeded from ``seed``, then put the
-    caller's RNG states back."""
-    with kept_rng_states():
-        _seed_all(seed)
-        yield
-
-
 class SeededItems(torch.utils.data.Dataset):
     """Wraps a dataset so that ``self[(index, seed, epoch)]`` is ``dataset[index]`` computed
     with the global RNGs seeded from ``seed`` and, if the dataset has ``set_epoch``, at
@@ -140,25 +131,24 @@ class SeededItems(torch.utils.data.Dataset):
         return len(self.dataset)
 
     def __getitem__(self, key: tuple[int, int, int]) -> dict[str, Any]:
-        index, seed, epoch = key
-        if hasattr(self.dataset, "set_epoch"):
-            self.dataset.set_epoch(epoch)
-        with seeded_rngs(seed):
-            return self.dataset[index]
+        with kept_rng_states():
+            return self._item(key)
 
     def __getitems__(self, keys: list[tuple[int, int, int]]) -> list[dict[str, Any]]:
         """A batch (the DataLoader's fetcher calls this when it exists): each item as
         ``self[key]`` gives it, with the caller's RNG states saved and put back once per
         batch instead of once per item (numpy's get/set_state alone was ~100 us an item,
         12 s of a 1000-step training at batch 128)."""
-        out = []
         with kept_rng_states():
-            for index, seed, epoch in keys:
-                if hasattr(self.dataset, "set_epoch"):
-                    self.dataset.set_epoch(epoch)
-                _seed_all(seed)
-                out.append(self.dataset[index])
-        return out
+            return [self._item(key) for key in keys]
+
+    def _item(self, key: tuple[int, int, int]) -> dict[str, Any]:
+        """``dataset[index]`` at ``epoch`` with the global RNGs seeded from ``seed``."""
+        index, seed, epoch = key
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        _seed_all(seed)
+        return self.dataset[index]
 
 
 def pad_token_ids(ids: Sequence[Sequence[int]], pad: int = IGNORE_INDEX) -> torch.Tensor:

@@ -136,7 +136,7 @@ class FrozenFeatures:
             memo.update(zip(pairs, np.split(out, np.cumsum(lengths)[:-1]), strict=True))
         # (FrameRef group, its images [L, H, W, 3], their features [L, F])
         parts = [(p, frames[p], memo[p]) for p in frames]
-        strategy = getattr(dataset.cfg, "probe_strategy", None)
+        strategy = dataset.cfg.probe_strategy
         for key, pool in dataset.probe_pools().items():
             for end, images in (("start", pool.start_obs), ("end", pool.end_obs)):
                 slot = ("probe pool", strategy, key, end)  # never a (episode, view) pair

@@ -39,6 +39,7 @@ from icwm.models.clip_geometry import (
     fit_distance_calibration,
     orbit_view_from_clips,
 )
+from icwm.threads import torch_threads
 
 TCP = 0  # the TCP is keypoint 0 of every view and pool (icwm.envs.tabletop.keypoint_world)
 
@@ -135,13 +136,8 @@ def train_tcp_detector(cfg: TcpDetectorConfig) -> Path:
     reports their error in pixels. Returns ``out``. Runs on ``cfg.threads`` torch threads
     and gives the caller its own thread count back (the pipeline runs other stages after
     it in the same process)."""
-    before = torch.get_num_threads()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    try:
+    with torch_threads(cfg.threads):
         return _fit_detector(cfg)
-    finally:
-        torch.set_num_threads(before)
 
 
 def _fit_detector(cfg: TcpDetectorConfig) -> Path:
