@@ -30,8 +30,8 @@ from icwm.pipeline.jobs import encoder_config, train_config
 from icwm.pipeline.layout import Layout
 from icwm.pipeline.presets import PRESETS
 from icwm.pipeline.steps import train
-from icwm.threads import torch_threads
 from icwm.train.pretrain import pretrain_encoder
+from icwm.train.threads import torch_threads
 
 
 def digest(folder: Path) -> str:

@@ -31,7 +31,7 @@ from icwm.pipeline.jobs import (
 )
 from icwm.pipeline.layout import GEO_MODEL, GEO_SUFFIX, Layout, eval_stage_name, models, runs
 from icwm.pipeline.stages import config_hash
-from icwm.threads import torch_threads
+from icwm.train.threads import torch_threads
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,7 +39,7 @@ from icwm.models.clip_geometry import (
     fit_distance_calibration,
     orbit_view_from_clips,
 )
-from icwm.threads import torch_threads
+from icwm.train.threads import torch_threads
 
 TCP = 0  # the TCP is keypoint 0 of every view and pool (icwm.envs.tabletop.keypoint_world)
 

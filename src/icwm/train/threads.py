@@ -1,8 +1,9 @@
 """``torch_threads``: a block on a set number of torch threads, the caller's count restored.
 
-Shared by the layers that pin threads for a stage (the TCP detector's training, the
-pipeline's trainings and evaluations): a stage must not leave its count to the next one in
-the same process, since the thread count changes floating-point sums and so the weights.
+In the train layer (the lowest that runs torch for a stage), so that the stages that pin
+threads share it: the TCP detector's training, the pipeline's trainings and evaluations.
+A stage must not leave its count to the next one in the same process, since the thread
+count changes floating-point sums and so the weights.
 """
 
 from __future__ import annotations
