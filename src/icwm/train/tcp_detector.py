@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from icwm.hashing import not_hashed
+from icwm.hashing import hashed_if_set, not_hashed
 from icwm.models.clip_geometry import (
     DistanceCalibration,
     TcpDetector,
@@ -61,10 +61,20 @@ class TcpDetectorConfig:
     max_frames: int = 20_000  # demo frames held in RAM (evenly spaced)
     threads: int = not_hashed(0)  # torch threads; 0: torch's default
     seed: int = 0
+    # Zoom augmentation: each training frame is magnified about the image centre by a
+    # factor drawn log-uniformly from [1, zoom] and its TCP point moved with it (a frame
+    # whose point would leave the central 90 % is magnified less). A camera moved along
+    # its line of sight to the look-at point changes the image mostly by such a zoom; the
+    # perspective and the sharpness of a real closer camera are not simulated. 1: none.
+    zoom: float = hashed_if_set(1.0)
     # the distance calibration's reads: clips per read (an eval's probe pool: 20), reads
     # per probe pool
     calibration_clips: int = 20
     calibration_reads: int = 10
+
+    def __post_init__(self):
+        if not self.zoom >= 1.0:
+            raise ValueError(f"TcpDetectorConfig.zoom must be >= 1 (1: no zoom), got {self.zoom}")
 
 
 def _keypoint_pools(path: str):
@@ -95,6 +105,31 @@ def _probe_frames(path: str) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
 
 def _chw(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(np.moveaxis(images, -1, 1)))
+
+
+def zoom_frames(
+    images: torch.Tensor, points: torch.Tensor, zoom: float, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Magnify each frame about its centre by a factor in [1, zoom] (log-uniform).
+
+    images uint8 [B, 3, H, W], points [B, 2] in [-1, 1] (image edges at +-1, the
+    simulator's keypoints) -> float images [B, 3, H, W] (0-255, bilinear) and the points
+    [B, 2] scaled by the same factors. A factor is capped so the point stays within
+    +-0.9 (never below 1: a point already outside keeps its frame as it is).
+    """
+    if zoom < 1.0:
+        raise ValueError(f"zoom must be >= 1 (1: no zoom), got {zoom}")
+    b = len(images)
+    scale = torch.exp(torch.rand(b, generator=g) * math.log(zoom))
+    room = 0.9 / points.abs().amax(1).clamp_min(1e-6)
+    scale = torch.minimum(scale, room).clamp_min(1.0)
+    theta = torch.zeros(b, 2, 3)
+    theta[:, 0, 0] = theta[:, 1, 1] = 1.0 / scale  # output u samples the input at u / s
+    grid = torch.nn.functional.affine_grid(theta, list(images.shape), align_corners=False)
+    out = torch.nn.functional.grid_sample(
+        images.float(), grid, mode="bilinear", padding_mode="border", align_corners=False
+    )
+    return out, points * scale[:, None]
 
 
 def calibrate_distance(
@@ -167,7 +202,10 @@ def _fit_detector(cfg: TcpDetectorConfig) -> Path:
     bar = tqdm(range(cfg.steps), desc="train tcp detector", unit="step")
     for _ in bar:
         idx = train[torch.randint(len(train), (cfg.batch_size,), generator=g)]
-        loss = (detector(x[idx]) - y[idx]).abs().mean()
+        images, targets = x[idx], y[idx]
+        if cfg.zoom > 1.0:
+            images, targets = zoom_frames(images, targets, cfg.zoom, g)
+        loss = (detector(images) - targets).abs().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
