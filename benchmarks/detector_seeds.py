@@ -37,6 +37,25 @@ def _read(path: Path) -> list:
     return list(iter_records([path])) if path.exists() else []
 
 
+def _evaluate(a, cfg, lay, icwm_runs, shift, det: Path, where: Path, tag: str) -> dict:
+    """The run's icwm checkpoints through detector ``det`` on the main suite and at the
+    shifted camera, results under ``where``/results (kept if there); their paths."""
+    from icwm.pipeline.jobs import eval_config
+    from icwm.pipeline.steps import evaluate
+
+    files = {"main": [], "shift": []}
+    for run in icwm_runs:
+        for part, s in (("main", None), ("shift", shift)):
+            e = eval_config(cfg, lay, "icwm", "none", run, s, True)
+            path = where / "results" / f"{run}_{part}{tag}.jsonl"
+            files[part].append(path)
+            if not a.report_only and not path.exists():
+                evaluate(dataclasses.replace(
+                    e, tcp_detector=str(det), out=str(path), geometry_outliers=a.outliers
+                ))  # fmt: skip
+    return files
+
+
 def main() -> None:
     from icwm.pipeline.jobs import eval_config
     from icwm.pipeline.layout import GEO_SUFFIX, Layout, runs
@@ -49,6 +68,12 @@ def main() -> None:
     p.add_argument("--preset", default="science-geometry", help="the preset it was run with")
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="detector seeds")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the detectors")
+    p.add_argument("--zoom", type=float, default=1.0, help="zoom augmentation (1: none)")
+    p.add_argument(
+        "--outliers", type=float, default=0.0,
+        help="read the clips again without those this many medians off (0: once)",
+    )  # fmt: skip
+    p.add_argument("--no-own", action="store_true", help="leave out the run's own detector")
     p.add_argument("--shift", nargs=2, default=["distance", "1.0"], metavar=("AXIS", "VALUE"))
     p.add_argument(
         "--shift-reads",
@@ -67,37 +92,37 @@ def main() -> None:
     icwm_runs = [run for v, _, run in runs(cfg) if v == "icwm"]
     own = {"main": [lay.results(r + GEO_SUFFIX) for r in icwm_runs],
            "shift": [lay.shift_results(r + GEO_SUFFIX, *shift) for r in icwm_runs]}  # fmt: skip
-    rows = {f"{lay.tcp_detector} (the run's)": own}
-    dets = {f"{lay.tcp_detector} (the run's)": (lay.tcp_detector, out / "own")}
+    tag = f"_outliers{a.outliers:g}" if a.outliers else ""  # the reading, in file names
+    rows, dets = {}, {}
+    if not a.no_own:
+        name = f"{lay.tcp_detector} (the run's){tag}"
+        if a.outliers:  # the run's files read once: its detector read twice, here
+            own = _evaluate(a, cfg, lay, icwm_runs, shift, lay.tcp_detector, out / "own", tag)
+        rows[name], dets[name] = own, (lay.tcp_detector, out / "own")
     for seed in a.seeds:
-        det = out / f"det_s{seed}_t{a.threads}"
+        det = out / (f"det_s{seed}_t{a.threads}" + (f"_z{a.zoom:g}" if a.zoom != 1 else ""))
         if not a.report_only and not (det / "tcp_detector.json").exists():
             train_tcp_detector(
                 TcpDetectorConfig(
                     dataset=str(lay.dataset), out=str(det), probe_datasets=(str(lay.tcp_probes),),
                     image_size=cfg.data.render.image_size, steps=cfg.train.tcp_detector_steps,
-                    threads=a.threads, seed=seed,
+                    threads=a.threads, seed=seed, zoom=a.zoom,
                 )
             )  # fmt: skip
-        files = {"main": [], "shift": []}
-        for run in icwm_runs:
-            for part, s in (("main", None), ("shift", shift)):
-                e = eval_config(cfg, lay, "icwm", "none", run, s, True)
-                path = det / "results" / f"{run}_{part}.jsonl"
-                files[part].append(path)
-                if not a.report_only and not path.exists():
-                    evaluate(dataclasses.replace(e, tcp_detector=str(det), out=str(path)))
-        rows[str(det)] = files
-        dets[str(det)] = (det, det)
+        rows[str(det) + tag] = _evaluate(a, cfg, lay, icwm_runs, shift, det, det, tag)
+        dets[str(det) + tag] = (det, det)
     for name, (det, where) in dets.items():  # the other readings at the shifted camera
         for reads in a.shift_reads:
             rows[name][reads] = []
             for run in icwm_runs:
                 e = eval_config(cfg, lay, "icwm", "none", run, shift, True)
-                path = where / "results" / f"{run}_shift_{reads}.jsonl"
+                path = where / "results" / f"{run}_shift_{reads}{tag}.jsonl"
                 rows[name][reads].append(path)
                 if not a.report_only and not path.exists():
-                    e = dataclasses.replace(e, label=f"{e.label}_{reads}", geometry_reads=reads)
+                    e = dataclasses.replace(
+                        e, label=f"{e.label}_{reads}", geometry_reads=reads,
+                        geometry_outliers=a.outliers,
+                    )  # fmt: skip
                     evaluate(dataclasses.replace(e, tcp_detector=str(det), out=str(path)))
     axis, value = shift
     reading = cfg.eval.icwm_geo_reads

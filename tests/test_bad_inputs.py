@@ -110,6 +110,23 @@ CASES: list[tuple[str, tuple[str, ...]]] = [
     ("serve --checkpoint {N}/nowhere", ("{N}/nowhere", "does not exist")),
     ("serve --policy echo --geometry-clips pool", ("--geometry-clips", "--tcp-detector")),
     ("serve --geometry-reads all", ("'all'", "azimuth, view, camera")),
+    ("serve --policy echo --geometry-outliers 3", ("--geometry-outliers", "--tcp-detector")),
+    (
+        "serve --policy echo --tcp-detector {N}/det --geometry-outliers -1",
+        ("geometry_outliers", ">= 0", "-1"),
+    ),
+    (
+        "eval --policy expert --geometry-outliers 3 --out {N}/r.jsonl",
+        ("geometry_outliers", "ray_source='clips_geometry'"),
+    ),
+    (
+        "run --preset science-geometry --eval.icwm-geo-outliers -1 --out {N}",
+        ("icwm_geo_outliers", "-1", ">= 0"),
+    ),
+    (
+        "run --preset science-geometry --train.tcp-detector-zoom 0.5 --out {N}",
+        ("tcp_detector_zoom", "0.5", "> 1"),
+    ),
     (
         "eval --policy expert --geometry-reads camera --out {N}/r.jsonl",
         ("geometry_reads", "ray_source='clips_geometry'"),

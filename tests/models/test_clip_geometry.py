@@ -16,6 +16,7 @@ from icwm.models.clip_geometry import (
     DistanceCalibration,
     OrbitView,
     TcpDetector,
+    clip_misses,
     fit_distance_calibration,
     orbit_view_from_clips,
 )
@@ -161,3 +162,55 @@ def test_a_rays_form_estimate_refuses_a_clips_camera():
     features = torch.rand(1, model.obs_encoder.feature_dim)
     with pytest.raises(ValueError, match="ray_estimate_form='camera'"):
         model.estimate_rays(features, None, torch.zeros(1, 4))
+
+
+def _read_clips(start, motion, moves, factor=0.0, valid=None):
+    n = start.shape[1]
+    valid = torch.ones(1, n, dtype=torch.bool) if valid is None else valid
+    fovy = torch.full((1,), math.radians(45.0))
+    return orbit_view_from_clips(start, motion, moves, valid, fovy, outlier_factor=factor)
+
+
+def _az_err(view: OrbitView, truth: float) -> float:
+    return abs((math.degrees(float(view.azimuth)) - truth + 180) % 360 - 180)
+
+
+def test_a_second_reading_leaves_out_the_clips_a_lost_detector_put_pixels_off():
+    """20 clips at 0.3 px noise, 3 of them 6 px off (a detector far from its frames):
+    least squares follows the three; read again without them, the answer comes back."""
+    rng = np.random.default_rng(4)
+    camera = CameraConfig(azimuth_deg=240.0, distance=1.0)
+    plain_errs, robust_errs = [], []
+    for _ in range(20):
+        start, motion, moves = _clips(camera, 20, rng, noise_px=0.3)
+        bad = torch.as_tensor(rng.choice(20, 3, replace=False))
+        angle = torch.as_tensor(rng.uniform(0, 2 * math.pi, 3), dtype=torch.float32)
+        motion[0, bad] += 6 / 32 * torch.stack([angle.cos(), angle.sin()], -1)
+        plain_errs.append(_az_err(_read_clips(start, motion, moves), 240.0))
+        robust_errs.append(_az_err(_read_clips(start, motion, moves, 3.0), 240.0))
+    assert np.mean(robust_errs) < 2.5 < np.mean(plain_errs), (robust_errs, plain_errs)
+
+
+def test_without_outliers_the_second_reading_keeps_every_clip():
+    rng = np.random.default_rng(5)
+    camera = CameraConfig(azimuth_deg=135.0, elevation_deg=42.0)
+    start, motion, moves = _clips(camera, 20, rng, noise_px=0.3)
+    misses = clip_misses(_read_clips(start, motion, moves), start, motion, moves,
+                         torch.full((1,), math.radians(45.0)))  # fmt: skip
+    assert misses.shape == (1, 20) and (misses <= 3 * misses.median()).all()
+    for a, b in zip(
+        _read_clips(start, motion, moves), _read_clips(start, motion, moves, 3.0), strict=True
+    ):
+        torch.testing.assert_close(a, b)
+
+
+def test_the_second_reading_keeps_rows_without_clips_nan():
+    rng = np.random.default_rng(6)
+    one = _clips(CameraConfig(azimuth_deg=60.0), 6, rng, noise_px=0.3)
+    start, motion, moves = (torch.cat([t, t]) for t in one)
+    valid = torch.tensor([[True] * 6, [False] * 6])
+    view = _read_clips(start, motion, moves, 3.0, valid)
+    assert torch.isfinite(view.azimuth[0]) and view.azimuth[1].isnan()
+    alone = _read_clips(*one, 3.0)  # the row with clips reads as it would alone
+    for a, b in zip(alone, view, strict=True):
+        torch.testing.assert_close(a, b[:1])

@@ -154,3 +154,36 @@ def test_plain_icwm_main_only_leaves_the_ablations_and_shifts_to_icwm_geo(tmp_pa
     assert "eval_icwm" in fewer and "ablation_icwm_clips_geometry_no_context" in fewer
     with pytest.raises(UserError, match="icwm_plain_evals 'main'.*tcp_detector_steps"):
         dataclasses.replace(_tiny(tmp_path), eval=main.eval)
+
+
+def test_the_detector_zoom_changes_the_detector_and_icwm_geo_stages_only(tmp_path):
+    base = _tiny(tmp_path, tcp_detector_steps=3)
+    zoomed = _tiny(tmp_path, tcp_detector_steps=3, tcp_detector_zoom=1.25)
+    lay = Layout(tmp_path)
+    every = {s.name: s.digest for s in plan(base, lay)}
+    other = {s.name: s.digest for s in plan(zoomed, lay)}
+    assert set(every) == set(other)
+    changed = {name for name in every if every[name] != other[name]}
+    assert "tcp_detector" in changed and changed - {"tcp_detector"}
+    assert all("clips_geometry" in name or name == "tcp_detector" for name in changed), changed
+    for bad, steps in ((0.8, 3), (1.25, 0)):
+        with pytest.raises(UserError, match="tcp_detector_zoom"):
+            _tiny(tmp_path, tcp_detector_steps=steps, tcp_detector_zoom=bad)
+
+
+def test_the_outlier_factor_reaches_icwm_geo_stages_only(tmp_path):
+    from icwm.pipeline.jobs import eval_config
+
+    base = _tiny(tmp_path, tcp_detector_steps=3)
+    cfg = dataclasses.replace(base, eval=dataclasses.replace(base.eval, icwm_geo_outliers=3.0))
+    lay = Layout(tmp_path)
+    assert eval_config(cfg, lay, "icwm", run="icwm", geometry=True).geometry_outliers == 3.0
+    assert eval_config(cfg, lay, "icwm", run="icwm").geometry_outliers == 0.0
+    before = {s.name: s.digest for s in plan(base, lay)}
+    after = {s.name: s.digest for s in plan(cfg, lay)}
+    changed = {name for name in after if after[name] != before[name]}
+    assert changed and all("clips_geometry" in name for name in changed)
+    with pytest.raises(UserError, match="icwm_geo_outliers"):
+        dataclasses.replace(_tiny(tmp_path), eval=cfg.eval)
+    with pytest.raises(UserError, match="icwm_geo_outliers -1"):
+        dataclasses.replace(base, eval=dataclasses.replace(base.eval, icwm_geo_outliers=-1.0))

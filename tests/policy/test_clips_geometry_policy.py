@@ -111,7 +111,9 @@ def test_the_detector_trains_on_demo_and_probe_frames(tmp_path):
     assert points.shape == (10, 2) and torch.isfinite(points).all()
 
 
-def _geometry_policy(reads: str, clips: str, calibrated: bool = True) -> ModelPolicy:
+def _geometry_policy(
+    reads: str, clips: str, calibrated: bool = True, outliers: float = 0.0
+) -> ModelPolicy:
     """A policy whose pool holds 12 clips of a TCP seen by a camera at azimuth 135,
     elevation 50, 1.0 m (set as the detector's points would be, without images)."""
 
@@ -124,7 +126,8 @@ def _geometry_policy(reads: str, clips: str, calibrated: bool = True) -> ModelPo
         detector.distance_calibration = DistanceCalibration(gain=1.0, height=0.0)
     model = tiny_model("icwm", ray_estimate=True, ray_estimate_form="camera")
     policy = ModelPolicy(model, TOKENIZER, ray_source="clips_geometry", tcp_detector=detector,
-                         geometry_reads=reads, geometry_clips=clips)  # fmt: skip
+                         geometry_reads=reads, geometry_clips=clips,
+                         geometry_outliers=outliers)  # fmt: skip
     rng = np.random.default_rng(0)
     camera = CameraConfig(azimuth_deg=135.0, elevation_deg=50.0, distance=1.0)
     assert math.isclose(camera.fovy_deg, 45.0)  # the nominal fov the policy assumes
@@ -175,3 +178,23 @@ def test_reading_the_distance_needs_a_calibrated_detector():
         _geometry_policy("everything", "pool")
     with pytest.raises(UserError, match="need ray_source='clips_geometry'"):
         EvalConfig(checkpoint="x", geometry_clips="pool")
+
+
+def test_the_outlier_factor_reaches_the_pools_reading():
+    from icwm.models.clip_geometry import orbit_view_from_clips
+
+    plain, robust = _geometry_policy("view", "pool"), _geometry_policy("view", "pool", outliers=3)
+    assert robust.metadata()["geometry_outliers"] == 3.0
+    for policy in (plain, robust):  # two clips a lost detector put 8 px off
+        start, motion, moves = policy._clip_tcp
+        motion[:2] += 8 / 32
+    start, motion, moves = (t[None] for t in robust._clip_tcp)
+    every, fovy = torch.ones(1, 12, dtype=torch.bool), torch.full((1,), math.radians(45.0))
+    want = orbit_view_from_clips(start, motion, moves, every, fovy, outlier_factor=3.0)
+    got = robust._clips_camera(torch.arange(3))[0, :2]
+    torch.testing.assert_close(got, torch.stack(want[:2])[:, 0])
+    assert not torch.allclose(got, plain._clips_camera(torch.arange(3))[0, :2])
+    with pytest.raises(ValueError, match="geometry_outliers"):
+        _geometry_policy("view", "pool", outliers=-1)
+    with pytest.raises(UserError, match="geometry_outliers"):
+        EvalConfig(checkpoint="x", geometry_outliers=3.0)

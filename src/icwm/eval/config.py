@@ -76,6 +76,10 @@ class EvalConfig:
     # drawn N, or the episode's whole pool)
     geometry_reads: GeometryReads = hashed_if_set("azimuth")
     geometry_clips: GeometryClips = hashed_if_set("drawn")
+    # ray_source="clips_geometry" only: > 0 reads the clips a second time without those
+    # whose motion misses the first reading's by more than this many times the median
+    # clip's (icwm.models.clip_geometry.orbit_view_from_clips); 0: one reading
+    geometry_outliers: float = hashed_if_set(0.0)
     obs_mode: Literal["", ObsMode] = ""  # "": the checkpoint's (expert default keypoints)
     image_size: int = 0  # 0: the checkpoint's (expert default 64)
     label: str = ""  # model name in the tables; "": the checkpoint's variant (or "expert")
@@ -150,6 +154,14 @@ class EvalConfig:
             raise UserError(
                 "EvalConfig: geometry_reads / geometry_clips need ray_source='clips_geometry' "
                 f"(got ray_source={self.ray_source!r})"
+            )
+        if self.geometry_outliers < 0 or (
+            self.geometry_outliers and self.ray_source != "clips_geometry"
+        ):
+            raise UserError(
+                f"EvalConfig: geometry_outliers {self.geometry_outliers:g} is a factor >= 0 "
+                f"for ray_source='clips_geometry' (got ray_source={self.ray_source!r}); 0: "
+                "read the clips once"
             )
         if self.ray_truth_azimuth_error_deg and self.ray_source != "truth":
             raise UserError(

@@ -54,6 +54,7 @@ def build_policy(cfg: EvalConfig, backend, device: str = "cpu"):
         tcp_detector=cfg.tcp_detector or None,
         geometry_reads=cfg.geometry_reads,
         geometry_clips=cfg.geometry_clips,
+        geometry_outliers=cfg.geometry_outliers,
     )
 
 
@@ -83,6 +84,8 @@ def run_info(cfg: EvalConfig, policy) -> RunInfo:
             default_label += f"_{cfg.geometry_reads}"
         if cfg.geometry_clips != "drawn":
             default_label += f"_{cfg.geometry_clips}"
+        if cfg.geometry_outliers:
+            default_label += f"_outliers{cfg.geometry_outliers:g}"
     return RunInfo(
         model=cfg.label or default_label,
         variant=variant,

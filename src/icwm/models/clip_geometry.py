@@ -184,6 +184,7 @@ def orbit_view_from_clips(
     moves: torch.Tensor,
     valid: torch.Tensor,
     fovy: torch.Tensor,
+    outlier_factor: float = 0.0,
 ) -> OrbitView:
     """The orbit camera's azimuth and elevation [B] each, radians, that best explain each
     batch row's clips, and the motion scale there.
@@ -191,7 +192,53 @@ def orbit_view_from_clips(
     start [B, N, 2]: the TCP point at each clip's start ((x, y) in [-1, 1]); motion
     [B, N, 2]: its image motion over the clip; moves [B, N, 3]: the clip's summed commanded
     translation; valid [B, N]; fovy [B] (radians; the model's own estimate, or nominal).
-    Rows without a valid clip get NaN: the caller keeps its other estimate there."""
+    Rows without a valid clip get NaN: the caller keeps its other estimate there.
+
+    outlier_factor > 0: read twice; the second time without the clips whose motion misses
+    the first answer's by more than ``outlier_factor`` times the row's median miss (image
+    distance). A detector far from its training frames (the camera at 1.0 m) puts about
+    one clip in ten several pixels off, and least squares follows those; with Gaussian
+    misses a factor of 3 drops about 0.2 % of the clips (docs/science.md)."""
+    view = _fit_orbit_view(start, motion, moves, valid, fovy)
+    if outlier_factor <= 0:
+        return view
+    miss = clip_misses(view, start, motion, moves, fovy)  # [B, N]
+    median = torch.where(valid, miss, math.nan).nanmedian(1).values  # [B]
+    inliers = valid & (miss <= outlier_factor * median[:, None])
+    return _fit_orbit_view(start, motion, moves, inliers, fovy)
+
+
+def clip_misses(
+    view: OrbitView,
+    start: torch.Tensor,
+    motion: torch.Tensor,
+    moves: torch.Tensor,
+    fovy: torch.Tensor,
+) -> torch.Tensor:
+    """[B, N]: how far each clip's image motion is from what ``view`` predicts for its
+    command (in [-1, 1] units; NaN in rows ``view`` has none). Shapes as in
+    ``orbit_view_from_clips``."""  # fmt: skip
+    ca, sa = view.azimuth.cos()[:, None, None], view.azimuth.sin()[:, None, None]
+    ce, se = view.elevation.cos()[:, None, None], view.elevation.sin()[:, None, None]
+    right = torch.cat([-sa, ca, torch.zeros_like(sa)], -1)  # [B, 1, 3]
+    forward = -torch.cat([ce * ca, ce * sa, se], -1)
+    up = torch.cat([-ca * se, -sa * se, ce], -1)
+    tan = torch.tan(fovy / 2)[:, None]  # [B, 1]
+    ahead = (forward * moves).sum(-1)  # [B, N]
+    px = (right * moves).sum(-1) - start[..., 0] * tan * ahead
+    py = -(up * moves).sum(-1) - start[..., 1] * tan * ahead
+    s = view.scale[:, None]
+    return torch.hypot(motion[..., 0] - s * px, motion[..., 1] - s * py)
+
+
+def _fit_orbit_view(
+    start: torch.Tensor,
+    motion: torch.Tensor,
+    moves: torch.Tensor,
+    valid: torch.Tensor,
+    fovy: torch.Tensor,
+) -> OrbitView:
+    """``orbit_view_from_clips``' grid search, once."""  # fmt: skip
     dtype = start.dtype
     az, el = _grid(dtype)
     ca, sa, ce, se = az.cos(), az.sin(), el.cos(), el.sin()

@@ -170,6 +170,9 @@ class TrainStage:
     # run is then evaluated a second time as "icwm_geo", with ray_source="clips_geometry"
     # (its clips' TCP motion names the azimuth; icwm.models.clip_geometry). 0: none.
     tcp_detector_steps: int = 0
+    # The detector's zoom augmentation (TcpDetectorConfig.zoom): training frames magnified
+    # by up to this factor about the image centre, their TCP points with them. 1: none.
+    tcp_detector_zoom: float = 1.0
     # torch threads while training; 0: torch's default. 1 is ~3x faster on a 2-core
     # machine shared with other jobs (measured), the default is faster alone. (not hashed)
     threads: int = 0
@@ -233,6 +236,9 @@ class EvalStage:
     # (the step's drawn N, or the episode's whole probe pool)
     icwm_geo_reads: GeometryReads = "azimuth"
     icwm_geo_clips: GeometryClips = "drawn"
+    # and whether it reads them a second time without the clips whose motion misses the
+    # first reading's by more than this many times the median clip's (0: one reading)
+    icwm_geo_outliers: float = 0.0
     # With icwm_geo, which evaluations read icwm the plain way too (its learned camera
     # estimate): all (main, ablations, shifts), or the main one only, the ablations and
     # shifts then going to icwm_geo alone (which the report's targets then judge).
@@ -307,10 +313,25 @@ class PipelineConfig:
                     f"needs {', '.join(need)} (missing: {', '.join(missing)})"
                 )
         geometry = (self.eval.icwm_geo_reads, self.eval.icwm_geo_clips)
-        if geometry != DEFAULT_GEOMETRY and not self.train.tcp_detector_steps:
+        read_twice = self.eval.icwm_geo_outliers != 0
+        if (geometry != DEFAULT_GEOMETRY or read_twice) and not self.train.tcp_detector_steps:
             raise UserError(
-                "eval.icwm_geo_reads / eval.icwm_geo_clips say how icwm_geo reads its clips; "
-                "they need train.tcp_detector_steps > 0 (the preset science-geometry)"
+                "eval.icwm_geo_reads / eval.icwm_geo_clips / eval.icwm_geo_outliers say how "
+                "icwm_geo reads its clips; they need train.tcp_detector_steps > 0 (the preset "
+                "science-geometry)"
+            )
+        if self.eval.icwm_geo_outliers < 0:
+            raise UserError(
+                f"eval.icwm_geo_outliers {self.eval.icwm_geo_outliers:g}: a factor >= 0 (0: "
+                "read the clips once)"
+            )
+        if self.train.tcp_detector_zoom != 1.0 and not (
+            self.train.tcp_detector_steps and self.train.tcp_detector_zoom > 1.0
+        ):
+            raise UserError(
+                f"train.tcp_detector_zoom {self.train.tcp_detector_zoom:g}: the TCP detector's "
+                "zoom augmentation is a factor > 1 (1: none) and needs "
+                "train.tcp_detector_steps > 0"
             )
         if self.eval.icwm_plain_evals != "all" and not self.train.tcp_detector_steps:
             raise UserError(

@@ -128,6 +128,7 @@ def eval_config(
         extra = {
             "ray_source": "clips_geometry", "tcp_detector": str(lay.tcp_detector),
             "geometry_reads": e.icwm_geo_reads, "geometry_clips": e.icwm_geo_clips,
+            "geometry_outliers": e.icwm_geo_outliers,
         }  # fmt: skip
     return dataclasses.replace(
         e.harness, checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,

@@ -49,6 +49,7 @@ SET_BY_PIPELINE: dict[str, dict[str, str]] = {
         "elevation_deg": "data.render", "distance": "data.render", "fovy_deg": "data.render",
         "backend": "data.collect.layout / data.env",
         "geometry_reads": "eval.icwm_geo_reads", "geometry_clips": "eval.icwm_geo_clips",
+        "geometry_outliers": "eval.icwm_geo_outliers",
     },
 }  # fmt: skip
 

@@ -385,6 +385,9 @@ PRESETS["science-camera"] = _rep(
 # clips, and the camera that explains its motion under the commands of the episode's whole
 # probe pool (azimuth, elevation, and the distance through the detector's calibration)
 # replaces the learned estimate's, which leans back into the trained range at new views.
+# The pool is read twice, the second time without the clips whose motion misses the first
+# reading's by over 3 times the median clip's: the detector puts about one clip in ten
+# several pixels off where the camera is closer than any it trained on.
 # The trained models are science-camera's own (the same stage hashes); mv, exp and
 # exp_ray unchanged.
 # To finish in an hour on 2 cores it trains mv, exp and icwm (add exp_ray, the ray-map
@@ -402,6 +405,7 @@ PRESETS["science-geometry"] = _rep(
         PRESETS["science-camera"].eval,
         icwm_geo_reads="camera",
         icwm_geo_clips="pool",
+        icwm_geo_outliers=3.0,
         icwm_plain_evals="main",
     ),
     preset="science-geometry",

@@ -325,7 +325,7 @@ def _tcp_detector_stage(cfg: PipelineConfig, lay: Layout, h_probes: str, stages:
     d_cfg = TcpDetectorConfig(
         dataset=str(lay.dataset), out=str(lay.tcp_detector), probe_datasets=(str(lay.tcp_probes),),
         image_size=cfg.data.render.image_size, steps=cfg.train.tcp_detector_steps,
-        threads=cfg.train.threads, seed=cfg.train.shared_seed,
+        threads=cfg.train.threads, seed=cfg.train.shared_seed, zoom=cfg.train.tcp_detector_zoom,
     )  # fmt: skip
     h = config_hash("tcp_detector", h_probes, hashed_fields(d_cfg))
     probes = tuple(s.name for s in stages if s.name.startswith("tcp_probes"))

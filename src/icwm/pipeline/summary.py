@@ -72,10 +72,28 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         + ", ".join(str(s) for s in t.seeds)
         + f"; {_threads(t.threads)} (the same command with the same thread count gives the "
         "same numbers; another count sums floats in another order, and the weights drift)",
+        *_geometry_lines(cfg),
         f"- evaluation: {e.harness.episodes} episodes per task x viewpoint on "
         f"`{e.harness.azimuths}`; "
         f"{e.harness.n_probes} random probes per episode; ablations "
         f"{', '.join(e.ablations) or 'none'} on `{e.ablation_azimuths}`",
+    ]
+
+
+def _geometry_lines(cfg: PipelineConfig) -> list[str]:
+    t = cfg.train
+    if not t.tcp_detector_steps:
+        return []
+    reads = {"azimuth": "azimuth", "view": "azimuth and elevation",
+             "camera": "azimuth, elevation and distance"}[cfg.eval.icwm_geo_reads]  # fmt: skip
+    clips = {"drawn": "each step's drawn clips",
+             "pool": "the episode's whole probe pool"}[cfg.eval.icwm_geo_clips]  # fmt: skip
+    zoom = f", zoom augmentation up to {t.tcp_detector_zoom:g}x" if t.tcp_detector_zoom > 1 else ""
+    return [
+        f"- icwm_geo: every icwm checkpoint evaluated again with the {reads} read off the "
+        f"geometry of {clips}, through a TCP detector trained {t.tcp_detector_steps} steps "
+        f"on the run's demo and probe frames{zoom} (the rendered TCP point is a training "
+        "target only)"
     ]
 
 

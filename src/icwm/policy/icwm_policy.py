@@ -84,6 +84,9 @@ class ModelPolicy(Policy):
       ``geometry_reads`` names replace the estimate's. It reads the clips only, never psi.
     geometry_reads: "azimuth", "view" (and elevation) or "camera" (and distance).
     geometry_clips: read the step's drawn clips ("drawn") or the whole pool ("pool").
+    geometry_outliers: > 0 reads the clips again without those whose motion misses the
+      first reading's by more than this many times the median clip's (0: one reading;
+      ``orbit_view_from_clips``' outlier_factor).
     """
 
     def __init__(
@@ -101,6 +104,7 @@ class ModelPolicy(Policy):
         tcp_detector: TcpDetector | None = None,
         geometry_reads: GeometryReads = "azimuth",
         geometry_clips: GeometryClips = "drawn",
+        geometry_outliers: float = 0.0,
     ) -> None:
         if ablation not in POLICY_ABLATIONS:
             raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(POLICY_ABLATIONS)}")
@@ -156,7 +160,13 @@ class ModelPolicy(Policy):
                 "tcp-detector` (or read 'azimuth' / 'view')"
             )
         self.tcp_detector = tcp_detector
+        if geometry_outliers < 0 or (geometry_outliers and ray_source != "clips_geometry"):
+            raise ValueError(
+                f"geometry_outliers {geometry_outliers:g}: a factor >= 0 for "
+                "ray_source='clips_geometry' (0: read the clips once)"
+            )
         self.geometry_reads, self.geometry_clips = geometry_reads, geometry_clips
+        self.geometry_outliers = float(geometry_outliers)
         # per pool clip: TCP start [M, 2], its motion [M, 2], the commanded move [M, 3]
         self._clip_tcp: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self._pool_camera: torch.Tensor | None = None  # geometry_clips "pool": the pool's row
@@ -342,6 +352,7 @@ class ModelPolicy(Policy):
             "use_proprio": cfg.use_proprio, "ray_source": self.ray_source,
             "ray_truth_azimuth_error_deg": self.ray_truth_azimuth_error_deg,
             "geometry_reads": self.geometry_reads, "geometry_clips": self.geometry_clips,
+            "geometry_outliers": self.geometry_outliers,
         }  # fmt: skip
 
     # ---- internals ------------------------------------------------------------------------
@@ -399,7 +410,7 @@ class ModelPolicy(Policy):
         valid = torch.ones(1, len(index), dtype=torch.bool)
         # the fov enters only the perspective correction: the nominal one, the estimate's prior
         fovy = torch.full((1,), math.radians(NOMINAL_FOVY_DEG))
-        view = orbit_view_from_clips(start, motion, moves, valid, fovy)
+        view = orbit_view_from_clips(start, motion, moves, valid, fovy, self.geometry_outliers)
         out[:, 0] = view.azimuth
         if self.geometry_reads in ("view", "camera"):
             out[:, 1] = view.elevation

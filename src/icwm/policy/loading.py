@@ -30,6 +30,7 @@ def load_policy(
     tcp_detector: str | os.PathLike | None = None,
     geometry_reads: GeometryReads = "azimuth",
     geometry_clips: GeometryClips = "drawn",
+    geometry_outliers: float = 0.0,
     **unknown: Any,
 ) -> ModelPolicy:
     """A ModelPolicy from a training run directory (its latest checkpoint) or a checkpoint
@@ -38,7 +39,8 @@ def load_policy(
         raise TypeError(
             f"load_policy got unknown options {sorted(unknown)}; valid: n_context, "
             "context_sampling, ablation, use_cache, seed, device, ablation_mode, ray_source, "
-            "ray_truth_azimuth_error_deg, tcp_detector, geometry_reads, geometry_clips"
+            "ray_truth_azimuth_error_deg, tcp_detector, geometry_reads, geometry_clips, "
+            "geometry_outliers"
         )
     from icwm.train.checkpoint import load_model
 
@@ -53,4 +55,5 @@ def load_policy(
         ablation=ablation, use_cache=use_cache, seed=seed, ablation_mode=ablation_mode,
         ray_source=ray_source, ray_truth_azimuth_error_deg=ray_truth_azimuth_error_deg,
         tcp_detector=detector, geometry_reads=geometry_reads, geometry_clips=geometry_clips,
+        geometry_outliers=geometry_outliers,
     )  # fmt: skip

@@ -27,6 +27,7 @@ class ServeConfig:
     # with --tcp-detector: what the clips' geometry reads, from which clips (ModelPolicy)
     geometry_reads: GeometryReads = "azimuth"
     geometry_clips: GeometryClips = "drawn"
+    geometry_outliers: float = 0.0  # > 0: read again without clips this many medians off
     host: str = "127.0.0.1"  # 0.0.0.0 to accept robots from the network
     port: int = 8000
     # The key clients must send (X-API-Key / Bearer / openpi's Api-Key). Prefer
@@ -58,10 +59,15 @@ class ServeConfig:
         if not self.host.strip():
             raise UserError("ServeConfig.host must not be empty (127.0.0.1, 0.0.0.0, a name)")
         geometry = (self.geometry_reads, self.geometry_clips) != DEFAULT_GEOMETRY
-        if geometry and not self.tcp_detector:
+        if (geometry or self.geometry_outliers) and not self.tcp_detector:
             raise UserError(
-                "ServeConfig: --geometry-reads / --geometry-clips say how the clips' geometry "
-                "is read; they need --tcp-detector DIR"
+                "ServeConfig: --geometry-reads / --geometry-clips / --geometry-outliers say "
+                "how the clips' geometry is read; they need --tcp-detector DIR"
+            )
+        if self.geometry_outliers < 0:
+            raise UserError(
+                f"ServeConfig.geometry_outliers must be >= 0 (0: read the clips once), got "
+                f"{self.geometry_outliers:g}"
             )
 
 
@@ -85,6 +91,7 @@ def build_policy(cfg: ServeConfig):
         return load_policy(
             cfg.checkpoint, ray_source="clips_geometry", tcp_detector=cfg.tcp_detector,
             geometry_reads=cfg.geometry_reads, geometry_clips=cfg.geometry_clips,
+            geometry_outliers=cfg.geometry_outliers,
         )  # fmt: skip
     return load_policy(cfg.checkpoint)
 
