@@ -13,9 +13,17 @@ detector, the run's own first, then all of them pooled (Wilson 95 %).
     python benchmarks/detector_seeds.py --run /work/runs/sgeo-fresh --seeds 1 \\
         --shift-reads azimuth view
 
-Detectors go to ``<out>/det_s<seed>_t<threads>``, results to ``<that>/results``; both
-resume (a finished detector or results file is kept). Measured 2026-12-24 in
-docs/science.md ("The preset in 48 minutes").
+    # the pool read twice (the preset's reading since 2026-12-24), and zoomed detectors
+    python benchmarks/detector_seeds.py --run /work/runs/sgeo-fresh --seeds 1 2 \
+        --outliers 3 --out /work/runs/detseeds
+    python benchmarks/detector_seeds.py --run /work/runs/sgeo-fresh --seeds 0 1 2 \
+        --zoom 1.25 --no-own --out /work/runs/detzoom
+
+Detectors go to ``<out>/det_s<seed>_t<threads>[_z<zoom>]``, results to
+``<that>/results`` (``_outliers<F>`` in the names of a second reading's; the run's own
+detector read that way goes to ``<out>/own``); both resume (a finished detector or
+results file is kept). Measured 2026-12-24 in docs/science.md ("The preset in 48
+minutes", "The detector at close range").
 """
 
 from __future__ import annotations
