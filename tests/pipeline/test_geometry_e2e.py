@@ -40,6 +40,14 @@ def _tiny(out, **train):
     )
 
 
+def _changed_stages(base, cfg, lay: Layout) -> set[str]:
+    """The stages whose digest ``cfg`` changes from ``base`` (both plan the same stages)."""
+    before = {s.name: s.digest for s in plan(base, lay)}
+    after = {s.name: s.digest for s in plan(cfg, lay)}
+    assert set(before) == set(after)
+    return {name for name in after if after[name] != before[name]}
+
+
 @pytest.fixture(scope="module")
 def geometry_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("geometry") / "run"
@@ -111,9 +119,7 @@ def test_how_icwm_geo_reads_its_clips_reaches_only_its_own_stages(tmp_path):
     geo = eval_config(cfg, lay, "icwm", run="icwm", geometry=True)
     assert (geo.geometry_reads, geo.geometry_clips) == ("camera", "pool")
     assert eval_config(cfg, lay, "icwm", run="icwm").ray_source == "estimate"
-    before = {s.name: s.digest for s in plan(base, lay)}
-    after = {s.name: s.digest for s in plan(cfg, lay)}
-    changed = {name for name in after if after[name] != before[name]}
+    changed = _changed_stages(base, cfg, lay)
     assert changed and all("clips_geometry" in name for name in changed)
     with pytest.raises(UserError, match="train.tcp_detector_steps"):
         dataclasses.replace(_tiny(tmp_path), eval=cfg.eval)
@@ -160,10 +166,7 @@ def test_the_detector_zoom_changes_the_detector_and_icwm_geo_stages_only(tmp_pat
     base = _tiny(tmp_path, tcp_detector_steps=3)
     zoomed = _tiny(tmp_path, tcp_detector_steps=3, tcp_detector_zoom=1.25)
     lay = Layout(tmp_path)
-    every = {s.name: s.digest for s in plan(base, lay)}
-    other = {s.name: s.digest for s in plan(zoomed, lay)}
-    assert set(every) == set(other)
-    changed = {name for name in every if every[name] != other[name]}
+    changed = _changed_stages(base, zoomed, lay)
     assert "tcp_detector" in changed and changed - {"tcp_detector"}
     assert all("clips_geometry" in name or name == "tcp_detector" for name in changed), changed
     for bad, steps in ((0.8, 3), (1.25, 0)):
@@ -179,9 +182,7 @@ def test_the_outlier_factor_reaches_icwm_geo_stages_only(tmp_path):
     lay = Layout(tmp_path)
     assert eval_config(cfg, lay, "icwm", run="icwm", geometry=True).geometry_outliers == 3.0
     assert eval_config(cfg, lay, "icwm", run="icwm").geometry_outliers == 0.0
-    before = {s.name: s.digest for s in plan(base, lay)}
-    after = {s.name: s.digest for s in plan(cfg, lay)}
-    changed = {name for name in after if after[name] != before[name]}
+    changed = _changed_stages(base, cfg, lay)
     assert changed and all("clips_geometry" in name for name in changed)
     with pytest.raises(UserError, match="icwm_geo_outliers"):
         dataclasses.replace(_tiny(tmp_path), eval=cfg.eval)
