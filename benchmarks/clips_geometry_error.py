@@ -18,6 +18,10 @@ The pools' views need not be training views: that is the point.
             --probes-per-scene 5 --image-size 64 --modes both --task reach_red_block $s
     done
 
+    # the detector's clips read twice, without those over 3 medians off (the preset's)
+    python benchmarks/clips_geometry_error.py --data runs/shiftgeo/dataset \
+        --tcp-detector runs/sgeo-fresh/tcp_detector --n-context 20 --outliers 3
+
 (A fresh dataset needs its `icwm_dataset.json`: copy the run's and drop its
 `probe/random` settings.) Measured 2026-12-24 in docs/science.md ("The clips' geometry"
 and "The whole probe pool, and the elevation and distance too", with --n-context 5 20).
@@ -40,6 +44,10 @@ def main() -> None:
     ap.add_argument("--n-context", type=int, nargs="+", default=[5])
     ap.add_argument("--draws", type=int, default=100)
     ap.add_argument("--strategy", default="random")
+    ap.add_argument(
+        "--outliers", type=float, default=0.0,
+        help="also read the detector's clips twice, without those this many medians off",
+    )  # fmt: skip
     args = ap.parse_args()
 
     from icwm.data.store import EpisodeStore
@@ -68,14 +76,18 @@ def main() -> None:
             line += f"  detector: point {px:.2f} px, motion {motion:.2f} px"
             line += f" (true motion {np.abs(te - ts).mean() * 32:.2f} px)"
             sources["detector"] = (s, e)
+            if args.outliers:
+                sources[f"twice {args.outliers:g}"] = (s, e)
         print(line, flush=True)
         for n in args.n_context:
             for name, (s, e) in sources.items():
                 pick = np.stack([rng.choice(len(s), n, replace=False) for _ in range(args.draws)])
                 t = lambda a: torch.from_numpy(a[pick]).float()  # noqa: E731, B023
+                factor = args.outliers if name.startswith("twice") else 0.0
                 view = orbit_view_from_clips(
-                    t(s), t(e - s), t(moves), torch.ones(args.draws, n, dtype=torch.bool), fovy
-                )
+                    t(s), t(e - s), t(moves), torch.ones(args.draws, n, dtype=torch.bool), fovy,
+                    outlier_factor=factor,
+                )  # fmt: skip
                 err = (np.degrees(view.azimuth.numpy()) - cam["azimuth_deg"] + 180) % 360 - 180
                 el_err = np.degrees(view.elevation.numpy()) - cam["elevation_deg"]
                 line = (
@@ -84,7 +96,7 @@ def main() -> None:
                     f"{np.abs(el_err).mean():4.1f} deg ({np.median(el_err):+5.1f})"
                 )
                 calibration = detector.distance_calibration if detector is not None else None
-                if name == "detector" and calibration is not None:
+                if name != "true" and calibration is not None:
                     reach, offset = calibration.terms(view)
                     read = reach.numpy() / math.tan(math.radians(NOMINAL_FOVY_DEG) / 2)
                     d_err = read + offset.numpy() - cam["distance"]
