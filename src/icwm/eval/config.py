@@ -149,19 +149,12 @@ class EvalConfig:
             )
         check_choice("EvalConfig", "geometry_reads", self.geometry_reads, GEOMETRY_READS)
         check_choice("EvalConfig", "geometry_clips", self.geometry_clips, GEOMETRY_CLIPS)
+        check_min("EvalConfig", "geometry_outliers", self.geometry_outliers, 0)
         non_default = (self.geometry_reads, self.geometry_clips) != DEFAULT_GEOMETRY
-        if non_default and self.ray_source != "clips_geometry":
+        if (non_default or self.geometry_outliers) and self.ray_source != "clips_geometry":
             raise UserError(
-                "EvalConfig: geometry_reads / geometry_clips need ray_source='clips_geometry' "
-                f"(got ray_source={self.ray_source!r})"
-            )
-        if self.geometry_outliers < 0 or (
-            self.geometry_outliers and self.ray_source != "clips_geometry"
-        ):
-            raise UserError(
-                f"EvalConfig: geometry_outliers {self.geometry_outliers:g} is a factor >= 0 "
-                f"for ray_source='clips_geometry' (got ray_source={self.ray_source!r}); 0: "
-                "read the clips once"
+                "EvalConfig: geometry_reads / geometry_clips / geometry_outliers need "
+                f"ray_source='clips_geometry' (got ray_source={self.ray_source!r})"
             )
         if self.ray_truth_azimuth_error_deg and self.ray_source != "truth":
             raise UserError(

@@ -218,17 +218,25 @@ def clip_misses(
     """[B, N]: how far each clip's image motion is from what ``view`` predicts for its
     command (in [-1, 1] units; NaN in rows ``view`` has none). Shapes as in
     ``orbit_view_from_clips``."""  # fmt: skip
-    ca, sa = view.azimuth.cos()[:, None, None], view.azimuth.sin()[:, None, None]
-    ce, se = view.elevation.cos()[:, None, None], view.elevation.sin()[:, None, None]
-    right = torch.cat([-sa, ca, torch.zeros_like(sa)], -1)  # [B, 1, 3]
-    forward = -torch.cat([ce * ca, ce * sa, se], -1)
-    up = torch.cat([-ca * se, -sa * se, ce], -1)
+    right, forward, up = (a[:, None] for a in orbit_axes(view.azimuth, view.elevation))
     tan = torch.tan(fovy / 2)[:, None]  # [B, 1]
     ahead = (forward * moves).sum(-1)  # [B, N]
     px = (right * moves).sum(-1) - start[..., 0] * tan * ahead
     py = -(up * moves).sum(-1) - start[..., 1] * tan * ahead
     s = view.scale[:, None]
     return torch.hypot(motion[..., 0] - s * px, motion[..., 1] - s * py)
+
+
+def orbit_axes(
+    azimuth: torch.Tensor, elevation: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The orbit camera's right, forward and up axes [..., 3] for azimuth and elevation
+    [...] (radians; ``icwm.envs.camera.camera_axes``' convention)."""
+    ca, sa, ce, se = azimuth.cos(), azimuth.sin(), elevation.cos(), elevation.sin()
+    right = torch.stack([-sa, ca, torch.zeros_like(sa)], -1)
+    forward = -torch.stack([ce * ca, ce * sa, se], -1)
+    up = torch.stack([-ca * se, -sa * se, ce], -1)
+    return right, forward, up
 
 
 def _fit_orbit_view(
@@ -241,10 +249,7 @@ def _fit_orbit_view(
     """``orbit_view_from_clips``' grid search, once."""  # fmt: skip
     dtype = start.dtype
     az, el = _grid(dtype)
-    ca, sa, ce, se = az.cos(), az.sin(), el.cos(), el.sin()
-    right = torch.stack([-sa, ca, torch.zeros_like(sa)], -1)  # [A, E, 3]
-    forward = -torch.stack([ce * ca, ce * sa, se], -1)
-    up = torch.stack([-ca * se, -sa * se, ce], -1)
+    right, forward, up = orbit_axes(az, el)  # [A, E, 3] each
     tan = torch.tan(fovy / 2)[:, None, None]  # [B, 1, 1]
     x, y = start[..., 0:1] * tan, start[..., 1:2] * tan  # [B, N, 1]
     # predicted motion directions for every candidate: [B, A, E, N, 2]

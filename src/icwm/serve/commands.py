@@ -64,11 +64,7 @@ class ServeConfig:
                 "ServeConfig: --geometry-reads / --geometry-clips / --geometry-outliers say "
                 "how the clips' geometry is read; they need --tcp-detector DIR"
             )
-        if self.geometry_outliers < 0:
-            raise UserError(
-                f"ServeConfig.geometry_outliers must be >= 0 (0: read the clips once), got "
-                f"{self.geometry_outliers:g}"
-            )
+        check_min("ServeConfig", "geometry_outliers", self.geometry_outliers, 0)
 
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from icwm.errors import check_min
 from icwm.hashing import hashed_if_set, not_hashed
 from icwm.models.clip_geometry import (
     DistanceCalibration,
@@ -73,8 +74,7 @@ class TcpDetectorConfig:
     calibration_reads: int = 10
 
     def __post_init__(self):
-        if not self.zoom >= 1.0:
-            raise ValueError(f"TcpDetectorConfig.zoom must be >= 1 (1: no zoom), got {self.zoom}")
+        check_min("TcpDetectorConfig", "zoom", self.zoom, 1.0)  # 1: no zoom
 
 
 def _keypoint_pools(path: str):
