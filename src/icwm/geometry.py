@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "actions_about_z",
     "quat_from_rot",
     "rot_from_quat",
     "rot_from_rotvec",
@@ -103,3 +104,24 @@ def quat_from_rot(r: np.ndarray) -> np.ndarray:
     q = np.asarray(q)
     q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
+
+
+def actions_about_z(actions: np.ndarray, angle: float | np.ndarray) -> np.ndarray:
+    """Actions [..., 7] (translation [3], rotation vector [3], gripper) with both 3-vectors
+    turned by ``angle`` (radians; a scalar or one per leading row [...]) about the z axis.
+
+    A camera that orbits the scene by an azimuth sees the same motion turned by it: a chunk
+    in the camera's yaw frame is ``actions_about_z(world, -azimuth)``, and turned back by
+    ``+azimuth`` it is a world command again (``SmallBackboneConfig.action_frame``).
+    """
+    a = np.array(actions, dtype=np.float32, copy=True)
+    if a.shape[-1] != 7:
+        raise ValueError(f"actions must be [..., 7], got shape {a.shape}")
+    angle = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    while c.ndim < a.ndim - 1:  # one angle per leading row: broadcast over the rest
+        c, s = c[..., None], s[..., None]
+    for i in (0, 3):
+        x, y = a[..., i].astype(np.float64), a[..., i + 1].astype(np.float64)
+        a[..., i], a[..., i + 1] = c * x - s * y, s * x + c * y
+    return a

@@ -16,7 +16,7 @@ from icwm.train.batches import RayMapCollate
 from icwm.train.checkpoint import load_model
 from icwm.train.commands import run_training
 from support.context_checks import assert_pool_selection_equals_direct, only_clips
-from support.synthetic_models import ENV, tiny_model
+from support.synthetic_models import ENV, ray_batch, tiny_model
 from support.tiny_real import tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -27,14 +27,7 @@ def _model(variant: str, **small):
 
 
 def _batch(n: int = 4, seed: int = 0, azimuths=(30.0, 120.0)) -> dict:
-    b = ENV.batch(n, azimuths, np.random.default_rng(seed))
-    cams = [ENV.camera(az) for az, _ in b["camera"]]
-    b["ray_map"] = torch.from_numpy(np.stack([ray_map(c, 32) for c in cams]))
-    b["camera_params"] = torch.tensor(
-        [[np.radians(c.azimuth_deg), np.radians(c.elevation_deg), c.distance,
-          np.radians(c.fovy_deg)] for c in cams], dtype=torch.float32,
-    )  # fmt: skip
-    return b
+    return ray_batch(n, seed, azimuths)
 
 
 def test_every_variant_but_exp_ray_builds_the_same_estimator():

@@ -105,7 +105,11 @@ class ActionModel(nn.Module, abc.ABC):
         batch: dict[str, Any],
         context_cache: Any | None = None,
         max_new_tokens: int | None = None,
+        extras: dict[str, torch.Tensor] | None = None,
     ) -> list[list[int]]:
         """Greedy action-token ids per batch row, constrained to the action vocabulary,
         stopping at the end token. ``context_cache`` comes from ``encode_context`` and
-        must give the same result as passing the context in ``batch``."""
+        must give the same result as passing the context in ``batch``. ``extras``, when
+        given, receives what the caller needs beside the ids: ``frame_azimuth`` [B]
+        (radians) from a model whose actions are in its camera's yaw frame
+        (``SmallBackboneConfig.action_frame``), which turns them back to the world."""

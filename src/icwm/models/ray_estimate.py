@@ -139,15 +139,26 @@ class RayEstimator(nn.Module):
         estimate's): a "camera" estimate's azimuth and elevation (radians) replaced, and
         its distance by ``reach / tan(fovy / 2) + offset`` (columns 2 and 3, with the
         estimate's own fovy): what the clips' geometry read (clips_geometry)."""
-        out = self.raw(query, motion, moves, valid)
         if self.form != "camera":
             if clips_camera is not None:
                 raise ValueError(
                     "a camera from the clips (ray_source='clips_geometry') needs a model "
                     "trained with ray_estimate_form='camera'"
                 )
+            out = self.raw(query, motion, moves, valid)
             return out.view(len(query), self.n_points, RAY_CHANNELS)
-        camera = decode_camera(out)
+        camera = self.camera(query, motion, moves, valid, clips_camera=clips_camera)
+        return orbit_rays(camera, self.points(query), self.image_size, self.align_corners)
+
+    def camera(
+        self, query: torch.Tensor, *clips: torch.Tensor, clips_camera: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """A "camera" estimate as ``decode_camera``'s [B] tensors from the query and the
+        clips' (motion, moves, valid) as ``forward`` takes them (none: no clips), with
+        ``clips_camera``'s entries in place of the estimate's where they are not NaN."""
+        if self.form != "camera":
+            raise ValueError(f"a {self.form!r} estimate has no camera: use form='camera'")
+        camera = decode_camera(self.raw(query, *clips))
         if clips_camera is not None:
             given = clips_camera.to(camera["azimuth"].dtype)
             distance = given[:, 2] / torch.tan(camera["fovy"] / 2) + given[:, 3]
@@ -155,7 +166,7 @@ class RayEstimator(nn.Module):
                 ("azimuth", given[:, 0]), ("elevation", given[:, 1]), ("distance", distance)
             ):  # fmt: skip
                 camera[name] = torch.where(value.isnan(), camera[name], value)
-        return orbit_rays(camera, self.points(query), self.image_size, self.align_corners)
+        return camera
 
     def points(self, query: torch.Tensor) -> torch.Tensor:
         """The query's keypoints [B, K, 2] from its features [B, F]."""
@@ -170,22 +181,32 @@ class RayEstimator(nn.Module):
         return self.head(torch.cat([query, summary], dim=-1))
 
 
-def noisy_camera_rays(
-    camera_params: torch.Tensor | None, noise: tuple[float, ...], points: torch.Tensor,
-    size: int, align_corners: bool,
-) -> torch.Tensor:  # fmt: skip
-    """Rays [B, K, 6] at ``points`` [B, K, 2] of the true cameras ``camera_params`` [B, 4]
-    (azimuth, elevation, distance, fovy; radians and metres) moved by Gaussian noise of
-    std ``noise`` (degrees, degrees, metres, degrees): what an estimate's error looks like
-    (``ray_policy_input="noisy_camera"``)."""
+def rays_about_z(rays: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Plücker rays [B, K, 6] (direction, moment) turned by ``angle`` [B] (radians) about
+    the z axis: both 3-vectors turn (the moment of a turned line is the turned moment).
+    ``rays_about_z(orbit_rays(camera), -azimuth)`` is that camera's rays at azimuth 0."""
+    c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]  # [B, 1]
+    out = rays.clone()
+    for i in (0, 3):
+        x, y = rays[..., i], rays[..., i + 1]
+        out[..., i], out[..., i + 1] = c * x - s * y, s * x + c * y
+    return out
+
+
+def noisy_camera(
+    camera_params: torch.Tensor | None, noise: tuple[float, ...], device: torch.device
+) -> dict[str, torch.Tensor]:
+    """The true cameras ``camera_params`` [B, 4] (azimuth, elevation, distance, fovy;
+    radians and metres) moved by Gaussian noise of std ``noise`` (degrees, degrees,
+    metres, degrees), as ``decode_camera``'s [B] tensors: what an estimate's error looks
+    like (``ray_policy_input="noisy_camera"``)."""
     if camera_params is None:
         raise ValueError(
             "ray_policy_input='noisy_camera' needs batch['camera_params'] [B, 4] "
             "(icwm.train.batches.RayMapCollate adds it)"
         )
     az, el, dist, fov = noise
-    p = torch.as_tensor(camera_params, device=points.device).float()
+    p = torch.as_tensor(camera_params, device=device).float()
     std = p.new_tensor([math.radians(az), math.radians(el), dist, math.radians(fov)])
     p = p + std * torch.randn_like(p)
-    camera = {"azimuth": p[:, 0], "elevation": p[:, 1], "distance": p[:, 2], "fovy": p[:, 3]}
-    return orbit_rays(camera, points, size, align_corners)
+    return {"azimuth": p[:, 0], "elevation": p[:, 1], "distance": p[:, 2], "fovy": p[:, 3]}

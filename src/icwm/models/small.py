@@ -20,10 +20,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from icwm.geometry import actions_about_z
 from icwm.models.base import ActionModel, action_token_batch, as_tensor
 from icwm.models.cache import ContextCache
 from icwm.models.calibration import InContextCalibration, clip_motion, context_jacobian
@@ -307,7 +309,7 @@ class SmallICWM(RayInputs, ActionModel):
         ``extras`` receives auxiliary losses (``query_tokens``)."""
         tokens = batch.get("action_tokens")
         if tokens is None:
-            tokens = action_token_batch(self.tokenizer, batch["actions"])
+            tokens = action_token_batch(self.tokenizer, self._target_actions(batch))
         tokens = as_tensor(tokens, self.device).long()
         b, length = tokens.shape
         if length > self.cfg.max_action_tokens:
@@ -330,6 +332,21 @@ class SmallICWM(RayInputs, ActionModel):
         targets[torch.arange(b, device=self.device), real.sum(1)] = self.end_id
         return logits, targets
 
+    def _target_actions(self, batch: dict[str, Any]):
+        """The chunks [B, T, 7] to predict: ``batch["actions"]``, in each row's camera yaw
+        frame under ``action_frame="camera_yaw"`` (as ``ActionTokenCollate(yaw_frame)``)."""
+        actions = batch["actions"]
+        if self.cfg.small.action_frame == "world":
+            return actions
+        if batch.get("camera_params") is None:
+            raise ValueError(
+                "action_frame='camera_yaw' trains on actions in the camera's yaw frame: "
+                "the batch needs camera_params [B, 4] (icwm.train.batches.RayMapCollate)"
+            )
+        cpu = torch.device("cpu")
+        azimuth = as_tensor(batch["camera_params"], cpu).double()[:, 0].numpy()
+        return actions_about_z(np.asarray(as_tensor(actions, cpu)), -azimuth)
+
     def loss(self, batch: dict[str, Any]) -> torch.Tensor:
         extras: dict[str, torch.Tensor] = {}
         logits, targets = self(batch, extras=extras)
@@ -351,15 +368,16 @@ class SmallICWM(RayInputs, ActionModel):
         context_cache: ContextCache | None = None,
         max_new_tokens: int | None = None,
         min_new_tokens: int = 0,
+        extras: dict[str, torch.Tensor] | None = None,
     ) -> list[list[int]]:
         """Greedy ids per row, without the end token. Incremental: one token per decoder call
         against the key/values of the context and of everything generated so far.
         ``min_new_tokens`` suppresses the end token before that many ids (fixed-length
-        generation for latency measurements)."""
+        generation for latency measurements); ``extras`` as ``ActionModel.generate``."""
         limit = min(max_new_tokens or self.cfg.max_action_tokens, self.cfg.max_action_tokens)
         b = len(batch["query_obs"])
         context, past, past_valid = self._context_for(batch, context_cache, b)
-        x_q, valid_q = self.query_tokens(batch, context)
+        x_q, valid_q = self.query_tokens(batch, context, extras)
         out, kv = self._run_tail(x_q, valid_q, past, past_valid)
         kv = kv if past is None else concat_kv(past, kv)
         valid = torch.cat([past_valid, valid_q], dim=1)

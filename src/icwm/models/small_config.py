@@ -17,7 +17,9 @@ ClipLayout = Literal["fused", "separate"]
 RayPolicyInput = Literal["estimate", "noisy_truth", "noisy_camera"]
 RayEstimateForm = Literal["rays", "camera"]
 ContextAttention = Literal["per_clip", "causal"]
+ActionFrame = Literal["world", "camera_yaw"]
 CLIP_LAYOUTS, CONTEXT_ATTENTIONS = get_args(ClipLayout), get_args(ContextAttention)
+ACTION_FRAMES = get_args(ActionFrame)
 RAY_POLICY_INPUTS, RAY_ESTIMATE_FORMS = get_args(RayPolicyInput), get_args(RayEstimateForm)
 
 
@@ -129,6 +131,15 @@ class SmallBackboneConfig:
     ray_policy_input: RayPolicyInput = hashed_if_set("estimate")
     ray_truth_noise: float = hashed_if_set(0.15)
     ray_camera_noise: tuple[float, float, float, float] = hashed_if_set((8.0, 4.0, 0.05, 2.0))
+    # The frame of the action chunk. "world": the robot's base frame. "camera_yaw": the
+    # base frame turned by the azimuth of the camera the ray slot describes, and the slot's
+    # rays turned with it, so an azimuth no training camera had is no new input to the
+    # policy: the azimuth only turns its output back to the world (icwm.geometry.
+    # actions_about_z). Each model turns by what it knows of the camera: its estimate
+    # (mv and exp from the frame, icwm from its clips, or the clips' geometry), exp_ray
+    # by the true camera. Training targets are turned by the true azimuth (a
+    # training-time target, as the ray map is). Needs ray_estimate_form="camera".
+    action_frame: ActionFrame = hashed_if_set("world")
 
     # Transformer decoder.
     d_model: int = 128
@@ -161,7 +172,8 @@ class SmallBackboneConfig:
         check_fields(
             self,
             {"clip_layout": CLIP_LAYOUTS, "context_attention": CONTEXT_ATTENTIONS,
-             "ray_policy_input": RAY_POLICY_INPUTS, "ray_estimate_form": RAY_ESTIMATE_FORMS},
+             "ray_policy_input": RAY_POLICY_INPUTS, "ray_estimate_form": RAY_ESTIMATE_FORMS,
+             "action_frame": ACTION_FRAMES},
             positive=("clip_tokens", "d_model", "n_layer", "n_head", "spatial_keypoints",
                       "tokens_per_image", "keypoint_hidden", "max_instruction_words",
                       "number_frequencies"),
@@ -187,6 +199,13 @@ class SmallBackboneConfig:
             raise ValueError(
                 f"ray_estimate_form={self.ray_estimate_form!r} shapes the ray estimator: "
                 "set ray_estimate=True too"
+            )
+        if self.action_frame != "world" and not (
+            self.ray_estimate and self.ray_estimate_form == "camera"
+        ):
+            raise ValueError(
+                f"action_frame={self.action_frame!r} turns the actions by the estimated "
+                "camera's azimuth: set ray_estimate=True and ray_estimate_form='camera'"
             )
         if self.jacobian_ridge <= 0:
             raise ValueError(f"jacobian_ridge must be > 0, got {self.jacobian_ridge}")

@@ -56,7 +56,14 @@ def preset_lines(cfg: PipelineConfig, params: int | None) -> list[str]:
         + f"; icwm reads N={m.n_context} clips of {m.clip_steps} "
         f"steps from `{t.context_source}`"
         + (f" ({d.probe.n_probes} per training view)" if t.context_source == "probes" else "")
-        + ("; clip encoder with action x motion products" if m.small.clip_bilinear else ""),
+        + ("; clip encoder with action x motion products" if m.small.clip_bilinear else "")
+        + (
+            "; actions predicted in the camera's yaw frame and turned back to the world by "
+            "the azimuth each model has (mv and exp: estimated from the frame; icwm: from "
+            "its clips; exp_ray: the true one)"
+            if m.backbone == "small" and m.small.action_frame == "camera_yaw"
+            else ""
+        ),
         "- training cameras (elevation deg, distance m, fov deg): "
         + ", ".join(f"({e:g}, {dd:g}, {f:g})" for e, dd, f in cfg.camera_settings)
         + (" (demo i rendered at setting i mod their number)" if d.camera_settings else "")

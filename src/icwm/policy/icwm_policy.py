@@ -23,6 +23,7 @@ import torch
 from icwm.envs.probe_targets import ProbeStrategy
 from icwm.envs.psi import SystemConfig
 from icwm.errors import UserError
+from icwm.geometry import actions_about_z
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
 from icwm.models.clip_geometry import TcpDetector, orbit_view_from_clips
@@ -186,6 +187,7 @@ class ModelPolicy(Policy):
         self.camera: tuple[float, float] | None = None  # EXP's oracle input
         # EXP-ray's input, or ray_source="truth"'s: [6, S, S] of the true camera
         self.ray_map: torch.Tensor | None = None
+        self.camera_params: torch.Tensor | None = None  # [4]: that camera's parameters
         self.pool: ClipPool | None = None
         self._pool_batch: dict[str, torch.Tensor] | None = None
         self._pool_cache = None
@@ -223,6 +225,13 @@ class ModelPolicy(Policy):
             if self.ray_source == "truth" and self.ray_truth_azimuth_error_deg:
                 psi = psi.rotated(self.ray_truth_azimuth_error_deg)  # a camera this far off
             self.ray_map = torch.from_numpy(ray_map(psi.camera, self.cfg.image_size).copy())
+            # its azimuth, elevation, distance and fovy (RayMapCollate's camera_params):
+            # the frame a camera_yaw model turns its actions by
+            cam = psi.camera
+            self.camera_params = torch.tensor(
+                [math.radians(cam.azimuth_deg), math.radians(cam.elevation_deg),
+                 cam.distance, math.radians(cam.fovy_deg)], dtype=torch.float32,
+            )  # fmt: skip
 
     def reset(self) -> None:
         self._held = None  # per_episode: a fresh draw of N clips for the next episode
@@ -295,8 +304,9 @@ class ModelPolicy(Policy):
         """obs (env layout) -> actions [T, 7] in [-1, 1]."""
         batch, cache = self.step_inputs(obs, instruction)
         self.model.set_ablation(self._model_ablation)  # the model may be shared (serving)
-        ids = self.model.generate(batch, context_cache=cache)[0]
-        return self._decode(ids)
+        extras: dict[str, torch.Tensor] = {}
+        ids = self.model.generate(batch, context_cache=cache, extras=extras)[0]
+        return self._decode(ids, frame_azimuth(extras, 0))
 
     def step_inputs(self, obs: dict[str, np.ndarray], instruction: str):
         """(the model's batch-1 row, its context cache or None) for one step: the query
@@ -330,10 +340,12 @@ class ModelPolicy(Policy):
             if self.ray_map is None:
                 raise ValueError("the EXP-ray policy needs the true camera: call set_system(psi)")
             batch["ray_map"] = self.ray_map[None]
+            batch["camera_params"] = self.camera_params[None]
         if self.ray_source == "truth":
             if self.ray_map is None:
                 raise ValueError("ray_source='truth' needs the true camera: call set_system(psi)")
             batch["true_ray_map"] = self.ray_map[None]
+            batch["true_camera_params"] = self.camera_params[None]
         if self.cfg.use_proprio:
             batch["proprio"] = torch.as_tensor(obs["proprio"], dtype=torch.float32)[None]
         return batch
@@ -434,9 +446,20 @@ class ModelPolicy(Policy):
             "context_mask": torch.zeros((1, 0), dtype=torch.bool),
         }
 
-    def _decode(self, ids: list[int]) -> np.ndarray:
+    def _decode(self, ids: list[int], frame_azimuth: float | None = None) -> np.ndarray:
+        """Ids -> the chunk [T, 7] in [-1, 1], in the world frame: a camera_yaw model's
+        chunk turned back by its camera's azimuth ``frame_azimuth`` (radians)."""
         before = self.tokenizer.decode_failures
         chunk = self.tokenizer.decode(ids, strict=False)
         self.decode_failures += int(self.tokenizer.decode_failures) - int(before)
         chunk = np.asarray(chunk, dtype=np.float32).reshape(-1, ACTION_DIM)
+        if frame_azimuth is not None:
+            chunk = actions_about_z(chunk, frame_azimuth)
         return np.clip(chunk, -1.0, 1.0)
+
+
+def frame_azimuth(extras: dict[str, torch.Tensor], row: int) -> float | None:
+    """Row ``row``'s ``frame_azimuth`` (radians) from ``ActionModel.generate``'s extras, or
+    None when the model's actions are in the world frame."""
+    azimuth = extras.get("frame_azimuth")
+    return None if azimuth is None else float(azimuth[row])

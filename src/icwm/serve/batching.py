@@ -114,7 +114,7 @@ def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
     """One forward pass for ``calls`` (ModelPolicy forks of one small model), or None when
     the first call cannot be batched (then no RNG has moved). Rows that were drawn but do
     not stack run one by one with the clips they drew."""
-    from icwm.policy.icwm_policy import ModelPolicy
+    from icwm.policy.icwm_policy import ModelPolicy, frame_azimuth
 
     if len(calls) < 2 or not all(isinstance(c.policy, ModelPolicy) for c in calls):
         return None
@@ -131,18 +131,26 @@ def predict_batch(calls: list[InferCall]) -> list[np.ndarray] | None:
         batch = _collate([row for row, _ in rows])
     except ValueError:
         return _finish_alone(calls, rows)
-    ids = calls[0].policy.model.generate(batch, context_cache=cache)
-    return [c.policy._decode(row_ids) for c, row_ids in zip(calls, ids, strict=True)]
+    extras: dict = {}
+    ids = calls[0].policy.model.generate(batch, context_cache=cache, extras=extras)
+    return [
+        c.policy._decode(row_ids, frame_azimuth(extras, i))
+        for i, (c, row_ids) in enumerate(zip(calls, ids, strict=True))
+    ]
 
 
 def _finish_alone(calls: list[InferCall], rows: list[tuple]) -> list[np.ndarray]:
     """Rows already drawn (their RNG moved) run one by one with the clips they drew; the
     rest through ``predict_action``."""
+    from icwm.policy.icwm_policy import frame_azimuth
+
     out = []
     for i, c in enumerate(calls):
         if i < len(rows):
             row, cache = rows[i]
-            out.append(c.policy._decode(c.policy.model.generate(row, context_cache=cache)[0]))
+            extras: dict = {}
+            ids = c.policy.model.generate(row, context_cache=cache, extras=extras)[0]
+            out.append(c.policy._decode(ids, frame_azimuth(extras, 0)))
         else:
             out.append(c.policy.predict_action(c.obs, c.instruction))
     return out

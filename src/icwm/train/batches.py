@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from icwm.geometry import actions_about_z
+
 IGNORE_INDEX = -100
 # Per-clip batch keys [B, N, ...] (FrozenFeatures adds the two *_features ones).
 CONTEXT_KEYS = ("context_start", "context_actions", "context_end", "context_mask",
@@ -166,20 +168,33 @@ class ActionTokenCollate:
 
     Tokenising here (in the DataLoader workers) keeps the model free of the tokenizer: it
     only ever sees token ids. ``tokenizer.encode(chunk [T, D]) -> list[int]``.
+    ``yaw_frame``: each chunk is tokenised in its camera's yaw frame, turned by minus the
+    row's true azimuth (``camera_params`` [B, 4], which ``RayMapCollate`` adds), as a
+    ``SmallBackboneConfig.action_frame="camera_yaw"`` model predicts it.
     """
 
-    def __init__(self, collate: Callable[[list[dict]], dict], tokenizer: Any):
-        self.collate, self.tokenizer = collate, tokenizer
+    def __init__(
+        self, collate: Callable[[list[dict]], dict], tokenizer: Any, yaw_frame: bool = False
+    ):
+        self.collate, self.tokenizer, self.yaw_frame = collate, tokenizer, yaw_frame
 
     def __call__(self, samples: list[dict[str, Any]]) -> dict[str, Any]:
         chunks = np.stack([np.asarray(s["actions"], dtype=np.float32) for s in samples])
+        batch = self.collate(samples)
+        if self.yaw_frame:
+            if "camera_params" not in batch:
+                raise ValueError(
+                    "yaw_frame needs each row's camera: batch['camera_params'] [B, 4] "
+                    "(icwm.train.batches.RayMapCollate adds it)"
+                )
+            azimuth = np.asarray(batch["camera_params"], dtype=np.float64)[:, 0]
+            chunks = actions_about_z(chunks, -azimuth)
         if hasattr(self.tokenizer, "batch_encode"):  # vectorised (icwm.tokenizers)
             ids = self.tokenizer.batch_encode(chunks)
         else:
             ids = [self.tokenizer.encode(chunk) for chunk in chunks]
         if any(len(x) == 0 for x in ids):
             raise ValueError("the action tokenizer returned no tokens for a chunk")
-        batch = self.collate(samples)
         batch["action_tokens"] = pad_token_ids(ids)
         return batch
 

@@ -234,7 +234,7 @@ def fit(
     loader = torch.utils.data.DataLoader(
         SeededItems(dataset),
         batch_sampler=sampler,
-        collate_fn=ActionTokenCollate(collate, tokenizer),
+        collate_fn=ActionTokenCollate(collate, tokenizer, yaw_frame=_yaw_frame(cfg)),
         num_workers=cfg.num_workers,
         pin_memory=accelerator.device.type == "cuda",
         # Its own generator, so making the iterator does not draw from the global RNG.
@@ -333,3 +333,8 @@ def fit(
     accelerator.wait_for_everyone()
     accelerator.end_training()
     return run_dir
+
+
+def _yaw_frame(cfg: TrainConfig) -> bool:
+    """Whether the targets are tokenised in the camera's yaw frame (``action_frame``)."""
+    return cfg.model.backbone == "small" and cfg.model.small.action_frame == "camera_yaw"

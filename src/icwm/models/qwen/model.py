@@ -328,9 +328,11 @@ class QwenActionModel(ActionModel):
         context_cache: QwenContextCache | list[PrefixCache] | None = None,
         max_new_tokens: int | None = None,
         min_new_tokens: int = 0,
+        extras: dict[str, torch.Tensor] | None = None,
     ) -> list[list[int]]:
         """Greedy action ids per row (0 .. V-1), stopping at the end token (not before
-        ``min_new_tokens``: benchmarks fix the decoded length that way).
+        ``min_new_tokens``: benchmarks fix the decoded length that way). Its actions are
+        in the world frame: ``extras`` receives nothing.
 
         Rows are decoded one at a time (each has its own prefix and lengths, so no padding
         enters the cached path). A single PrefixCache is shared by all rows.
