@@ -255,3 +255,22 @@ def test_the_report_states_the_training_threads():
     assert any("1 torch thread(s) while training" in line for line in preset_lines(one, None))
     default = "\n".join(preset_lines(PRESETS["tiny"], None))
     assert "torch's default threads while training" in default
+
+
+def test_a_camera_yaw_model_gets_a_tokenizer_fit_in_its_cameras_frames(tmp_path):
+    """action_frame camera_yaw: the tokenizer stage is fit on the chunks turned by every
+    training camera's azimuth (offsets included), so its hash moves with the frame; the
+    world frame leaves the tokenizer as it was."""
+    from icwm.pipeline.jobs import tokenizer_config
+
+    cfg = PRESETS["science-camera"]
+    yaw = dataclasses.replace(
+        cfg, train=cfg.train.replace(model=cfg.train.model.with_small(action_frame="camera_yaw"))
+    )
+    assert tokenizer_config(cfg, Layout(tmp_path)).yaw_azimuths == ()
+    azimuths = tokenizer_config(yaw, Layout(tmp_path)).yaw_azimuths
+    assert azimuths == yaw.trained_azimuths and len(azimuths) == 40  # 8 views x 5 offsets
+    assert 127.0 in azimuths and 233.0 in azimuths and 135.0 not in azimuths
+    before, after = _digests(cfg, tmp_path), _digests(yaw, tmp_path)
+    assert before["tokenizer"] != after["tokenizer"]
+    assert before["encoder"] == after["encoder"]

@@ -144,3 +144,35 @@ def test_bad_sources_are_named(actions_npz, tmp_path):
                 str(actions_npz),
             ]
         )
+
+
+def test_yaw_azimuths_fit_the_chunks_a_camera_yaw_policy_predicts(tmp_path):
+    """Chunk i is turned by minus azimuth i mod n; a tokenizer fit on the turned chunks
+    spends fewer tokens on them than one fit on the world chunks (the BPE merges are the
+    frame's), and only 7-dim actions can be turned."""
+    from icwm.geometry import actions_about_z
+    from icwm.tokenizers.commands import FitConfig, fit, measure, yaw_frame_chunks
+
+    rng = np.random.default_rng(0)
+    chunks = rng.uniform(-0.5, 0.5, (6, 5, 7))
+    turned = yaw_frame_chunks(chunks, (90.0, 180.0))
+    np.testing.assert_allclose(turned[0], actions_about_z(chunks[0], -np.pi / 2), atol=1e-6)
+    np.testing.assert_allclose(turned[3], actions_about_z(chunks[3], -np.pi), atol=1e-6)
+    with pytest.raises(ValueError, match="7-dim"):
+        yaw_frame_chunks(np.zeros((2, 5, 6)), (90.0,))
+
+    seqs = []  # reach-like demos: a steady move along one of four world directions
+    for i in range(300):
+        a = np.zeros((8, 7))
+        a[:, i % 4 // 2] = 0.6 * (1 if i % 2 else -1) + rng.normal(0, 0.01, 8)
+        a[:, 6] = -1.0
+        seqs.append(a)
+    np.savez(tmp_path / "a.npz", **{f"s{i}": s for i, s in enumerate(seqs)})
+    azimuths = (30.0, 60.0, 120.0, 240.0, 300.0)
+    common = dict(actions=tmp_path / "a.npz", vocab_size=64, scale=3.0, normalize="unit")
+    fit(FitConfig(out=tmp_path / "world", **common))
+    fit(FitConfig(out=tmp_path / "yaw", yaw_azimuths=azimuths, **common))
+    target = yaw_frame_chunks(sliding_chunks(seqs, 5), azimuths)
+    world = measure(load_tokenizer(tmp_path / "world"), target)["tokens mean"]
+    yaw = measure(load_tokenizer(tmp_path / "yaw"), target)["tokens mean"]
+    assert yaw < world

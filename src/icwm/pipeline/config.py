@@ -401,15 +401,18 @@ class PipelineConfig:
         return ",".join(f"{a:g}" for a in self.setting_azimuths(k))
 
     @property
+    def trained_azimuths(self) -> tuple[float, ...]:
+        """Every training camera's azimuth (degrees, sorted), over all camera settings."""
+        n = len(self.camera_settings)
+        return tuple(sorted({a for k in range(n) for a in self.setting_azimuths(k)}))
+
+    @property
     def trained_views(self) -> str:
         """Every training camera's azimuth as a ``DatasetConfig.views`` spec (the render's
         own spec when no setting is turned)."""
         if not any(self.data.azimuth_offsets):
             return self.data.render.azimuths
-        azimuths = sorted(
-            {a for k in range(len(self.camera_settings)) for a in self.setting_azimuths(k)}
-        )
-        return ",".join(f"{a:g}" for a in azimuths)
+        return ",".join(f"{a:g}" for a in self.trained_azimuths)
 
     @property
     def nominal_camera(self) -> CameraSetting:

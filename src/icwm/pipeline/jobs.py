@@ -65,10 +65,14 @@ def probe_config(cfg: PipelineConfig, lay: Layout, k: int = 0):
 
 
 def tokenizer_config(cfg: PipelineConfig, lay: Layout):
-    """``tokenizer`` on the dataset's demos, in the model's chunks."""
+    """``tokenizer`` on the dataset's demos, in the model's chunks (and in the training
+    cameras' yaw frames for a ``camera_yaw`` model)."""
+    m = cfg.train.model
+    yaw = m.backbone == "small" and m.small.action_frame == "camera_yaw"
     return dataclasses.replace(
-        cfg.tokenizer, out=lay.tokenizer, dataset=lay.dataset, chunk=cfg.train.model.chunk
-    )
+        cfg.tokenizer, out=lay.tokenizer, dataset=lay.dataset, chunk=m.chunk,
+        yaw_azimuths=cfg.trained_azimuths if yaw else (),
+    )  # fmt: skip
 
 
 def train_config(cfg: PipelineConfig, lay: Layout, variant: str, seed: int | None = None):

@@ -29,6 +29,7 @@ SET_BY_PIPELINE: dict[str, dict[str, str]] = {
     },
     "tokenizer": {
         "out": "--out", "dataset": "--out", "actions": "--out", "chunk": "train.model.chunk",
+        "yaw_azimuths": "train.model.small.action_frame (the training cameras' azimuths)",
     },
     "train.run": {
         "tokenizer": "--out", "out": "--out", "seed": "train.seeds", "log_every": "train.steps",

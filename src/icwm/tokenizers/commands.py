@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from icwm.errors import UserError, check_min
-from icwm.hashing import not_hashed
+from icwm.hashing import hashed_if_set, not_hashed
 from icwm.tokenizers.base import BaseTokenizer
 from icwm.tokenizers.chunks import sliding_chunks
 
@@ -44,6 +44,10 @@ class FitConfig:
     unit: the action space's own [-1, 1] for every dim, so no valid action is clipped"""
     quantile: float = 0.01
     """q for --normalize quantile; 0 uses min/max"""
+    yaw_azimuths: tuple[float, ...] = hashed_if_set(())
+    """fit on the chunks in these cameras' yaw frames (degrees; chunk i turned by minus
+    azimuth i mod n), as a ``--model.small.action-frame camera_yaw`` policy predicts them
+    (the pipeline sets its training cameras'); empty: the world frame"""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.quantile < 0.5:
@@ -112,6 +116,8 @@ def fit(cfg: FitConfig) -> None:
         raise SystemExit(f"--quantile must be in [0, 0.5), got {cfg.quantile}")
     sequences = load_action_sequences(cfg.dataset, cfg.actions)
     chunks = sliding_chunks(sequences, cfg.chunk, cfg.stride)
+    if cfg.yaw_azimuths:
+        chunks = yaw_frame_chunks(chunks, cfg.yaw_azimuths)
     fixed = (-1.0, 1.0) if cfg.normalize == "unit" else None
     normalizer = QuantileNormalizer.fit(chunks, cfg.quantile, 1.0 - cfg.quantile, fixed)
     print(
@@ -130,6 +136,20 @@ def fit(cfg: FitConfig) -> None:
     tok.save(cfg.out)
     print(f"saved to {cfg.out} (vocab {tok.vocab_size})")
     print(format_stats(measure(tok, chunks)))
+
+
+def yaw_frame_chunks(chunks: np.ndarray, azimuths: tuple[float, ...]) -> np.ndarray:
+    """Chunks [M, T, 7] in cameras' yaw frames: chunk i turned by minus ``azimuths[i mod
+    n]`` (degrees) about z (``icwm.geometry.actions_about_z``)."""
+    from icwm.geometry import actions_about_z
+
+    if chunks.shape[-1] != 7:
+        raise UserError(
+            f"yaw_azimuths turns 7-dim actions (translation, rotation, gripper); these "
+            f"chunks have {chunks.shape[-1]} dims"
+        )
+    turn = np.radians(np.resize(np.asarray(azimuths, dtype=np.float64), len(chunks)))
+    return actions_about_z(chunks, -turn).astype(chunks.dtype)
 
 
 def measure(tok: BaseTokenizer, chunks: np.ndarray) -> dict[str, float]:
