@@ -135,7 +135,7 @@ def _geometry_policy(
     u = rng.uniform(-0.05, 0.05, (12, 3))
     start, end = project(camera, p0), project(camera, p0 + u)
     as_t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
-    policy._clip_tcp = (as_t(start), as_t(end - start), as_t(u))
+    policy.clips_camera.tcp = (as_t(start), as_t(end - start), as_t(u))
     return policy
 
 
@@ -158,7 +158,7 @@ def test_pool_reads_every_clip_and_drawn_only_the_steps_clips():
 
     drawn, pool = _geometry_policy("view", "drawn"), _geometry_policy("view", "pool")
     index = torch.tensor([0, 1])
-    start, motion, moves = (t[None] for t in pool._clip_tcp)
+    start, motion, moves = (t[None] for t in pool.clips_camera.tcp)
     every = orbit_view_from_clips(
         start, motion, moves, torch.ones(1, 12, dtype=torch.bool), torch.full((1,), 0.785)
     )
@@ -186,9 +186,9 @@ def test_the_outlier_factor_reaches_the_pools_reading():
     plain, robust = _geometry_policy("view", "pool"), _geometry_policy("view", "pool", outliers=3)
     assert robust.metadata()["geometry_outliers"] == 3.0
     for policy in (plain, robust):  # two clips a lost detector put 8 px off
-        start, motion, moves = policy._clip_tcp
+        start, motion, moves = policy.clips_camera.tcp
         motion[:2] += 8 / 32
-    start, motion, moves = (t[None] for t in robust._clip_tcp)
+    start, motion, moves = (t[None] for t in robust.clips_camera.tcp)
     every, fovy = torch.ones(1, 12, dtype=torch.bool), torch.full((1,), math.radians(45.0))
     want = orbit_view_from_clips(start, motion, moves, every, fovy, outlier_factor=3.0)
     got = robust._clips_camera(torch.arange(3))[0, :2]

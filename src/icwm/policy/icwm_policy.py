@@ -26,8 +26,7 @@ from icwm.errors import UserError
 from icwm.geometry import actions_about_z
 from icwm.models.ablations import apply_context_ablation
 from icwm.models.base import ActionModel
-from icwm.models.clip_geometry import TcpDetector, orbit_view_from_clips
-from icwm.models.ray_estimate import NOMINAL_FOVY_DEG
+from icwm.models.clip_geometry import TcpDetector
 from icwm.policy.base import (
     ABLATION_MODES,
     CONTEXT_SAMPLINGS,
@@ -41,6 +40,7 @@ from icwm.policy.base import (
     Policy,
     RaySource,
 )
+from icwm.policy.clips_camera import ClipsCamera
 from icwm.tokenizers.protocol import ActionTokenizer
 from icwm.types import ABLATIONS, ACTION_DIM, Ablation, ClipPool
 
@@ -153,14 +153,6 @@ class ModelPolicy(Policy):
             raise ValueError(
                 f"unknown geometry_clips {geometry_clips!r}; valid: {', '.join(GEOMETRY_CLIPS)}"
             )
-        no_calibration = tcp_detector is not None and tcp_detector.distance_calibration is None
-        if geometry_reads == "camera" and no_calibration:
-            raise UserError(
-                "geometry_reads='camera' reads the distance through the detector's distance "
-                "calibration, and this detector has none: train it again with `icwm train "
-                "tcp-detector` (or read 'azimuth' / 'view')"
-            )
-        self.tcp_detector = tcp_detector
         if geometry_outliers < 0 or (geometry_outliers and ray_source != "clips_geometry"):
             raise ValueError(
                 f"geometry_outliers {geometry_outliers:g}: a factor >= 0 for "
@@ -168,9 +160,10 @@ class ModelPolicy(Policy):
             )
         self.geometry_reads, self.geometry_clips = geometry_reads, geometry_clips
         self.geometry_outliers = float(geometry_outliers)
-        # per pool clip: TCP start [M, 2], its motion [M, 2], the commanded move [M, 3]
-        self._clip_tcp: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-        self._pool_camera: torch.Tensor | None = None  # geometry_clips "pool": the pool's row
+        self.clips_camera = (
+            None if tcp_detector is None
+            else ClipsCamera(tcp_detector, geometry_reads, geometry_clips, geometry_outliers)
+        )  # fmt: skip
         self.ray_source: RaySource = ray_source
         self.ray_truth_azimuth_error_deg = float(ray_truth_azimuth_error_deg)
         n = self.cfg.n_context if n_context is None else int(n_context)
@@ -240,7 +233,9 @@ class ModelPolicy(Policy):
         """A copy for another session: shared weights, own pool, cache and counters."""
         other = copy.copy(self)
         other.pool, other._pool_batch, other._pool_cache, other._held = None, None, None, None
-        other._clip_tcp, other._pool_camera = None, None
+        if self.clips_camera is not None:  # its own pool's readings
+            other.clips_camera = copy.copy(self.clips_camera)
+            other.clips_camera.set_pool(None)
         other.rng = np.random.default_rng(self.rng.integers(2**63))
         other.decode_failures = 0
         return other
@@ -269,7 +264,8 @@ class ModelPolicy(Policy):
     def set_context(self, pool: ClipPool | None) -> None:
         """Install the probe pool (None: no context). Encodes the whole pool once."""
         self.pool, self._pool_batch, self._pool_cache, self._held = pool, None, None, None
-        self._clip_tcp, self._pool_camera = None, None
+        if self.clips_camera is not None:
+            self.clips_camera.set_pool(None)
         if pool is None or not self.uses_context:
             return
         if len(pool) == 0:
@@ -289,11 +285,8 @@ class ModelPolicy(Policy):
             # Ablating the pool = ablating every sample drawn from it (element-wise zeros).
             batch = apply_context_ablation(batch, self.ablation)
         self._pool_batch = batch
-        if self.tcp_detector is not None and self.ablation != "no_images":
-            start = self.tcp_detector.points(batch["context_start"][0])
-            end = self.tcp_detector.points(batch["context_end"][0])
-            moves = batch["context_actions"][0, :, :, :3].sum(1)  # [M, 3] commanded
-            self._clip_tcp = (start, end - start, moves)
+        if self.clips_camera is not None and self.ablation != "no_images":
+            self.clips_camera.set_pool(batch)
         if self.use_cache:
             # The pool's cache, or None when the model cannot cache it (every step then
             # encodes its own N clips). Built under this policy's ablation.
@@ -401,35 +394,12 @@ class ModelPolicy(Policy):
         return None, index_t
 
     def _clips_camera(self, index: torch.Tensor | None) -> torch.Tensor:
-        """[1, 4]: what the clips ``index`` [N] of the pool (or the whole pool, with
-        geometry_clips "pool") give by their TCP motion, as ``RayEstimator.forward`` reads
-        it: azimuth, elevation (radians), and the distance's reach and offset. NaN where
-        ``geometry_reads`` leaves the estimate its own, and everywhere without clips, or
-        without their images or commands (no_context, no_images, no_actions)."""
-        nothing = self._clip_tcp is None or index is None or len(index) == 0
-        if nothing or self.ablation == "no_actions":
+        """[1, 4]: the clips' camera (``ClipsCamera.row``) for the drawn clips ``index``
+        [N]; NaN without clips, their images or their commands (no_context, no_images,
+        no_actions)."""
+        if self.clips_camera is None or self.ablation == "no_actions":
             return torch.full((1, 4), math.nan)
-        if self.geometry_clips == "drawn":
-            return self._camera_of(index)
-        if self._pool_camera is None:  # the whole pool's: the same every step, read once
-            self._pool_camera = self._camera_of(torch.arange(len(self._clip_tcp[0])))
-        return self._pool_camera.clone()
-
-    def _camera_of(self, index: torch.Tensor) -> torch.Tensor:
-        """``_clips_camera``'s row [1, 4] from the pool clips ``index`` [N]."""
-        out = torch.full((1, 4), math.nan)
-        start, motion, moves = (t[index][None] for t in self._clip_tcp)
-        valid = torch.ones(1, len(index), dtype=torch.bool)
-        # the fov enters only the perspective correction: the nominal one, the estimate's prior
-        fovy = torch.full((1,), math.radians(NOMINAL_FOVY_DEG))
-        view = orbit_view_from_clips(start, motion, moves, valid, fovy, self.geometry_outliers)
-        out[:, 0] = view.azimuth
-        if self.geometry_reads in ("view", "camera"):
-            out[:, 1] = view.elevation
-        if self.geometry_reads == "camera":
-            reach, offset = self.tcp_detector.distance_calibration.terms(view)
-            out[:, 2], out[:, 3] = reach, offset
-        return out
+        return self.clips_camera.row(index)
 
     def _empty_context(self) -> dict[str, torch.Tensor]:
         cfg = self.cfg
