@@ -2,7 +2,9 @@ import csv
 
 import pytest
 
+from icwm.errors import UserError
 from icwm.eval import report as report_mod
+from icwm.eval.config import ReportConfig
 from icwm.eval.report import build_report, register_section
 from icwm.eval.results import EpisodeRecord, ResultStore
 from icwm.eval.stats import wilson_interval
@@ -101,3 +103,34 @@ def test_report_errors_name_the_problem(tmp_path):
     empty.write_text("")
     with pytest.raises(ValueError, match="hold no episodes"):
         build_report([empty], tmp_path)
+
+
+def test_compare_pairs_runs_by_checkpoint_and_scene(tmp_path):
+    # Two runs of each model, each run's episodes split over two files (as when more
+    # scenes are evaluated later): the runs are the checkpoint folders, not the files.
+    paths = []
+    for model, wins in (("icwm_geo", {0, 1, 2}), ("mv", {0})):
+        for seed in (0, 1):
+            for part, episodes in enumerate(((0, 1), (2, 3))):
+                store = ResultStore(tmp_path / f"{model}_s{seed}_{part}.jsonl")
+                for ep in episodes:
+                    store.append(
+                        EpisodeRecord(
+                            model=model, suite="s", task="t", azimuth_deg=135.0,
+                            psi_key="az135", psi={}, episode=ep, seed=7,
+                            success=ep in wins, steps=5,
+                            checkpoint=f"/elsewhere/run{part}/checkpoints/{model}_s{seed}",
+                        )
+                    )  # fmt: skip
+                paths.append(store.path)
+    md = build_report(paths, tmp_path / "r", make_figures=False, compare=("icwm_geo", "mv"))
+    row = next(line for line in md.read_text().splitlines() if line.startswith("| unseen |"))
+    # 6/8 - 2/8 = +50.0 points, over the 4 scenes, 2 runs each
+    assert row.startswith("| unseen | +50.0 [") and row.endswith("| 4 | 2 / 2 |")
+    assert "| seen |" not in md.read_text()  # no seen episodes: no row
+
+    with pytest.raises(UserError, match=r"no episodes of \['exp'\].*'icwm_geo', 'mv'"):
+        build_report(paths, tmp_path / "r2", make_figures=False, compare=("exp", "mv"))
+    assert not (tmp_path / "r2").exists()  # refused before anything was written
+    with pytest.raises(UserError, match="two model labels"):
+        ReportConfig(compare=("icwm_geo",))

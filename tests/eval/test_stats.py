@@ -56,3 +56,75 @@ def test_bad_counts_are_rejected_and_empty_is_uninformative():
     r = rate(5, 10)
     assert r.pct() == "50.0" and r.pct_ci() == "50.0 [23.7, 76.3]"
     assert rate(0, 0).pct_ci() == "-"
+
+
+# --- clustered_difference: the paired, scene-clustered bootstrap -------------------------
+
+from icwm.eval.stats import clustered_difference  # noqa: E402
+
+
+def _runs(outcomes_per_run, keys=None):
+    """[[0/1 per scene] per run] -> runs of (scene key, success)."""
+    return [
+        [(keys[j] if keys else j, bool(ok)) for j, ok in enumerate(run)] for run in outcomes_per_run
+    ]
+
+
+def test_difference_point_estimate_is_the_pooled_difference():
+    a = _runs([[1, 1, 0, 1], [1, 0, 0, 1]])  # 5 / 8
+    b = _runs([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]])  # 3 / 12
+    d = clustered_difference(a, b)
+    assert d.diff == pytest.approx(5 / 8 - 3 / 12)
+    assert (d.cells, d.runs) == (4, (2, 3))
+    assert d.low <= d.diff <= d.high
+
+
+def test_identical_models_differ_by_exactly_zero_in_every_draw():
+    # Paired by scene: the same outcomes on the same scenes cancel in every draw. An
+    # unpaired bootstrap (scenes drawn separately per model) would give a wide interval.
+    run = [1, 0, 1, 1, 0, 0, 1, 0, 1, 1]
+    d = clustered_difference(_runs([run]), _runs([run]))
+    assert (d.diff, d.low, d.high) == (0.0, 0.0, 0.0)
+
+
+def test_scenes_that_fail_for_every_seed_widen_the_interval():
+    # 20 scenes met 5 times each (pooled into one run per model, so only the scenes are
+    # resampled). A wins scenes 0-14 every time, B scenes 0-11: the 5 repeats add no
+    # evidence, so the interval is that of 20 scenes, not of 100 episodes. Labelling every
+    # episode its own scene (what independent episodes would mean) gives a narrower one.
+    a = [(j, j < 15) for _ in range(5) for j in range(20)]
+    b = [(j, j < 12) for _ in range(5) for j in range(20)]
+    clustered = clustered_difference([a], [b], seed=1)
+    iid = clustered_difference(
+        [[((i, j), ok) for i, (j, ok) in enumerate(a)]],
+        [[((i, j), ok) for i, (j, ok) in enumerate(b)]],
+        seed=1,
+    )
+    assert clustered.diff == pytest.approx(0.15) == pytest.approx(iid.diff)
+    assert clustered.cells == 20 and iid.cells == 100
+    assert (clustered.high - clustered.low) > 1.8 * (iid.high - iid.low)
+    # A is never worse on any scene, so no draw can favour B.
+    assert clustered.low >= 0.0
+
+
+def test_seed_to_seed_spread_widens_the_interval():
+    # The same scenes, but the seeds disagree: resampling the runs must show it.
+    steady = clustered_difference(_runs([[1, 1, 0, 0] * 5] * 4), _runs([[1, 0, 0, 0] * 5] * 4))
+    noisy_a = _runs([[1, 1, 1, 1] * 5, [1, 1, 1, 0] * 5, [1, 0, 0, 0] * 5, [0, 0, 0, 0] * 5])
+    noisy = clustered_difference(noisy_a, _runs([[1, 0, 0, 0] * 5] * 4))
+    assert steady.diff == pytest.approx(noisy.diff) == pytest.approx(0.25)
+    assert (noisy.high - noisy.low) > 1.5 * (steady.high - steady.low)
+
+
+def test_difference_is_reproducible_and_formats_points():
+    a, b = _runs([[1, 0, 1, 1, 0, 1]] * 2), _runs([[0, 0, 1, 0, 0, 1]] * 2)
+    assert clustered_difference(a, b, seed=3) == clustered_difference(a, b, seed=3)
+    text = clustered_difference(a, b).pct_ci()
+    assert text.startswith("+33.3 [") and text.count("+") >= 2
+
+
+def test_difference_refuses_what_cannot_be_compared():
+    with pytest.raises(ValueError, match="at least one run"):
+        clustered_difference([], _runs([[1]]))
+    with pytest.raises(ValueError, match="share no scene"):
+        clustered_difference(_runs([[1]], keys=["x"]), _runs([[1]], keys=["y"]))

@@ -14,7 +14,7 @@ from icwm.envs.psi import HELDOUT_AZIMUTHS, TRAIN_AZIMUTHS
 from icwm.pipeline import PRESETS, run_pipeline
 from icwm.pipeline.jobs import setting_keys
 from icwm.pipeline.layout import Layout, runs
-from icwm.pipeline.science import nominal_records, shift_records
+from icwm.pipeline.science import nominal_records, scene_difference, shift_records
 
 SETTINGS = ((35.0, 1.3, 45.0), (30.0, 1.4, 45.0))
 OFFSETS = (0.0, 5.0)  # the second setting's rig turned 5 degrees (data.azimuth_offsets)
@@ -110,6 +110,15 @@ def test_seeds_are_pooled_not_collapsed(science_run):
     assert "| elevation_deg = 50 |" in text
     # the main table pools both seeds: 2 x 8 seen views x 1 episode = 16 trials
     assert "Targets (issue 17)" in text
+    # target 1 carries the paired difference over the scenes both models met
+    recs = nominal_records(cfg, lay)
+    d = scene_difference(recs["icwm"], recs["mv"], "unseen")
+    pooled = {m: [r.success for rs in recs[m].values() for r in rs if r.split == "unseen"]
+              for m in ("icwm", "mv")}  # fmt: skip
+    rate = {m: sum(v) / len(v) for m, v in pooled.items()}
+    assert d.diff == pytest.approx(rate["icwm"] - rate["mv"])
+    assert (d.cells, d.runs) == (6 * cfg.eval.harness.episodes, (2, 2))
+    assert f"ICWM - MV {d.pct_ci()} points (95 % bootstrap over the {d.cells} scenes" in text
 
 
 def test_shift_inside_the_trained_range_is_refused():

@@ -56,6 +56,8 @@ def evaluate(cfg: EvalConfig) -> None:
 
 def report(cfg: ReportConfig) -> None:
     """Tables (Markdown + CSV, 95% Wilson intervals) and PNG figures from results files."""
-    path = build_report(cfg.results, cfg.out_dir, make_figures=cfg.figures, title=cfg.title)
+    path = build_report(
+        cfg.results, cfg.out_dir, make_figures=cfg.figures, title=cfg.title, compare=cfg.compare
+    )
     print(path.read_text())
     print(f"report: {path}")

@@ -171,3 +171,13 @@ class ReportConfig:
     out_dir: str = "runs/report"  # report.md, results.csv, figures/*.png go here
     figures: bool = True
     title: str = "icwm evaluation report"
+    # Two model labels A B: adds "A - B" per split, with a bootstrap interval over the
+    # scenes both met and over their training runs (a run: one checkpoint folder name).
+    compare: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.compare and len(self.compare) != 2:
+            raise UserError(
+                f"compare takes two model labels (A B: A's rate minus B's), got "
+                f"{len(self.compare)}: {' '.join(self.compare)}"
+            )

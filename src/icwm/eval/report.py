@@ -17,7 +17,8 @@ from pathlib import Path
 from icwm.errors import UserError
 from icwm.eval import figures, tables
 from icwm.eval.aggregate import Summary, summarize
-from icwm.eval.results import iter_records
+from icwm.eval.results import EpisodeRecord, iter_records
+from icwm.eval.stats import clustered_difference
 from icwm.io import write_text_atomic
 
 SectionHook = Callable[[Summary, Path], "str | None"]
@@ -54,13 +55,51 @@ def _rel(path: Path, base: Path) -> str:
         return str(path)
 
 
+def _run_name(record: EpisodeRecord) -> str:
+    """A training run: its checkpoint folder's name (``icwm_s0``), so one run's episodes
+    split over several results files (or folders holding the same weights) stay one run."""
+    return Path(record.checkpoint).name if record.checkpoint else record.model
+
+
+def difference_section(records: Sequence[EpisodeRecord], a: str, b: str) -> str:
+    """``a``'s success minus ``b``'s per split (main evaluation, no ablation), paired by
+    scene (task, camera, initial state) with a bootstrap over scenes and runs."""
+    labels = sorted({r.model for r in records})
+    missing = [m for m in (a, b) if m not in labels]
+    if missing:
+        raise UserError(f"compare: no episodes of {missing}; the results hold {labels}")
+    lines = [
+        f"### {a} - {b}, paired by scene",
+        "",
+        "Every run meets the same scenes, and some fail for all of them: the interval "
+        "resamples the scenes both models met and each model's runs (95 % bootstrap; "
+        "`icwm.eval.stats.clustered_difference`). Points of success.",
+        "",
+        f"| split | {a} - {b} | scenes | runs |",
+        "|---|---|---|---|",
+    ]
+    for split in ("seen", "unseen"):
+        runs: dict[str, dict[str, list]] = {a: {}, b: {}}
+        for r in records:
+            if r.model in runs and r.ablation == "none" and r.split == split:
+                cell = ((r.task, r.psi_key, r.episode), bool(r.success))
+                runs[r.model].setdefault(_run_name(r), []).append(cell)
+        if not runs[a] or not runs[b]:
+            continue
+        d = clustered_difference(list(runs[a].values()), list(runs[b].values()))
+        lines.append(f"| {split} | {d.pct_ci()} | {d.cells} | {d.runs[0]} / {d.runs[1]} |")
+    return "\n".join(lines)
+
+
 def build_report(
     result_paths: Sequence[str | os.PathLike],
     out_dir: str | os.PathLike,
     make_figures: bool = True,
     title: str = "icwm evaluation report",
+    compare: Sequence[str] = (),
 ) -> Path:
-    """Write ``report.md``, ``results.csv`` and ``figures/*.png`` into ``out_dir``."""
+    """Write ``report.md``, ``results.csv`` and ``figures/*.png`` into ``out_dir``;
+    ``compare`` (two model labels) adds their paired difference."""
     paths = [Path(p) for p in result_paths]
     if not paths:
         raise UserError("no results files given: pass one or more results .jsonl files")
@@ -68,6 +107,7 @@ def build_report(
     records = list(iter_records(paths))
     if not records:
         raise UserError(f"the results files hold no episodes: {', '.join(map(str, paths))}")
+    compared = difference_section(records, *compare) if compare else ""  # refuse bad labels first
     summary = summarize(records)
     write_text_atomic(out / "results.csv", tables.csv_table(summary))
 
@@ -99,6 +139,8 @@ def build_report(
                 )  # fmt: skip
                 md += ["", f"![{suite} {model} {factor}]({_rel(png, out)})"]
 
+    if compared:
+        md += ["", compared]
     for hook in _SECTION_HOOKS:
         section = hook(summary, out)
         if section:
