@@ -35,6 +35,7 @@ def science_run(tmp_path_factory):
             shifts=(("elevation_deg", 50.0),),
             shift_azimuths="30,60",
             shift_episodes=1,
+            heldout_episodes=2,  # one more scene at each held-out azimuth
         ),
         preset="science-tiny",
     )
@@ -94,6 +95,10 @@ def test_one_run_per_variant_and_seed(science_run):
         assert Counter(round(r["azimuth_deg"]) for r in recs) == {
             round(a): cfg.eval.harness.episodes for a in TRAIN_AZIMUTHS + HELDOUT_AZIMUTHS
         }
+        more = _records(lay.more_results(run))  # the scenes after the main evaluation's
+        assert sorted((round(r["azimuth_deg"]), r["episode"]) for r in more) == [
+            (round(a), cfg.eval.harness.episodes) for a in sorted(HELDOUT_AZIMUTHS)
+        ]
         shifted = _records(lay.shift_results(run, "elevation_deg", 50.0))
         assert {r["psi"]["camera"]["elevation_deg"] for r in shifted} == {50.0}
         assert sorted(round(r["azimuth_deg"]) for r in shifted) == [30, 60]
@@ -103,7 +108,9 @@ def test_seeds_are_pooled_not_collapsed(science_run):
     cfg, lay, report = science_run
     per_seed = nominal_records(cfg, lay)["icwm"]
     assert sorted(per_seed) == [0, 1]
-    assert all(len(recs) == 14 * cfg.eval.harness.episodes for recs in per_seed.values())
+    # the main evaluation's 14 views plus the held-out azimuths' further scenes
+    n = 14 * cfg.eval.harness.episodes + 6 * (cfg.eval.heldout_episodes - cfg.eval.harness.episodes)
+    assert all(len(recs) == n for recs in per_seed.values())
     assert len(shift_records(cfg, lay, "elevation_deg", 50.0)["mv"][1]) == 2
     text = (lay.root / "analysis_quickstart.md").read_text()
     assert "### Per model, over seeds" in text
@@ -117,7 +124,7 @@ def test_seeds_are_pooled_not_collapsed(science_run):
               for m in ("icwm", "mv")}  # fmt: skip
     rate = {m: sum(v) / len(v) for m, v in pooled.items()}
     assert d.diff == pytest.approx(rate["icwm"] - rate["mv"])
-    assert (d.cells, d.runs) == (6 * cfg.eval.harness.episodes, (2, 2))
+    assert (d.cells, d.runs) == (6 * cfg.eval.heldout_episodes, (2, 2))
     assert f"ICWM - MV {d.pct_ci()} points (95 % bootstrap over the {d.cells} scenes" in text
 
 

@@ -274,3 +274,26 @@ def test_a_camera_yaw_model_gets_a_tokenizer_fit_in_its_cameras_frames(tmp_path)
     before, after = _digests(cfg, tmp_path), _digests(yaw, tmp_path)
     assert before["tokenizer"] != after["tokenizer"]
     assert before["encoder"] == after["encoder"]
+
+
+def test_more_heldout_scenes_are_stages_of_their_own(tmp_path):
+    """eval.heldout_episodes adds, per evaluated model, one stage on the held-out azimuths
+    for the scenes after the main evaluation's; every other stage keeps its hash."""
+    from icwm.pipeline.jobs import eval_config
+
+    base = PRESETS["science-geometry"]
+    more = dataclasses.replace(base, eval=dataclasses.replace(base.eval, heldout_episodes=50))
+    before, after = _digests(base, tmp_path), _digests(more, tmp_path)
+    added = sorted(set(after) - set(before))
+    assert all(after[k] == before[k] for k in before)
+    runs = [f"{v}_s{s}" for v in ("mv", "exp", "icwm") for s in (0, 1, 2)]
+    geo = [f"icwm_s{s}_clips_geometry" for s in (0, 1, 2)]
+    assert added == sorted(f"more_{r}" for r in runs + geo)
+    stages = {s.name: s for s in plan(more, Layout(tmp_path))}
+    assert "tcp_detector" in stages["more_icwm_s1_clips_geometry"].needs
+    e = eval_config(more, Layout(tmp_path), "icwm", run="icwm_s1", geometry=True, more=True)
+    assert (e.azimuths, e.first_episode, e.episodes) == ("heldout", 10, 40)
+    assert (e.label, e.ray_source) == ("icwm_geo", "clips_geometry")
+    assert e.out == str(tmp_path / "results" / "more" / "icwm_s1_clips_geometry.jsonl")
+    with pytest.raises(ValueError, match=r"heldout_episodes 10: more than harness.episodes"):
+        dataclasses.replace(base.eval, heldout_episodes=10)

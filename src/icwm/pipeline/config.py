@@ -243,8 +243,19 @@ class EvalStage:
     # estimate): all (main, ablations, shifts), or the main one only, the ablations and
     # shifts then going to icwm_geo alone (which the report's targets then judge).
     icwm_plain_evals: Literal["all", "main"] = "all"
+    # Scenes (initial states) per held-out azimuth, the unseen split: 0 keeps
+    # harness.episodes; more adds the episodes after them there, in stages of their own
+    # (more_<run>) pooled into the tables. Every seed and model meets the same scenes, so
+    # they, not the episodes, set how well a difference is known: 10 per view give ICWM -
+    # MV to about +-10 points, 50 to about +-5 (icwm.eval.stats.clustered_difference).
+    heldout_episodes: int = 0
 
     def __post_init__(self) -> None:
+        if self.heldout_episodes and self.heldout_episodes <= self.harness.episodes:
+            raise ValueError(
+                f"eval.heldout_episodes {self.heldout_episodes}: more than harness.episodes "
+                f"({self.harness.episodes}) to add scenes at the held-out azimuths, or 0"
+            )
         if any(axis == "camera_distance" for axis, _ in self.shifts):
             deprecated("eval.shifts axis camera_distance", "distance")
             shifts = tuple(("distance" if a == "camera_distance" else a, v) for a, v in self.shifts)

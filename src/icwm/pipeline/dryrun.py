@@ -175,6 +175,10 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
             evals += [(a, None, abl_views, e.harness.episodes, label) for a in e.ablations
                       if v == "icwm"]  # fmt: skip
             evals += [("none", s, shift_views, e.shift_episodes, label) for s in e.shifts]
+        if e.heldout_episodes:  # the held-out azimuths' further scenes, as plan() adds them
+            more = e.heldout_episodes - e.harness.episodes
+            held = len(resolve_azimuths("heldout"))
+            evals += [("more", None, held, more, label) for label in labels]
         for ablation, shift, nv, n_eps, label in evals:
             eps, per_task = n_tasks * nv * n_eps, nv * n_eps
             probing = v == "icwm" and ablation != "no_context"
@@ -182,14 +186,18 @@ def plan_costs(cfg: PipelineConfig) -> list[StagePlan]:
             steps = per_task * sum(lim + probe_steps for lim in limits)
             replans = per_task * sum(-(-lim // chunk) for lim in limits)
             renders = replans + eps * (2 * e.harness.n_probes if probing else 0)
-            name = eval_stage_name(label, v, ablation, shift)
-            add(name, f"checkpoints/{run}", f"results/{name.removeprefix('eval_')}.jsonl",
+            if ablation == "more":
+                name, out = f"more_{label}", f"results/more/{label}.jsonl"
+            else:
+                name = eval_stage_name(label, v, ablation, shift)
+                out = f"results/{name.removeprefix('eval_')}.jsonl"
+            add(name, f"checkpoints/{run}", out,
                 f"{eps} episodes ({n_tasks} tasks x {nv} views x {n_eps}), <= {steps} "
                 f"steps, {renders} frames", both("physics", steps), both("render", renders),
                 both("reset", 2 * eps), (replans * infer[0], replans * infer[1]))  # fmt: skip
     add("report", "results/*.jsonl", f"{root}/report.md", "tables with intervals", (5.0, 5.0))
     workers = max(1, d.render.workers or 2)
-    parallel = ("render", "probe", "tcp_probes", "eval", "ablation", "shift")
+    parallel = ("render", "probe", "tcp_probes", "eval", "ablation", "shift", "more")
     return [dataclasses.replace(p, cpu_s=p.cpu_s / workers if p.name.startswith(parallel)
                                 else p.cpu_s) for p in plans]  # fmt: skip
 

@@ -107,11 +107,14 @@ def eval_backend(cfg: PipelineConfig):
 def eval_config(
     cfg: PipelineConfig, lay: Layout, variant: str, ablation: str = "none",
     run: str | None = None, shift: tuple[str, float] | None = None, geometry: bool = False,
+    more: bool = False,
 ):  # fmt: skip
     """Evaluate run ``run`` (default: the variant's only run) as ``variant``: on the eval
     azimuths at the nominal camera, or with one ``shift`` (axis, value) of the camera on
     the shift azimuths (a configuration no training view had). ``geometry``: an icwm run
-    read with its clips' geometry (ray_source clips_geometry), as model "icwm_geo"."""
+    read with its clips' geometry (ray_source clips_geometry), as model "icwm_geo".
+    ``more``: the held-out azimuths' scenes after the main evaluation's
+    (``eval.heldout_episodes``)."""
     from icwm.envs.psi import CameraConfig
 
     e, r = cfg.eval, cfg.data.render
@@ -120,7 +123,11 @@ def eval_config(
     # elevation None: the checkpoint's, which is the nominal unless render moved it
     elevation = None if r.elevation_deg == CameraConfig.elevation_deg else r.elevation_deg
     camera = {"elevation_deg": elevation, "distance": r.distance, "fovy_deg": r.fovy_deg}
-    if shift is None:
+    first = e.harness.first_episode
+    if more:
+        azimuths, out = "heldout", lay.more_results(name)
+        first, episodes = first + e.harness.episodes, e.heldout_episodes - e.harness.episodes
+    elif shift is None:
         azimuths = e.harness.azimuths if ablation == "none" else e.ablation_azimuths
         episodes, out = e.harness.episodes, lay.results(name, ablation)
     else:
@@ -136,6 +143,7 @@ def eval_config(
         }  # fmt: skip
     return dataclasses.replace(
         e.harness, checkpoint=str(lay.run_dir(run)), suite=cfg.data.tasks, azimuths=azimuths,
-        episodes=episodes, ablation=ablation, **camera, label=GEO_MODEL if geometry else variant,
+        episodes=episodes, first_episode=first, ablation=ablation, **camera,
+        label=GEO_MODEL if geometry else variant,
         out=str(out), backend=eval_backend(cfg), **extra,
     )  # fmt: skip

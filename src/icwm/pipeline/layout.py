@@ -49,6 +49,10 @@ class Layout:
         name = run if ablation == "none" else f"{run}_{ablation}"
         return self.root / "results" / f"{name}.jsonl"
 
+    def more_results(self, run: str) -> Path:
+        """The held-out azimuths' further scenes (``EvalStage.heldout_episodes``)."""
+        return self.root / "results" / "more" / f"{run}.jsonl"
+
     def shift_results(self, run: str, axis: str, value: float) -> Path:
         """Results at a configuration no training view had (``EvalStage.shifts``)."""
         return self.root / "results" / "shifts" / f"{shift_label(run, axis, value)}.jsonl"

@@ -73,8 +73,12 @@ def _judged(cfg: PipelineConfig, names: list[str]) -> list[str]:
 
 
 def nominal_records(cfg: PipelineConfig, lay: Layout, ablation: str = "none"):
-    """{variant: {seed: records}} at the nominal camera (the main evaluation)."""
-    return _by_variant(cfg, lambda run: [lay.results(run, ablation)])
+    """{variant: {seed: records}} at the nominal camera (the main evaluation, with the
+    held-out azimuths' further scenes where ``eval.heldout_episodes`` adds them)."""
+    more = cfg.eval.heldout_episodes and ablation == "none"
+    return _by_variant(
+        cfg, lambda run: [lay.results(run, ablation), *([lay.more_results(run)] if more else [])]
+    )
 
 
 def shift_records(cfg: PipelineConfig, lay: Layout, axis: str, value: float):

@@ -273,10 +273,16 @@ def plan(cfg: PipelineConfig, lay: Layout) -> list[Stage]:
         if v == "icwm" and h_detector:  # icwm_geo: the same checkpoint, after the plain one
             geo = [(a, shift, True) for a, shift, _ in evals]
             evals = (evals if cfg.eval.icwm_plain_evals == "all" else evals[:1]) + geo
+        if cfg.eval.heldout_episodes:  # the held-out azimuths' further scenes
+            mains = [geo for a, shift, geo in evals if (a, shift) == ("none", None)]
+            evals += [("more", None, geo) for geo in mains]
         for ablation, shift, geometry in evals:
-            e_cfg = eval_config(cfg, lay, v, ablation, run, shift, geometry)
+            more = ablation == "more"
+            ablation = "none" if more else ablation
+            e_cfg = eval_config(cfg, lay, v, ablation, run, shift, geometry, more)
             results = Path(e_cfg.out)
             name = eval_stage_name(run + GEO_SUFFIX if geometry else run, v, ablation, shift)
+            name = "more_" + name.removeprefix("eval_") if more else name
             detector = (h_detector,) if geometry else ()
             digest, legacy = _digests(
                 ("eval", h_train, *detector), ("eval", h_train_legacy, *detector),
@@ -353,6 +359,8 @@ def side_dataset(dataset: Path, side: Path) -> None:
 def result_files(cfg: PipelineConfig, lay: Layout) -> list[Path]:
     """The results files the report reads (nominal camera), main runs first."""
     files = [lay.results(name) for _, _, name in models(cfg)]
+    if cfg.eval.heldout_episodes:
+        files += [lay.more_results(name) for _, _, name in models(cfg)]
     return files + [
         lay.results(name, a)
         for m, _, name in models(cfg)
