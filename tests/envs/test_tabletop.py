@@ -254,3 +254,36 @@ def test_disc_layout_places_objects_around_the_home_tcp_and_reach_still_works():
     assert all(run_expert(env, seed)[3] for seed in range(5))
     with pytest.raises(ValueError, match="valid: box, disc"):
         TabletopConfig(task="reach_red_block", layout="ring")
+
+
+def test_lazy_images_render_on_read_the_same_frames_and_refuse_a_stale_read():
+    from icwm.envs.lazy_obs import LazyObs
+
+    psi = SystemConfig().with_azimuth(135)
+    eager = TabletopEnv(TabletopConfig(task="reach_red_block", image_size=64, psi=psi,
+                                       wrist_camera=True))  # fmt: skip
+    lazy = TabletopEnv(TabletopConfig(task="reach_red_block", image_size=64, psi=psi,
+                                      wrist_camera=True, lazy_images=True))  # fmt: skip
+    renders = []
+    for name in ("render", "render_named"):
+        orig = getattr(lazy._views, name)
+        setattr(lazy._views, name, lambda *a, _f=orig, **k: renders.append(1) or _f(*a, **k))
+    a, _ = eager.reset(init_state=2)
+    b, _ = lazy.reset(init_state=2)
+    assert isinstance(b, LazyObs) and list(b) == list(a) == ["image", "wrist_image", "proprio"]
+    move = np.array([0.5, -0.3, 0.2, 0, 0, 0, -1.0])
+    for _ in range(3):  # unread frames are never rendered
+        a, b = eager.step(move)[0], lazy.step(move)[0]
+    assert "image" in b and not renders  # membership renders nothing
+    np.testing.assert_array_equal(b["proprio"], a["proprio"])
+    assert not renders
+    np.testing.assert_array_equal(b["image"], a["image"])
+    np.testing.assert_array_equal(b["wrist_image"], a["wrist_image"])
+    assert len(renders) == 2
+    b["image"]  # read twice, rendered once
+    assert len(renders) == 2
+    stale = lazy.step(move)[0]
+    lazy.set_camera(SystemConfig().with_azimuth(30).camera)  # the camera moved: stale too
+    with pytest.raises(RuntimeError, match="read after the env moved on"):
+        stale["image"]
+    assert isinstance(eager.observe(), dict)  # the default renders every step, as before

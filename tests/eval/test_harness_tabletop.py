@@ -91,3 +91,32 @@ def test_expert_in_worker_processes_on_all_views(tmp_path):
     assert len(recs) == 4 * 14 * 3
     for r in recs[:12]:
         assert (r.success, r.steps) == expert_alone(r.task, r.azimuth_deg, r.episode)
+
+
+def test_lazy_images_play_the_same_episode_with_a_frame_per_chunk():
+    """The backend's default (lazy_images) renders what probing and the policy read, and
+    nothing else; every action of the episode is the same as with a frame every step."""
+    from icwm.eval.backend import TabletopBackend
+    from icwm.eval.rollout import run_episode
+    from icwm.policy.icwm_policy import ModelPolicy
+    from support.policy_toys import tiny_model, tokenizer
+
+    psi = SystemConfig().with_azimuth(135)
+    spec = EpisodeSpec("reach", "reach_red_block", psi.to_dict(), 3, 7, 23)
+    runs = {}
+    for lazy in (False, True):
+        env = TabletopBackend(lazy_images=lazy).make_env("reach_red_block", psi, "rgb", 64)
+        assert env.cfg.lazy_images is lazy
+        renders, actions, render, step = [], [], env._views.render, env.step
+        env._views.render = lambda *a, **k: renders.append(1) or render(*a, **k)
+        env.step = lambda act: actions.append(np.array(act)) or step(act)
+        policy = ModelPolicy(tiny_model(obs_mode="rgb", image_size=64), tokenizer())
+        out = run_episode(env, policy, spec, "reach the red block", 3, RolloutOptions(n_probes=4))
+        assert out.error is None
+        runs[lazy] = (out.success, out.steps, np.stack(actions), len(renders))
+    (s0, n0, a0, r0), (s1, n1, a1, r1) = runs[False], runs[True]
+    assert (s0, n0) == (s1, n1) and n1 == 23
+    np.testing.assert_array_equal(a0, a1)  # probes' and the policy's actions alike
+    assert r0 == 3 + 4 * 5 + 23  # two resets, probing's first frame, every step
+    assert r1 == 1 + 4 + 5  # probing's first frame and clip ends; one frame per chunk of 5
+    assert TabletopBackend().lazy_images

@@ -10,7 +10,7 @@ pytest.importorskip("libero", reason="LIBERO extra not installed (pip install -e
 pytest.importorskip("robosuite", reason="LIBERO extra not installed (robosuite missing)")
 
 from icwm.envs import make_env  # noqa: E402
-from icwm.envs.libero.lazy_obs import LazyObs, materialize  # noqa: E402
+from icwm.envs.lazy_obs import LazyObs, materialize  # noqa: E402
 from icwm.envs.probing import run_probe  # noqa: E402
 
 pytestmark = pytest.mark.libero

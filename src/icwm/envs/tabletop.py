@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import mujoco
@@ -32,6 +32,7 @@ import numpy as np
 
 from icwm.envs.camera import ViewRenderer, project
 from icwm.envs.controller import ControllerConfig, IKController, quat_from_rot
+from icwm.envs.lazy_obs import LazyObs
 from icwm.envs.psi import IMAGE_SIZES, CameraConfig, Morphology, SystemConfig
 from icwm.envs.scene import (
     ARM_JOINTS,
@@ -84,6 +85,10 @@ class TabletopConfig:
     # (the fixed initial states used for evaluation).
     start_spread_m: float = 0.0
     layout: LayoutName = "box"  # where objects are placed (icwm.envs.tasks)
+    # True: step/reset return a LazyObs (icwm.envs.lazy_obs) whose images render when
+    # read. Rendering is nearly all of a step's cost, and an evaluation reads one frame
+    # per chunk of 5 and probing one per clip of 5 steps. The images are the same.
+    lazy_images: bool = False
 
     def __post_init__(self) -> None:
         get_task(self.task)
@@ -158,6 +163,7 @@ class TabletopEnv:
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
         self._rng = np.random.default_rng()
         self.steps = 0
+        self._version = 0  # bumped whenever what an observation shows may change
         self._home_q: dict[tuple, np.ndarray] = {}
 
     # -- properties ---------------------------------------------------------------------
@@ -176,6 +182,7 @@ class TabletopEnv:
     def set_camera(self, camera: CameraConfig) -> None:
         """Move the third-person camera (no scene rebuild)."""
         self._psi = dataclasses.replace(self._psi, camera=camera)
+        self._version += 1
 
     # -- reset / step ---------------------------------------------------------------------
     def reset(
@@ -221,6 +228,7 @@ class TabletopEnv:
         self._sync_kinematics()
         d.time = 0.0
         self.steps = 0
+        self._version += 1
         return self._obs(), {"success": self.check_success(), "seed": seed}
 
     def _home_joints(self, tcp: np.ndarray) -> np.ndarray:
@@ -238,6 +246,7 @@ class TabletopEnv:
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
         self._sync_kinematics()
         self.steps += 1
+        self._version += 1
         success = self.check_success()
         truncated = self.steps >= self.max_steps and not success
         return self._obs(), float(success), success, truncated, {"success": success}
@@ -283,22 +292,35 @@ class TabletopEnv:
         mujoco.mj_setState(self.model, self.data, state[1 : 1 + size], self._state_spec)
         self.controller.set_state(state[1 + size :])
         mujoco.mj_forward(self.model, self.data)
+        self._version += 1
 
     # -- observations -------------------------------------------------------------------
     def observe(self) -> dict[str, np.ndarray]:
         """The observation dict of the current state (what reset/step return)."""
         return self._obs()
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        obs: dict[str, np.ndarray] = {}
+    def _obs(self) -> Mapping[str, np.ndarray]:
+        """A dict, or with ``lazy_images`` a LazyObs (the same keys, images on read)."""
         size = self.cfg.image_size
+        images: dict[str, Callable[[], np.ndarray]] = {}
         if self.cfg.obs_mode == "rgb":
-            obs["image"] = self._views.render(self.data, self._psi.camera, size)
-        else:
-            obs["keypoints"] = self.keypoints(self._psi.camera)
+            images["image"] = functools.partial(
+                self._views.render, self.data, self._psi.camera, size
+            )
         if self.cfg.wrist_camera:
-            obs["wrist_image"] = self._views.render_named(self.data, "wrist", size)
-        obs["proprio"] = self.proprio()
+            images["wrist_image"] = functools.partial(
+                self._views.render_named, self.data, "wrist", size
+            )
+        cheap: dict[str, np.ndarray] = {}
+        if self.cfg.obs_mode != "rgb":
+            cheap["keypoints"] = self.keypoints(self._psi.camera)
+        cheap["proprio"] = self.proprio()
+        if self.cfg.lazy_images and images:
+            return LazyObs(cheap, images, lambda: self._version)
+        obs = {k: render() for k, render in images.items()}
+        if "keypoints" in cheap:  # the eager dict keeps its key order
+            obs = {"keypoints": cheap["keypoints"], **obs}
+        obs["proprio"] = cheap["proprio"]
         return obs
 
     def keypoint_world(self) -> np.ndarray:

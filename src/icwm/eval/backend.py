@@ -30,6 +30,7 @@ import numpy as np
 from icwm.envs.interface import Env
 from icwm.envs.psi import Morphology, SystemConfig
 from icwm.errors import UserError
+from icwm.hashing import not_hashed
 
 Layout = Literal["box", "disc"]  # TabletopConfig.layout (icwm.envs.tasks.LAYOUTS)
 
@@ -66,7 +67,7 @@ class TaskSuiteBackend:
 
     def frame(self, env: Env, obs) -> np.ndarray:
         """[H, W, 3] uint8 of the evaluation camera, for GIFs (keypoint runs too)."""
-        if isinstance(obs, Mapping) and "image" in obs:  # a dict, or LIBERO's LazyObs
+        if isinstance(obs, Mapping) and "image" in obs:  # a dict, or a LazyObs
             return np.asarray(obs["image"])
         return env.render_views([env.psi.camera], "rgb")[0]
 
@@ -78,6 +79,10 @@ class TabletopBackend(TaskSuiteBackend):
     # box: objects in the workspace box; disc: in a disc around the camera orbit's
     # centre, the home TCP above it
     layout: Layout = "box"
+    # Images render only when the policy or probing reads them (one frame per chunk, two
+    # per clip): the same episodes, about half the CPU (benchmarks/bench_eval.py). False
+    # renders every step, as data collection does.
+    lazy_images: bool = not_hashed(True)
 
     def __post_init__(self) -> None:
         if self.layout not in ("box", "disc"):
@@ -88,8 +93,13 @@ class TabletopBackend(TaskSuiteBackend):
 
         return TabletopEnv(
             TabletopConfig(
-                task=task, image_size=image_size, obs_mode=obs_mode, psi=psi, layout=self.layout
-            )
+                task=task,
+                image_size=image_size,
+                obs_mode=obs_mode,
+                psi=psi,
+                layout=self.layout,
+                lazy_images=self.lazy_images,
+            )  # fmt: skip
         )
 
     def expert_for(self, env: Env):
@@ -166,6 +176,7 @@ class PerturbedBackend(TaskSuiteBackend):
         return TabletopEnv(TabletopConfig(
             task=task, image_size=image_size, obs_mode=obs_mode, psi=psi,
             distractors=p.distractors, table_texture=p.table_texture, layout=self.base.layout,
+            lazy_images=self.base.lazy_images,
         ))  # fmt: skip
 
     def expert_for(self, env: Env):

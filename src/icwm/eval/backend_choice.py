@@ -16,7 +16,6 @@ Deprecated for one release (each gives a FutureWarning naming the replacement): 
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 from typing import Annotated, Any, Union
 
@@ -31,6 +30,7 @@ from icwm.eval.backend import (
     TabletopBackend,
 )
 from icwm.eval.libero_backend import LiberoBackend
+from icwm.hashing import hashed_fields
 
 BackendConfig = Union[  # noqa: UP007 - tyro reads the Annotated members of a typing.Union
     Annotated[TabletopBackend, tyro.conf.subcommand("tabletop")],
@@ -118,13 +118,19 @@ def backend_key(backend: Any) -> Any:
     the configs that had one (so the hashes, and the results, of earlier pipeline runs stay
     valid), else the config's type and fields."""
     for spec, (config, _) in _KNOWN.items():
-        if backend == config:  # dataclass equality: same type and fields
+        if _same_result(backend, config):
             return spec
-    if isinstance(backend, PerturbedBackend) and backend.base == TabletopBackend():
+    if isinstance(backend, PerturbedBackend) and _same_result(backend.base, TabletopBackend()):
         return f"{_ANALYSIS_MODULE}:{backend.perturbation.name}"
     if isinstance(backend, PluginBackend):
         return backend.target
-    return {"type": type(backend).__name__, **dataclasses.asdict(backend)}
+    return {"type": type(backend).__name__, **hashed_fields(backend)}
+
+
+def _same_result(a: Any, b: Any) -> bool:
+    """Same type and the same hashed fields (``not_hashed`` ones, such as
+    ``TabletopBackend.lazy_images``, change the speed only)."""
+    return type(a) is type(b) and hashed_fields(a) == hashed_fields(b)
 
 
 def build_backend(backend: Any) -> Any:

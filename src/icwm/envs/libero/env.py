@@ -270,7 +270,7 @@ class LiberoEnv:
             obs["keypoints"] = self.keypoints(self._psi.camera)
         obs["proprio"] = self.proprio()
         if self.cfg.lazy_images and cams:
-            from icwm.envs.libero.lazy_obs import LazyObs
+            from icwm.envs.lazy_obs import LazyObs
 
             lazy = {k: functools.partial(self._render, c) for k, c in cams.items()}
             return LazyObs(obs, lazy, lambda: self._version)

@@ -1,8 +1,9 @@
 """Observations whose camera images are rendered only when read.
 
-Rendering dominates a LIBERO control step on a CPU (~90 ms a frame under llvmpipe vs
-~10 ms of physics), yet an evaluation reads the observation only when it replans (once
-per executed chunk) and probing only at a clip's two ends. ``LazyObs`` holds the cheap
+Rendering dominates a control step on a CPU (LIBERO: ~90 ms a frame under llvmpipe vs
+~10 ms of physics; the tabletop: ~5.5 ms a 64 px frame vs well under 1 ms), yet an
+evaluation reads the observation only when it replans (once per executed chunk) and
+probing only at a clip's two ends. ``LazyObs`` holds the cheap
 entries (proprio, keypoints) and renders an image on first access; reading it after the
 env has moved on (another step, reset or set_state) raises instead of silently showing
 the wrong state. ``materialize`` turns one into a plain dict (renders what is left).
@@ -44,6 +45,9 @@ class LazyObs(Mapping):
             )
         self._data[key] = self._lazy.pop(key)()
         return self._data[key]
+
+    def __contains__(self, key: object) -> bool:  # Mapping's default would render it
+        return key in self._data or key in self._lazy
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._order)
