@@ -394,7 +394,11 @@ PRESETS["science-camera"] = _rep(
 # oracle, with --train.variants mv exp exp_ray icwm), evaluates plain icwm on the main
 # suite only (its ablations and shifts are icwm_geo's), and trains in two side processes
 # on one thread each beside the evaluations (--train.jobs 2 --train.threads 1: the
-# threads its checkpoints in docs/science.md were trained with).
+# threads its checkpoints in docs/science.md were trained with). The held-out azimuths
+# are evaluated on all 50 of the task's fixed initial states (the main suite's 10, then
+# 40 more in a stage per model): every seed and model meets the same scenes and failures
+# cluster by scene, so 10 scenes a view could not tell +15 points from +5
+# (docs/science.md, "Fifty scenes per held-out view").
 PRESETS["science-geometry"] = _rep(
     PRESETS["science-camera"],
     out="runs/science-geometry",
@@ -407,6 +411,7 @@ PRESETS["science-geometry"] = _rep(
         icwm_geo_clips="pool",
         icwm_geo_outliers=3.0,
         icwm_plain_evals="main",
+        heldout_episodes=50,
     ),
     preset="science-geometry",
 )
