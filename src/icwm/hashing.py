@@ -23,9 +23,10 @@ from typing import Any
 HASH = "icwm.hash"  # metadata key: "no" | "if_set" | ("as", old_name)
 
 
-def not_hashed(default: Any = dataclasses.MISSING) -> Any:
-    """A field that changes where or how fast a job runs, not its result."""
-    return dataclasses.field(default=default, metadata={HASH: "no"})
+def not_hashed(default: Any = dataclasses.MISSING, *, shown: bool = True) -> Any:
+    """A field that changes where or how fast a job runs, not its result. shown=False
+    leaves it out of the repr (which reports and analyses print to name a config)."""
+    return dataclasses.field(default=default, repr=shown, metadata={HASH: "no"})
 
 
 def hashed_if_set(default: Any) -> Any:

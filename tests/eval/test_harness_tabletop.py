@@ -107,9 +107,17 @@ def test_lazy_images_play_the_same_episode_with_a_frame_per_chunk():
     for lazy in (False, True):
         env = TabletopBackend(lazy_images=lazy).make_env("reach_red_block", psi, "rgb", 64)
         assert env.cfg.lazy_images is lazy
-        renders, actions, render, step = [], [], env._views.render, env.step
-        env._views.render = lambda *a, **k: renders.append(1) or render(*a, **k)
-        env.step = lambda act: actions.append(np.array(act)) or step(act)
+        renders, actions = [], []
+
+        def render(*a, _render=env._views.render, _renders=renders, **k):
+            _renders.append(1)
+            return _render(*a, **k)
+
+        def step(act, _step=env.step, _actions=actions):
+            _actions.append(np.array(act))
+            return _step(act)
+
+        env._views.render, env.step = render, step
         policy = ModelPolicy(tiny_model(obs_mode="rgb", image_size=64), tokenizer())
         out = run_episode(env, policy, spec, "reach the red block", 3, RolloutOptions(n_probes=4))
         assert out.error is None

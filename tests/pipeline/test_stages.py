@@ -281,8 +281,9 @@ def test_more_heldout_scenes_are_stages_of_their_own(tmp_path):
     for the scenes after the main evaluation's; every other stage keeps its hash."""
     from icwm.pipeline.jobs import eval_config
 
-    base = PRESETS["science-geometry"]
-    more = dataclasses.replace(base, eval=dataclasses.replace(base.eval, heldout_episodes=50))
+    more = PRESETS["science-geometry"]  # the preset evaluates 50 scenes per held-out view
+    assert more.eval.heldout_episodes == 50
+    base = dataclasses.replace(more, eval=dataclasses.replace(more.eval, heldout_episodes=0))
     before, after = _digests(base, tmp_path), _digests(more, tmp_path)
     added = sorted(set(after) - set(before))
     assert all(after[k] == before[k] for k in before)

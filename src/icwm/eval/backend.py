@@ -80,9 +80,9 @@ class TabletopBackend(TaskSuiteBackend):
     # centre, the home TCP above it
     layout: Layout = "box"
     # Images render only when the policy or probing reads them (one frame per chunk, two
-    # per clip): the same episodes, about half the CPU (benchmarks/bench_eval.py). False
+    # per clip): the same episodes, 1.77x less CPU (benchmarks/bench_lazy_images.py). False
     # renders every step, as data collection does.
-    lazy_images: bool = not_hashed(True)
+    lazy_images: bool = not_hashed(True, shown=False)
 
     def __post_init__(self) -> None:
         if self.layout not in ("box", "disc"):
