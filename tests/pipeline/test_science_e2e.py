@@ -11,10 +11,11 @@ from collections import Counter
 import pytest
 
 from icwm.envs.psi import HELDOUT_AZIMUTHS, TRAIN_AZIMUTHS
+from icwm.eval.aggregate import paired_difference
 from icwm.pipeline import PRESETS, run_pipeline
 from icwm.pipeline.jobs import setting_keys
 from icwm.pipeline.layout import Layout, runs
-from icwm.pipeline.science import nominal_records, scene_difference, shift_records
+from icwm.pipeline.science import nominal_records, shift_records
 
 SETTINGS = ((35.0, 1.3, 45.0), (30.0, 1.4, 45.0))
 OFFSETS = (0.0, 5.0)  # the second setting's rig turned 5 degrees (data.azimuth_offsets)
@@ -119,7 +120,8 @@ def test_seeds_are_pooled_not_collapsed(science_run):
     assert "Targets (issue 17)" in text
     # target 1 carries the paired difference over the scenes both models met
     recs = nominal_records(cfg, lay)
-    d = scene_difference(recs["icwm"], recs["mv"], "unseen")
+    every = {m: [r for rs in recs[m].values() for r in rs] for m in ("icwm", "mv")}
+    d = paired_difference(every["icwm"], every["mv"], "unseen")
     pooled = {m: [r.success for rs in recs[m].values() for r in rs if r.split == "unseen"]
               for m in ("icwm", "mv")}  # fmt: skip
     rate = {m: sum(v) / len(v) for m, v in pooled.items()}

@@ -87,7 +87,8 @@ class TabletopConfig:
     layout: LayoutName = "box"  # where objects are placed (icwm.envs.tasks)
     # True: step/reset return a LazyObs (icwm.envs.lazy_obs) whose images render when
     # read. Rendering is nearly all of a step's cost, and an evaluation reads one frame
-    # per chunk of 5 and probing one per clip of 5 steps. The images are the same.
+    # each time it replans (every 2-5 steps) and probing one per clip of 5 steps. The
+    # images are the same.
     lazy_images: bool = False
 
     def __post_init__(self) -> None:
@@ -317,11 +318,7 @@ class TabletopEnv:
         cheap["proprio"] = self.proprio()
         if self.cfg.lazy_images and images:
             return LazyObs(cheap, images, lambda: self._version)
-        obs = {k: render() for k, render in images.items()}
-        if "keypoints" in cheap:  # the eager dict keeps its key order
-            obs = {"keypoints": cheap["keypoints"], **obs}
-        obs["proprio"] = cheap["proprio"]
-        return obs
+        return {**{k: render() for k, render in images.items()}, **cheap}
 
     def keypoint_world(self) -> np.ndarray:
         """[K, 3] world points behind the keypoints: true TCP, then OBJECT_NAMES."""

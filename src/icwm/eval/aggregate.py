@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
+from pathlib import Path
 
 from icwm.eval.results import EpisodeRecord, azimuth_split
-from icwm.eval.stats import Rate, rate
+from icwm.eval.stats import Difference, Rate, clustered_difference, rate
 
 ABLATION_LABELS = {
     "none": "full",
@@ -130,3 +131,28 @@ def summarize(records: Iterable[EpisodeRecord]) -> Summary:
         by_view[(cond, az)].add(r)
         by_split[(cond, azimuth_split(az))].add(r)
     return Summary(dict(by_view), dict(by_split))
+
+
+def _run_name(record: EpisodeRecord) -> str:
+    """A training run: its checkpoint folder's name (``icwm_s0``), so one run's episodes
+    split over several results files (or folders holding the same weights) stay one run."""
+    return Path(record.checkpoint).name if record.checkpoint else record.model
+
+
+def paired_difference(
+    a: Sequence[EpisodeRecord], b: Sequence[EpisodeRecord], split: str
+) -> Difference | None:
+    """The success of episodes ``a`` minus that of ``b`` on ``split`` (main evaluation, no
+    ablation), paired by scene (task, camera, initial state), with the bootstrap over
+    scenes and training runs of ``clustered_difference``; None if either has no episode."""
+
+    def runs(records: Sequence[EpisodeRecord]) -> list[list]:
+        by_run: dict[str, list] = {}
+        for r in records:
+            if r.ablation == "none" and r.split == split:
+                cell = ((r.task, r.psi_key, r.episode), bool(r.success))
+                by_run.setdefault(_run_name(r), []).append(cell)
+        return list(by_run.values())
+
+    runs_a, runs_b = runs(a), runs(b)
+    return clustered_difference(runs_a, runs_b) if runs_a and runs_b else None

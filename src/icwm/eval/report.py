@@ -16,9 +16,8 @@ from pathlib import Path
 
 from icwm.errors import UserError
 from icwm.eval import figures, tables
-from icwm.eval.aggregate import Summary, summarize
+from icwm.eval.aggregate import Summary, paired_difference, summarize
 from icwm.eval.results import EpisodeRecord, iter_records
-from icwm.eval.stats import clustered_difference
 from icwm.io import write_text_atomic
 
 SectionHook = Callable[[Summary, Path], "str | None"]
@@ -55,12 +54,6 @@ def _rel(path: Path, base: Path) -> str:
         return str(path)
 
 
-def _run_name(record: EpisodeRecord) -> str:
-    """A training run: its checkpoint folder's name (``icwm_s0``), so one run's episodes
-    split over several results files (or folders holding the same weights) stay one run."""
-    return Path(record.checkpoint).name if record.checkpoint else record.model
-
-
 def difference_section(records: Sequence[EpisodeRecord], a: str, b: str) -> str:
     """``a``'s success minus ``b``'s per split (main evaluation, no ablation), paired by
     scene (task, camera, initial state) with a bootstrap over scenes and runs."""
@@ -78,15 +71,12 @@ def difference_section(records: Sequence[EpisodeRecord], a: str, b: str) -> str:
         f"| split | {a} - {b} | scenes | runs |",
         "|---|---|---|---|",
     ]
+    of_a = [r for r in records if r.model == a]
+    of_b = [r for r in records if r.model == b]
     for split in ("seen", "unseen"):
-        runs: dict[str, dict[str, list]] = {a: {}, b: {}}
-        for r in records:
-            if r.model in runs and r.ablation == "none" and r.split == split:
-                cell = ((r.task, r.psi_key, r.episode), bool(r.success))
-                runs[r.model].setdefault(_run_name(r), []).append(cell)
-        if not runs[a] or not runs[b]:
+        d = paired_difference(of_a, of_b, split)
+        if d is None:
             continue
-        d = clustered_difference(list(runs[a].values()), list(runs[b].values()))
         lines.append(f"| {split} | {d.pct_ci()} | {d.cells} | {d.runs[0]} / {d.runs[1]} |")
     return "\n".join(lines)
 

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from icwm.eval.aggregate import paired_difference
 from icwm.eval.results import EpisodeRecord, iter_records
-from icwm.eval.stats import Difference, Rate, clustered_difference, rate
+from icwm.eval.stats import Rate, rate
 from icwm.pipeline.config import PipelineConfig
 from icwm.pipeline.layout import GEO_MODEL, Layout, models
 
@@ -34,22 +35,6 @@ def _rate(records: list[EpisodeRecord], split: str | None = None, azimuths=None)
         and (azimuths is None or round(r.azimuth_deg % 360.0, 6) in azimuths)
     ]
     return rate(sum(bool(r.success) for r in chosen), len(chosen))
-
-
-def scene_difference(
-    a: dict[int, list[EpisodeRecord]], b: dict[int, list[EpisodeRecord]], split: str
-) -> Difference:
-    """Model a's pooled rate minus b's on ``split``, with the interval of a bootstrap over
-    the scenes (task, camera, initial state: shared by both models) and the seeds."""
-
-    def runs(per_seed: dict[int, list[EpisodeRecord]]):
-        return [
-            [((r.task, r.psi_key, r.episode), bool(r.success)) for r in recs if r.split == split]
-            for recs in per_seed.values()
-            if any(r.split == split for r in recs)
-        ]
-
-    return clustered_difference(runs(a), runs(b))
 
 
 def _by_variant(cfg: PipelineConfig, paths_of) -> dict[str, dict[int, list[EpisodeRecord]]]:
@@ -181,9 +166,8 @@ def _targets_for(cfg: PipelineConfig, lay: Layout, recs: dict, model: str) -> li
     ok = icwm_u.rate >= mv_u.rate + 0.15 and icwm_u.low > mv_u.high
     line = f"- unseen azimuths, ICWM >= MV + 15 with disjoint intervals: {icwm_u.pct_ci()} vs "
     out.append(line + f"{mv_u.pct_ci()}: {_verdict(ok)}")
-    if icwm_u.trials and mv_u.trials:
-        by_seed = nominal_records(cfg, lay)
-        d = scene_difference(by_seed[model], by_seed["mv"], "unseen")
+    d = paired_difference(recs[model], recs["mv"], "unseen")
+    if d is not None:
         out.append(
             f"  - ICWM - MV {d.pct_ci()} points (95 % bootstrap over the {d.cells} scenes, "
             "which every seed and model shares, and over the seeds; the Wilson intervals "
