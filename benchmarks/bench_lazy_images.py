@@ -2,7 +2,8 @@
 when read (``TabletopBackend.lazy_images``, the default), the same episodes in this process.
 
 On a CPU rendering is nearly all of a tabletop step (~5.5 ms a 64 px frame), and an
-evaluation reads one frame per chunk of 5 actions and probing one per clip of 5 steps.
+evaluation reads one frame each time it replans (every 2-5 steps) and probing one per
+clip of 5 steps.
 Both runs must give the same records (success and steps of every episode); the script
 says so, or exits 1. Without --checkpoint an untrained RGB model of the quickstart's size
 runs to the step limit, so the act/probe mix differs from a trained policy's; with one,

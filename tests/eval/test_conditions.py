@@ -59,6 +59,17 @@ def test_an_explicit_mismatch_names_both_values(runs):
     assert res.source["suite"] == "given" and res.overrides == ()
 
 
+def test_a_speed_only_backend_field_is_no_mismatch(runs):
+    """--backend.no-lazy-images renders every step: the same episodes, so no override;
+    the given backend (with its setting) is the one used. Another layout still is one."""
+    eager = TabletopBackend("disc", lazy_images=False)
+    cfg, res = resolve_conditions(EvalConfig(checkpoint=runs["new"], backend=eager))
+    assert cfg.backend.lazy_images is False and res.overrides == ()
+    box = TabletopBackend("box", lazy_images=False)
+    with pytest.raises(ConditionsMismatch, match="--backend"):
+        resolve_conditions(EvalConfig(checkpoint=runs["new"], backend=box))
+
+
 def test_allow_overrides_uses_and_lists_them(runs):
     given = EvalConfig(checkpoint=runs["new"], suite="reach", execute_steps=0,
                        allow_overrides=True)  # fmt: skip

@@ -79,8 +79,8 @@ class TabletopBackend(TaskSuiteBackend):
     # box: objects in the workspace box; disc: in a disc around the camera orbit's
     # centre, the home TCP above it
     layout: Layout = "box"
-    # Images render only when the policy or probing reads them (one frame per chunk, two
-    # per clip): the same episodes, 1.77x less CPU (benchmarks/bench_lazy_images.py). False
+    # Images render only when the policy or probing reads them (one frame per replanning,
+    # one per clip end): the same episodes, 1.77x less CPU (benchmarks/bench_lazy_images.py). False
     # renders every step, as data collection does.
     lazy_images: bool = not_hashed(True, shown=False)
 

@@ -98,6 +98,15 @@ def recorded_conditions(checkpoint: str | Path) -> tuple[dict[str, Any], str]:
     return {k: v for k, v in out.items() if v is not None}, how
 
 
+def _differs(name: str, given: Any, trained: Any) -> bool:
+    """Whether ``given`` changes what the episodes are from ``trained``: backends by
+    ``backend_key`` (a speed-only field such as ``TabletopBackend.lazy_images`` is the
+    same backend), other fields by value."""
+    if name == "backend":
+        return backend_key(given) != backend_key(trained)
+    return given != trained
+
+
 def _unset(cfg: Any, name: str) -> bool:
     if name in UNSET:
         return getattr(cfg, name) == UNSET[name]
@@ -137,7 +146,7 @@ def resolve_conditions(
                 missing.append(name)
             continue
         values[name], source[name] = given, "given"
-        if name in rec and given != rec[name]:
+        if name in rec and _differs(name, given, rec[name]):
             overrides.append((name, rec[name], given))
             if not allow and name not in CAMERA_FIELDS:
                 flag = "--" + name.replace("_", "-")
